@@ -377,13 +377,15 @@ def episode_dataset(opened: OpenedSource, *, step_fields: Sequence[str] | None =
   keep = all_steps if step_fields is None else [f for f in all_steps if f in step_fields]
   keep_ep = [k for k in features.keys() if k != "steps" and (episode_fields is None or k in episode_fields)]
   skipped = {f: _skip_decoding(tfds) for f in all_steps if f not in keep}
-  read_config = tfds.ReadConfig(interleave_cycle_length=1, shuffle_seed=seed if shuffle_files else None)
+  read_config = tfds.ReadConfig(interleave_cycle_length=1, shuffle_seed=seed if shuffle_files else None,
+                                add_tfds_id=True)
   decoders = {"steps": _whole_steps_decoder(tfds)(skipped)}
   skip_episode = {k: tfds.decode.SkipDecoding() for k in features.keys() if k != "steps" and k not in keep_ep}
   decoders.update(skip_episode)
   ds = opened.builder.as_dataset(split=opened.split, shuffle_files=shuffle_files, read_config=read_config,
                                  decoders=decoders)
-  ds = ds.enumerate()
+  position = _position_in_split(opened)
+  ds = ds.map(lambda ep: (position(ep["tfds_id"]), ep))
   if selection is not None:
     mask = np.zeros(opened.num_episodes, bool)
     mask[selection] = True
@@ -398,6 +400,30 @@ def episode_dataset(opened: OpenedSource, *, step_fields: Sequence[str] | None =
 
   num_calls = tf.data.AUTOTUNE if parallel is None else parallel
   return ds.map(select, num_parallel_calls=num_calls, deterministic=True).prefetch(2)
+
+
+def _position_in_split(opened: OpenedSource):
+  """tfds_id (b'<shard file>__<record>') -> the episode's position in the split, a tf int64.
+
+  The position is the episode's index in file order (what `read_episodes` and `select_episodes`
+  count), whatever order the shards are read in: with shuffled files an enumeration of the stream
+  would number the episodes differently in every epoch, and a seeded episode subset would drift.
+  """
+  tf = tf_module()
+  instructions = opened.builder.info.splits[opened.split].file_instructions
+  names = tf.constant([os.path.basename(os.fspath(fi.filename)) for fi in instructions])
+  takes = np.array([fi.take for fi in instructions], np.int64)
+  # position = (episodes of the instructions before this one) + record - skip
+  bases = tf.constant(np.concatenate([[0], np.cumsum(takes)])[:-1]
+                      - np.array([fi.skip for fi in instructions], np.int64))
+
+  def position(tfds_id):
+    shard = tf.strings.regex_replace(tfds_id, "__[0-9]+$", "")
+    record = tf.strings.to_number(tf.strings.regex_replace(tfds_id, "^.*__", ""), tf.int64)
+    which = tf.argmax(tf.cast(tf.equal(names, shard), tf.int32))
+    return tf.gather(bases, which) + record
+
+  return position
 
 
 def _skip_decoding(tfds):

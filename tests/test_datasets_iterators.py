@@ -109,6 +109,21 @@ def test_streaming_repeats_with_fixed_batches_and_same_structure(random_path, st
   np.testing.assert_array_equal(next(again).observation, batches[0].observation)
 
 
+def test_streaming_subset_stays_fixed_when_shuffled_shards_are_reread(tmp_path):
+  """Many shards read in a reshuffled order every epoch: a repeated stream with fraction=0.25 keeps
+  drawing from the 10 episodes load_store keeps (positions are file-order positions, not the order
+  the shards happened to be read in)."""
+  eps = [helpers_rlds.make_episode([1.0, 2.0, 3.0], terminal=True, base=100.0 * i) for i in range(40)]
+  path = helpers_rlds.write_episodes(tmp_path / "ds", eps, max_examples_per_shard=5)  # 8 shard files
+  want = load_transitions(path, fraction=0.25, seed=1)
+  episodes = lambda t: set((np.asarray(t.observation)[:, 0] // 100).astype(int).tolist())
+  it = streaming_iterator(path, 8, fraction=0.25, seed=1, shuffle_buffer=16)
+  seen = set()
+  for _ in range(60):  # 30 transitions per epoch: 16 epochs, shards reshuffled in each
+    seen |= episodes(next(it))
+  assert seen == episodes(want) and len(seen) == 10
+
+
 def test_streaming_position_saved_and_restored_continues_the_same_batches(random_path, tmp_path):
   """save_state mid-stream (buffer full, chunks read ahead, across an epoch boundary) and
   restore_state into a fresh iterator of the same arguments: the next batches are identical."""
