@@ -11,7 +11,7 @@ import functools
 import json
 import os
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
@@ -141,45 +141,6 @@ def chunk_transitions(source: str, steps: dict[str, np.ndarray], offsets: np.nda
   store = TransitionStore.from_episodes(episodes, discount=discount, n_step=n_step, frame_stack=frame_stack,
                                         fraction=fraction, subsample=subsample, seed=seed, num_actions=0)
   return store.materialize()
-
-
-def episode_transitions(source: str, steps: dict[str, np.ndarray], episode_id: int, *, discount: float,
-                        n_step: int, frame_stack: int, fraction: float, subsample: str, seed: int,
-                        metadata: dict | None = None) -> Transitions:
-  """One episode's transitions (`chunk_transitions` of a one-episode chunk)."""
-  offsets = np.array([0, len(steps["reward"])])
-  return chunk_transitions(source, steps, offsets, np.array([episode_id]), discount=discount, n_step=n_step,
-                           frame_stack=frame_stack, fraction=fraction, subsample=subsample, seed=seed,
-                           metadata=metadata)
-
-
-class StreamingIterator:
-  """Numpy Transitions from a tf.data.Dataset of ready batches (for adapters that build their own
-  pipeline); a DatasetError raised inside the pipeline comes out as itself, not as a tf OpError."""
-
-  def __init__(self, dataset, errors: list, spec: ObservationSpec):
-    self._dataset = dataset
-    self._it = dataset.as_numpy_iterator()
-    self._errors = errors
-    self.observation_spec = spec
-
-  @property
-  def dataset(self):
-    """The underlying tf.data.Dataset of Transitions-shaped dicts."""
-    return self._dataset
-
-  def __iter__(self) -> "StreamingIterator":
-    return self
-
-  def __next__(self) -> Transitions:
-    tf = tf_module()
-    try:
-      batch = next(self._it)
-    except tf.errors.OpError as e:
-      if self._errors:
-        raise self._errors[0] from None
-      raise DatasetError(f"reading failed: {str(e).splitlines()[0]}") from None
-    return Transitions(**batch)
 
 
 class ShuffleBufferIterator:
@@ -358,6 +319,15 @@ class ShuffleBufferIterator:
     self._rng.bit_generator.state = state["rng"]
 
 
+class StreamPart(NamedTuple):
+  """One split of a stream: its opened source, the episode positions it keeps (None: all) and the
+  offset added to its positions to give episode ids unique across the parts."""
+
+  opened: Any  # rlds_reader.OpenedSource
+  selection: np.ndarray | None = None
+  id_offset: int = 0
+
+
 def streaming_iterator(source: str | os.PathLike, batch_size: int, *, shuffle_buffer: int = 10_000,
                        prefetch: int = 4, seed: int = 0, repeat: bool = True, drop_remainder: bool = True,
                        discount: float = 0.99, n_step: int = 1, frame_stack: int = 1, fraction: float = 1.0,
@@ -377,23 +347,53 @@ def streaming_iterator(source: str | os.PathLike, batch_size: int, *, shuffle_bu
   One pass (repeat=False, drop_remainder=False) yields exactly the transitions of `load_transitions`
   with the same arguments, in another order.
   """
+  transforms.check_options(discount, n_step, frame_stack, fraction, subsample)
+  opened = open_source(source, data_dir=data_dir, split=split)
+  selection = select_episodes(opened.num_episodes, fraction if subsample == "episodes" else 1.0, seed)
+  return stream_parts([StreamPart(opened, selection)], batch_size, shuffle_buffer=shuffle_buffer,
+                      prefetch=prefetch, seed=seed, repeat=repeat, drop_remainder=drop_remainder,
+                      discount=discount, n_step=n_step, frame_stack=frame_stack, fraction=fraction,
+                      subsample=subsample, shuffle_files=shuffle_files,
+                      episodes_per_chunk=episodes_per_chunk)
+
+
+def stream_parts(parts: Sequence[StreamPart], batch_size: int, *, shuffle_buffer: int = 10_000,
+                 prefetch: int = 4, seed: int = 0, repeat: bool = True, drop_remainder: bool = True,
+                 discount: float = 0.99, n_step: int = 1, frame_stack: int = 1, fraction: float = 1.0,
+                 subsample: str = "episodes", shuffle_files: bool | None = None,
+                 episodes_per_chunk: int | None = None) -> ShuffleBufferIterator:
+  """`streaming_iterator` over the selected episodes of one or several splits (e.g. checkpoints).
+
+  Several parts are read as one seeded random mixture of their episodes, each part drawn with
+  probability proportional to the episodes it has left at the start (so the shuffle buffer mixes the
+  splits instead of holding one at a time); one epoch still reads every selected episode once, and
+  the stream's position can be saved and restored as for one split. The episode-level selection is
+  the caller's (`parts[i].selection`); `fraction` with subsample='transitions' applies per episode.
+  """
   tf = tf_module()
   transforms.check_options(discount, n_step, frame_stack, fraction, subsample)
   if batch_size < 1:
     raise ConfigError(f"batch_size={batch_size}: expected >= 1")
-  opened = open_source(source, data_dir=data_dir, split=split)
-  check_features(opened)
-  selection = select_episodes(opened.num_episodes, fraction if subsample == "episodes" else 1.0, seed)
-  if selection is not None and not len(selection):
-    raise DatasetError(f"{opened.name}: has no episodes; expected at least one")
-  shape, dtype = _observation_feature(opened)
+  if not parts:
+    raise ConfigError("stream_parts: expected at least one part")
+  first = parts[0].opened
+  shape, dtype = _observation_feature(first)
+  for part in parts:
+    check_features(part.opened)
+    if _observation_feature(part.opened) != (shape, dtype):
+      raise DatasetError(f"{part.opened.name}: observations {_observation_feature(part.opened)} differ "
+                         f"from {first.name}'s {(shape, dtype)}; expected one observation feature "
+                         f"across the splits streamed together")
+  sizes = [part.opened.num_episodes if part.selection is None else len(part.selection) for part in parts]
+  if not sum(sizes):
+    raise DatasetError(f"{first.name}: has no episodes; expected at least one")
   spec = ObservationSpec(stacked_shape(shape, frame_stack), canonical_dtype(dtype))
   if episodes_per_chunk is None:
     frame_bytes = int(np.prod([d or 1 for d in shape])) * np.dtype(dtype).itemsize
     episodes_per_chunk = 8 if frame_bytes <= 1024 else 1
   if episodes_per_chunk < 1:
     raise ConfigError(f"episodes_per_chunk={episodes_per_chunk}: expected >= 1")
-  name = opened.name
+  name = first.name
   errors: list[RbveError] = []
   options = dict(discount=discount, n_step=n_step, frame_stack=frame_stack, fraction=fraction,
                  subsample=subsample, seed=seed)
@@ -401,7 +401,7 @@ def streaming_iterator(source: str | os.PathLike, batch_size: int, *, shuffle_bu
   def transform(index, row_splits, *arrays):
     try:
       out = chunk_transitions(name, dict(zip(_STREAM_STEPS, arrays)), row_splits, index,
-                              metadata=opened.metadata, **options)
+                              metadata=first.metadata, **options)
       return tuple(np.asarray(getattr(out, f)) for f in _FIELDS)
     except RbveError as e:
       errors.append(e)
@@ -422,8 +422,18 @@ def streaming_iterator(source: str | os.PathLike, batch_size: int, *, shuffle_bu
     return result
 
   files_shuffled = repeat if shuffle_files is None else shuffle_files
-  ds = episode_dataset(opened, step_fields=_STREAM_STEPS, episode_fields=(), selection=selection,
-                       shuffle_files=files_shuffled, seed=seed, parallel=2)
+  streams, weights = [], []
+  for i, (part, size) in enumerate(zip(parts, sizes)):
+    if not size:
+      continue
+    ds = episode_dataset(part.opened, step_fields=_STREAM_STEPS, episode_fields=(),
+                         selection=part.selection, shuffle_files=files_shuffled, seed=seed + i, parallel=2)
+    if part.id_offset:
+      ds = ds.map(lambda ep, o=int(part.id_offset): dict(ep, _index=ep["_index"] + o))
+    streams.append(ds)
+    weights.append(size / sum(sizes))
+  ds = streams[0] if len(streams) == 1 else tf.data.Dataset.sample_from_datasets(
+      streams, weights=weights, seed=seed, stop_on_empty_dataset=False)
   if repeat:
     ds = ds.repeat()  # epochs follow each other in one stream (shards reshuffled each epoch)
   ds = ds.ragged_batch(episodes_per_chunk)  # a few whole episodes per vectorised transform call

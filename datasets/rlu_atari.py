@@ -338,77 +338,30 @@ def stream_rlu_atari(source: str | os.PathLike, batch_size: int, *, run: int = 1
                      drop_remainder: bool = True):
   """Batches of Transitions streamed from disk (same structure and dtypes as DeviceStore.sample).
 
-  Same selection as `load_rlu_atari`. Memory holds the shuffle buffer of stacked transitions
-  (shuffle_buffer x 56,448 bytes for the uint8 84x84x4 observation and next observation: 1.1 GB at the
-  default 20,000) and a few decoded episodes.
+  Same selection as `load_rlu_atari`; several checkpoint splits are read as one seeded mixture of their
+  episodes (`iterators.stream_parts`), and the stream's position can be saved and restored
+  (`save_state` / `restore_state`) as for one split. Memory holds the shuffle buffer of stacked
+  transitions (shuffle_buffer x 56,448 bytes for the uint8 84x84x4 observation and next observation:
+  1.1 GB at the default 20,000) and a few decoded episodes.
   One pass (repeat=False, drop_remainder=False) yields the transitions of `load_rlu_atari` in another order.
   """
   from rbve.datasets import transforms
-  from rbve.datasets.iterators import (StreamingIterator, episode_transitions, streaming_iterator)
-  from rbve.datasets.rlds_reader import check_features, episode_dataset, tf_module
-  from rbve.datasets.store import ObservationSpec, canonical_dtype, stacked_shape
-  from rbve.datasets.types import Transitions, transition_dtypes
-  from rbve.errors import RbveError
+  from rbve.datasets.iterators import StreamPart, stream_parts
 
   transforms.check_options(discount, n_step, frame_stack, fraction, "episodes")
   if batch_size < 1:
     raise ConfigError(f"batch_size={batch_size}: expected >= 1")
   p = plan(source, run=run, variant=variant, data_dir=data_dir, fraction=fraction, subsample=subsample,
            checkpoints=checkpoints, seed=seed, split=split)
-  if len(p.splits) == 1 and p.selections[0] is None:  # nothing RLU-specific to select: the generic path
-    return streaming_iterator(
-        p.source.source, batch_size, data_dir=p.source.data_dir, split=p.splits[0], discount=discount,
-        n_step=n_step, frame_stack=frame_stack, fraction=p.fraction, subsample=p.subsample, seed=seed,
-        shuffle_buffer=shuffle_buffer, prefetch=prefetch, repeat=repeat, drop_remainder=drop_remainder)
-  # Adapter: several splits and/or an explicit episode selection, which streaming_iterator does not take.
-  tf = tf_module()
-  fields = ("observation", "action", "reward", "discount", "is_last", "is_terminal")
-  spec = ObservationSpec(stacked_shape(FRAME_SHAPE, frame_stack), np.dtype(np.uint8))
-  errors: list[RbveError] = []
-  options = dict(discount=discount, n_step=n_step, frame_stack=frame_stack, fraction=p.fraction,
-                 subsample=p.subsample, seed=seed)
-  parts, name = [], p.source.source
-  for split, selection, offset in zip(p.splits, p.selections, p.id_offsets):
-    opened = _open(p.source, split)
-    check_features(opened)
-    name = opened.name
-    if selection is not None and not len(selection):
-      continue
-    ds = episode_dataset(opened, step_fields=fields, episode_fields=(), selection=selection,
-                         shuffle_files=repeat, seed=seed, parallel=2)
-    parts.append(ds.map(lambda ep, o=offset: dict(ep, _index=ep["_index"] + o)))
-  if not parts:
-    raise DatasetError(f"{name}: the selection holds no episodes; expected at least one")
-  frame_dtype = canonical_dtype(np.uint8)
-
-  def transform(index, *arrays):
-    try:
-      out = episode_transitions(name, dict(zip(fields, arrays)), int(index), **options)
-      return tuple(np.asarray(getattr(out, f)) for f in Transitions._fields)
-    except RbveError as e:
-      errors.append(e)
-      raise
-
-  out_dtypes = transition_dtypes(frame_dtype)
-
-  def to_transitions(episode):
-    arrays = tf.numpy_function(transform, [episode["_index"]] + [episode["steps"][f] for f in fields],
-                               [tf.as_dtype(d) for d in out_dtypes], stateful=False)
-    result = {}
-    for f, a in zip(Transitions._fields, arrays):
-      a.set_shape((None,) + spec.shape if f in ("observation", "next_observation") else (None,))
-      result[f] = a
-    return result
-
-  # episodes of the splits in a seeded random mixture, so the shuffle buffer mixes checkpoints
-  ds = parts[0] if len(parts) == 1 else tf.data.Dataset.sample_from_datasets(
-      parts, seed=seed, stop_on_empty_dataset=False)
-  ds = ds.map(to_transitions, num_parallel_calls=2, deterministic=True).unbatch()
-  ds = ds.shuffle(shuffle_buffer, seed=seed, reshuffle_each_iteration=True)
-  if repeat:
-    ds = ds.repeat()
-  ds = ds.batch(batch_size, drop_remainder=drop_remainder).prefetch(prefetch)
-  return StreamingIterator(ds, errors, spec)
+  parts = [StreamPart(_open(p.source, s), selection, offset)
+           for s, selection, offset in zip(p.splits, p.selections, p.id_offsets)]
+  if all(part.selection is not None and not len(part.selection) for part in parts):
+    raise DatasetError(f"{parts[0].opened.name}: the selection (splits {list(p.splits)}, checkpoints "
+                       f"{p.checkpoints}) holds no episodes; expected at least one. Fix: pass a larger "
+                       f"fraction or other checkpoints")
+  return stream_parts(parts, batch_size, shuffle_buffer=shuffle_buffer, prefetch=prefetch, seed=seed,
+                      repeat=repeat, drop_remainder=drop_remainder, discount=discount, n_step=n_step,
+                      frame_stack=frame_stack, fraction=p.fraction, subsample=p.subsample)
 
 
 def ram_bytes_per_transition(frame_stack: int = 4, *, mean_episode_length: float = math.inf,

@@ -196,7 +196,7 @@ def test_streaming_yields_the_in_memory_transitions(data_dir):
   assert [b.action.dtype for b in batches[:1]] == [memory.action.dtype]
   streamed = type(memory)(*[np.concatenate([getattr(b, f) for b in batches]) for f in memory._fields])
   assert _rows(streamed) == _rows(memory)
-  # several checkpoint splits with a selection go through the adapter: same transitions again
+  # several checkpoint splits with a selection, one mixed stream: same transitions again
   sel = rlu.stream_rlu_atari("pong", 3, variant="rlu_atari_checkpoints", checkpoints=[0, 2], repeat=False,
                              drop_remainder=False, shuffle_buffer=50, **kwargs)
   batches = list(sel)
@@ -204,6 +204,25 @@ def test_streaming_yields_the_in_memory_transitions(data_dir):
   want = rlu.load_rlu_atari("pong", variant="rlu_atari_checkpoints", checkpoints=[0, 2], **kwargs)
   want = want.materialize()
   assert len(got) == 5 + 4 + 2 and _rows(got) == _rows(want)
+
+
+def test_streaming_several_checkpoints_resumes_exactly(data_dir, tmp_path):
+  """A repeated stream over two checkpoint splits, saved mid-stream and restored into a fresh one,
+  continues with the same batches; it only ever draws transitions of the selected checkpoints."""
+  kwargs = dict(variant="rlu_atari_checkpoints", checkpoints=[0, 2], data_dir=data_dir, frame_stack=4,
+                seed=4, shuffle_buffer=6, prefetch=1)
+  allowed = set(_rows(rlu.load_rlu_atari("pong", variant="rlu_atari_checkpoints", checkpoints=[0, 2],
+                                         data_dir=data_dir, frame_stack=4).materialize()))
+  it = rlu.stream_rlu_atari("pong", 3, **kwargs)
+  for _ in range(7):  # 11 transitions per epoch: past the first epoch
+    assert set(_rows(next(it))) <= allowed
+  it.save_state(tmp_path / "position")
+  want = [next(it) for _ in range(6)]
+  fresh = rlu.stream_rlu_atari("pong", 3, **kwargs)
+  fresh.restore_state(tmp_path / "position")
+  for a, b in zip(want, [next(fresh) for _ in range(6)]):
+    for x, y in zip(a, b):
+      np.testing.assert_array_equal(x, y)
 
 
 class _StubEnv:
