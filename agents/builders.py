@@ -15,7 +15,7 @@ Final public API (stable; rbve.experiments builds on it):
            -> (action int32[], q float32[])
     .make_actor(policy, environment, *, discount: float | None = None, seed: int = 0)
         -> rbve.agents.actors.EvaluatorActor
-    .make_dataset_iterator(source, *, streaming: bool = False, **load_kwargs)
+    .make_dataset_iterator(source, *, streaming: bool = False, loader: str = 'rlds', **load_kwargs)
         -> rbve.datasets.DeviceStore (default) or, streaming=True, an iterator of Transitions
            [K, sample_batch_size, ...] for Learner.update_batches
     .load_kwargs(**load_kwargs) -> dict   (discount, n_step, frame_stack from the config, then yours)
@@ -176,19 +176,23 @@ class AgentBuilder:
             **load_kwargs}
 
   def make_dataset_iterator(self, source, *, streaming: bool = False,
-                            updates_per_call: Optional[int] = None, **load_kwargs: Any):
+                            updates_per_call: Optional[int] = None, loader: str = "rlds",
+                            **load_kwargs: Any):
     """DeviceStore of `source` (default), or with streaming=True an iterator of Transitions stacked
-    [K, sample_batch_size, ...] (K = updates_per_call, default the learner's) for update_batches."""
+    [K, sample_batch_size, ...] (K = updates_per_call, default the learner's) for update_batches.
+    `loader` names how the source is read (rbve.datasets.loaders: 'rlds', 'rlu_atari')."""
     from rbve import datasets  # lazily: the data layer pulls in TensorFlow
+    from rbve.datasets import loaders
 
+    read = loaders.get(loader)
     kwargs = self.load_kwargs(**load_kwargs)
     if not streaming:
-      return datasets.device_store(datasets.load_store(source, **kwargs))
+      return datasets.device_store(read.load(source, **kwargs))
     k = updates_per_call or self._config.updates_per_call
     if k is None:
       from rbve.agents.learning import default_updates_per_call
       k = default_updates_per_call(self._config.network)
-    stream = datasets.streaming_iterator(source, self._config.sample_batch_size, **kwargs)
+    stream = read.stream(source, self._config.sample_batch_size, **kwargs)
     return stacked_batches(stream, int(k))
 
 

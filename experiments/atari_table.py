@@ -3,14 +3,19 @@
   rbve experiment atari (--games pong breakout ... | --game-set online|offline|all)
       [--agents QRr BRr CQL DDQN] [--runs 1 2 3 4 5] --data-dir DIR --out OUT
       [--preset paper|tiny] [--launcher local|ray] [--ray-address ADDR] [--steps N]
-      [--eval-episodes E] [--max-eval-frames F] [--fraction P] [--set FIELD=VALUE ...] [--list]
+      [--eval-episodes E] [--max-eval-frames F] [--fraction P] [--subsample episodes|checkpoints]
+      [--variant rlu_atari|rlu_atari_checkpoints|rlu_atari_checkpoints_ordered] [--streaming]
+      [--set FIELD=VALUE ...] [--list]
 
-One run per (game, agent, run r). Run r trains on the RLU dataset `rlu_atari/<Game>_run_<r>` (D.1 step
-2: five datasets per game) with seed r and table 5's settings (`atari_config`: Nature-DQN torso, batch
-256, target period 2500, lr 1e-4, discount 0.99, 4 stacked frames) for N learner updates (table 5: 2M),
-checkpointing every `checkpoint_every` updates. Then the final snapshot is evaluated (D.1.1, Atari) in
-the RLU evaluation environment (`atari_envs.make_environment`: sticky actions, frame skip 4, at most
-`max_eval_frames` frames per episode) for E episodes with evaluation epsilon 0.4**8:
+One run per (game, agent, run r). Run r trains on the RLU dataset `rlu_atari/<Game>_run_<r>` (D.1
+step 2: five datasets per game) with seed r and table 5's settings (`atari_config`: Nature-DQN torso,
+batch 256, target period 2500, lr 1e-4, discount 0.99, 4 stacked frames) for N learner updates
+(table 5: 2M), checkpointing every `checkpoint_every` updates. `--variant` reads the same data from a
+checkpoint variant (one split per checkpoint); `--fraction` keeps a seeded share of its episodes or,
+with `--subsample checkpoints`, of its checkpoints (figure 6's subsampled datasets). Then the final
+snapshot is evaluated (D.1.1, Atari) in the RLU evaluation environment
+(`atari_envs.make_environment`: sticky actions, frame skip 4, at most `max_eval_frames` frames per
+episode) for E episodes with evaluation epsilon 0.4**8:
 
   raw score        = mean over the E episodes of the unclipped episode score
   normalised score = 100 (raw - random) / (online DQN - random)    (atari_scores.normalized_score)
@@ -52,7 +57,8 @@ from rbve.launch import ray_sweep
 
 LAUNCHERS: tuple[str, ...] = ("local", "ray")
 GAME_SETS: tuple[str, ...] = ("online", "offline", "all")
-VARIANT = "rlu_atari"  # the one-split variant run_experiment's generic loader reads
+VARIANT = "rlu_atari"  # the paper's variant: one 'train' split holding every checkpoint
+SUBSAMPLES: tuple[str, ...] = ("episodes", "checkpoints", "transitions")
 RLU_RUNS: tuple[int, ...] = (1, 2, 3, 4, 5)
 DEFAULT_AGENTS: tuple[str, ...] = ("QRr", "BRr", "CQL", "DDQN")
 
@@ -104,7 +110,9 @@ class AtariRun:
   num_steps: int
   eval_episodes: int
   max_eval_frames: int
-  fraction: float = 1.0  # share of the dataset's episodes loaded (seeded by the run)
+  fraction: float = 1.0  # share of the dataset's `subsample` units kept (seeded by the run)
+  subsample: str = "episodes"  # what `fraction` counts: episodes, checkpoints or transitions
+  variant: str = VARIANT  # which RLU dataset layout is read (rlu_atari.VARIANTS)
   streaming: bool = False  # stream from disk instead of a store in memory (full 50M-transition runs)
   overrides: tuple[tuple[str, Any], ...] = ()  # AgentConfig overrides on top of table 5, sorted
   preset: str = "paper"
@@ -163,7 +171,8 @@ def make_runs(preset: Preset, *, games: Sequence[str], agents: Sequence[str] | N
               runs: Sequence[int] | None = None, num_steps: int | None = None,
               eval_episodes: int | None = None, max_eval_frames: int | None = None,
               fraction: float = 1.0, overrides: Mapping[str, Any] | None = None,
-              streaming: bool = False) -> list[AtariRun]:
+              streaming: bool = False, subsample: str = "episodes",
+              variant: str = VARIANT) -> list[AtariRun]:
   """games x agents x runs (that nesting order), each agent checked against atari_config."""
   from rbve.agents.config import atari_config
   agents = tuple(agents) if agents else preset.agents
@@ -186,10 +195,15 @@ def make_runs(preset: Preset, *, games: Sequence[str], agents: Sequence[str] | N
   if not 0.0 < fraction <= 1.0:
     raise errors.ConfigError(f"--fraction {fraction}: expected 0 < fraction <= 1 (a percentage p is "
                              f"fraction p/100)")
+  if subsample not in SUBSAMPLES:
+    raise errors.ConfigError(f"--subsample {subsample!r}: expected one of {', '.join(SUBSAMPLES)}")
+  from rbve.datasets import rlu_atari
+  if variant not in rlu_atari.VARIANTS:
+    raise errors.ConfigError(f"--variant {variant!r}: expected one of {', '.join(rlu_atari.VARIANTS)}")
   extra = tuple(sorted(merged.items()))
   return [AtariRun(game=g, agent=a, run=int(r), num_steps=steps, eval_episodes=episodes,
-                   max_eval_frames=frames, fraction=float(fraction), overrides=extra,
-                   preset=preset.name, streaming=bool(streaming))
+                   max_eval_frames=frames, fraction=float(fraction), subsample=subsample,
+                   variant=variant, overrides=extra, preset=preset.name, streaming=bool(streaming))
           for g in games for a in agents for r in runs]
 
 
@@ -209,23 +223,24 @@ def cadences(num_steps: int, checkpoint_every: int, log_every: int) -> tuple[int
 # One run
 
 
-def dataset_source(data_dir: str | os.PathLike, game: str, run: int) -> tuple[str, dict[str, Any]]:
-  """(dataset, load kwargs) of `rlu_atari/<Game>_run_<run>` under data_dir.
+def dataset_source(data_dir: str | os.PathLike, game: str, run: int,
+                   variant: str = VARIANT) -> tuple[str, dict[str, Any]]:
+  """(dataset, load kwargs) of `<variant>/<Game>_run_<run>` under data_dir.
 
-  A local data_dir gives the dataset's directory `<data_dir>/rlu_atari/<Game>_run_<run>` (the layout
+  A local data_dir gives the dataset's directory `<data_dir>/<variant>/<Game>_run_<run>` (the layout
   of TFDS and of `rbve dataset atari --out DIR`); a remote one (gs://...) the TFDS name + data_dir.
   """
   from rbve.datasets import rlu_atari
   text = os.fspath(data_dir)
   if "://" in text:
-    return rlu_atari.tfds_name(game, run, VARIANT), {"data_dir": text}
-  path = Path(text).expanduser() / VARIANT / rlu_atari.config_name(game, run)
+    return rlu_atari.tfds_name(game, run, variant), {"data_dir": text}
+  path = Path(text).expanduser() / variant / rlu_atari.config_name(game, run)
   if not path.is_dir():
     raise errors.DatasetError(
-        f"{path}: no such dataset; expected the RLU dataset {rlu_atari.tfds_name(game, run)} there "
-        f"(<data-dir>/rlu_atari/<Game>_run_<run>/<version>/). Fix: copy the RL Unplugged data into "
-        f"--data-dir, pass a gs:// data dir, or write a local one with `rbve dataset atari --game "
-        f"{game} --run {run} --episodes N --out {text}`")
+        f"{path}: no such dataset; expected the RLU dataset {rlu_atari.tfds_name(game, run, variant)} "
+        f"there (<data-dir>/{variant}/<Game>_run_<run>/<version>/). Fix: copy the RL Unplugged data "
+        f"into --data-dir, pass a gs:// data dir, or write a local one with `rbve dataset atari "
+        f"--game {game} --run {run} --variant {variant} --episodes N --out {text}`")
   return str(path), {}
 
 
@@ -246,10 +261,10 @@ def experiment_config(spec: AtariRun, run_dir: Path, dataset: str, load_kwargs: 
   from rbve.experiments.config import ExperimentConfig
   load_kwargs = dict(load_kwargs)
   if spec.fraction < 1.0:
-    load_kwargs.update(fraction=spec.fraction, subsample="episodes", seed=spec.seed)
+    load_kwargs.update(fraction=spec.fraction, subsample=spec.subsample, seed=spec.seed)
   return ExperimentConfig(
       agent=spec.agent, dataset=dataset, task=spec.task, num_steps=spec.num_steps,
-      agent_overrides=dict(spec.overrides), load_kwargs=load_kwargs,
+      agent_overrides=dict(spec.overrides), loader="rlu_atari", load_kwargs=load_kwargs,
       environment_factory=environment_factory(spec.game, spec.max_eval_frames),
       eval_every=0, eval_episodes=spec.eval_episodes, score_window=1.0, seed=spec.seed,
       workdir=str(run_dir), checkpoint_every=checkpoint_every, log_every=log_every,
@@ -277,7 +292,7 @@ def train_and_evaluate(spec: AtariRun, run_dir: Path, *, data_dir: str, checkpoi
   from rbve.experiments import atari_scores
   from rbve.experiments import run as run_lib
   run_dir = Path(run_dir)
-  dataset, load_kwargs = dataset_source(data_dir, spec.game, spec.run)
+  dataset, load_kwargs = dataset_source(data_dir, spec.game, spec.run, spec.variant)
   config = experiment_config(spec, run_dir, dataset, load_kwargs,
                              checkpoint_every=checkpoint_every, log_every=log_every,
                              progress=progress, tensorboard=tensorboard)
@@ -315,16 +330,16 @@ def check_datasets(specs: Sequence[AtariRun], data_dir: str) -> None:
   if "://" in os.fspath(data_dir):
     return
   missing = []
-  for key in sorted({(s.game, s.run) for s in specs}):
+  for key in sorted({(s.game, s.run, s.variant) for s in specs}):
     try:
       dataset_source(data_dir, *key)
     except errors.DatasetError:
-      missing.append(f"{key[0]}_run_{key[1]}")
+      missing.append(f"{key[2]}/{key[0]}_run_{key[1]}")
   if missing:
     raise errors.DatasetError(
         f"--data-dir {data_dir}: missing {len(missing)} RLU dataset(s) the runs need: "
         f"{', '.join(missing[:10])}{' ...' if len(missing) > 10 else ''}; expected "
-        f"{data_dir}/rlu_atari/<Game>_run_<run>/<version>/. Fix: copy the RL Unplugged data there, "
+        f"{data_dir}/<variant>/<Game>_run_<run>/<version>/. Fix: copy the RL Unplugged data there, "
         f"pass a gs:// data dir, or write local ones with `rbve dataset atari --game G --run R "
         f"--episodes N --out {data_dir}`")
 
@@ -458,7 +473,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--runs", nargs="+", type=int, default=None,
                       help="RLU dataset runs 1..5 (default all five; also the training seeds)")
   parser.add_argument("--data-dir", required=True,
-                      help="TFDS data_dir holding rlu_atari/<Game>_run_<r>/<version>/: a local "
+                      help="TFDS data_dir holding <variant>/<Game>_run_<r>/<version>/: a local "
                            "directory (e.g. written by `rbve dataset atari --out DIR`) or gs://...")
   parser.add_argument("--out", required=True,
                       help="output directory (runs.csv, runs/, tables/, summary.json)")
@@ -476,7 +491,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--checkpoint-every", type=int, default=None,
                       help="updates between checkpoints (paper preset 100000)")
   parser.add_argument("--fraction", type=float, default=1.0,
-                      help="share of each dataset's episodes loaded into memory (default 1)")
+                      help="share of each dataset kept, counted in --subsample units (default 1)")
+  parser.add_argument("--subsample", choices=SUBSAMPLES, default="episodes",
+                      help="what --fraction counts: episodes, 1M-step checkpoints or transitions "
+                           "(seeded by the run)")
+  from rbve.datasets import rlu_atari
+  parser.add_argument("--variant", default=VARIANT, choices=rlu_atari.VARIANTS,
+                      help="RLU dataset layout read under --data-dir (default rlu_atari, as the paper)")
   parser.add_argument("--streaming", action="store_true",
                       help="stream each dataset from disk (shuffle buffer) instead of loading it into "
                            "memory: needed for full runs (about 7 GB of RAM per million transitions)")
@@ -496,7 +517,7 @@ def specs_from_args(args: argparse.Namespace) -> tuple[Preset, list[AtariRun]]:
   specs = make_runs(preset, games=games, agents=args.agents, runs=args.runs, num_steps=args.steps,
                     eval_episodes=args.eval_episodes, max_eval_frames=args.max_eval_frames,
                     fraction=args.fraction, overrides=parse_overrides(args.overrides),
-                    streaming=args.streaming)
+                    streaming=args.streaming, subsample=args.subsample, variant=args.variant)
   return preset, specs
 
 

@@ -7,11 +7,11 @@ import os
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
+from rbve.datasets import loaders
 from rbve.errors import ConfigError
 
-# Keyword arguments `rbve.datasets.load_store` accepts besides the source.
-LOAD_KWARGS: tuple[str, ...] = (
-    "discount", "n_step", "frame_stack", "fraction", "subsample", "seed", "data_dir", "split")
+# Keyword arguments `rbve.datasets.load_store` (the 'rlds' loader) accepts besides the source.
+LOAD_KWARGS: tuple[str, ...] = loaders.COMMON_KWARGS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -24,8 +24,11 @@ class ExperimentConfig:
     dataset: path of an RLDS dataset directory (or a registered TFDS name the loader accepts).
     dataset_factory: alternatively, a zero-argument callable returning the dataset path (called once
       per run; e.g. `rbve.datasets.bsuite_generation.ensure_dataset`).
-    load_kwargs: extra `load_store` arguments (fraction, subsample, frame_stack, ...); `n_step` and
-      `discount` default to the agent config's.
+    load_kwargs: extra arguments of the loader (fraction, subsample, frame_stack, ...; the
+      'rlu_atari' loader also run, variant, checkpoints); `n_step` and `discount` default to the
+      agent config's.
+    loader: how the dataset is read (rbve.datasets.loaders): 'rlds' (one split of any RLDS
+      dataset) or 'rlu_atari' (RL Unplugged Atari names, checkpoint splits, checkpoint subsets).
     task: evaluation environment: a bsuite task (catch, cartpole, mountain_car) or 'atari/<Game>'.
     environment_factory: alternatively, a callable seed -> dm_env.Environment.
     num_steps: learner updates in total; a multiple of the agent's updates_per_call.
@@ -46,9 +49,8 @@ class ExperimentConfig:
     tensorboard: also write TensorBoard event files (needs TensorFlow).
     streaming: read the dataset with the streaming tf.data iterator (shuffle buffer, prefetch) instead
       of loading it into a device-resident store: for data larger than memory (full RL Unplugged runs).
-      The stream is seeded by `seed` (same episode subset); a resumed streaming run restarts the
-      stream from its beginning, so it is deterministic but does not continue the uninterrupted run's
-      batch order (the device-store path resumes exactly).
+      The stream is seeded by `seed` (same episode subset); each checkpoint saves the stream's
+      position, so a resumed streaming run continues the uninterrupted run's batches exactly.
     shuffle_buffer: transitions held by the streaming shuffle buffer.
   """
 
@@ -59,6 +61,7 @@ class ExperimentConfig:
   agent_overrides: Mapping[str, Any] = dataclasses.field(default_factory=dict)
   dataset_factory: Callable[[], str | os.PathLike] | None = None
   load_kwargs: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+  loader: str = "rlds"
   environment_factory: Callable[[int], Any] | None = None
   eval_every: int = 2_000
   eval_episodes: int = 20
@@ -117,10 +120,11 @@ class ExperimentConfig:
       raise ConfigError(f"score_window must lie in (0, 1], got {self.score_window}")
     if self.keep_checkpoints < 1:
       raise ConfigError(f"keep_checkpoints must be >= 1, got {self.keep_checkpoints}")
-    unknown = sorted(set(self.load_kwargs) - set(LOAD_KWARGS))
+    accepted = loaders.kwargs_of(self.loader)
+    unknown = sorted(set(self.load_kwargs) - set(accepted))
     if unknown:
-      raise ConfigError(f"load_kwargs has unknown keys {unknown}: expected some of "
-                        f"{', '.join(LOAD_KWARGS)}")
+      raise ConfigError(f"load_kwargs has unknown keys {unknown} for loader {self.loader!r}: "
+                        f"expected some of {', '.join(accepted)}")
     if updates_per_call is not None:
       k = int(updates_per_call)
       cadences = {"num_steps": self.num_steps, "eval_every": self.eval_every,

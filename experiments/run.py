@@ -47,9 +47,10 @@ EVAL_STREAM = 1  # np.random.SeedSequence([seed, step, EVAL_STREAM]) seeds evalu
 CSV_LABELS = ("train", "eval", "timing")
 RESULT_FILE = "experiment.json"
 # Config fields a resumed run must share with the run that wrote the checkpoint.
-_RESUME_FIELDS = ("agent", "agent_overrides", "dataset", "load_kwargs", "task", "seed",
+_RESUME_FIELDS = ("agent", "agent_overrides", "dataset", "loader", "load_kwargs", "task", "seed",
                   "eval_every", "eval_episodes", "eval_at_start", "updates_per_call", "streaming",
                   "shuffle_buffer")
+_RESUME_DEFAULTS = {"loader": "rlds"}  # fields added later: what a checkpoint without them meant
 STREAM_STATE = "stream"  # a checkpoint's subdirectory holding the streaming iterator's position
 
 Callback = Callable[[int, Any], None]  # (step after the call, learner state) -> None
@@ -135,7 +136,7 @@ def _resolve_dataset(config: ExperimentConfig) -> str:
 def _fingerprint(config: ExperimentConfig, dataset: str, k: int) -> dict[str, Any]:
   values = {
       "agent": config.agent, "agent_overrides": dict(config.agent_overrides), "dataset": dataset,
-      "load_kwargs": dict(config.load_kwargs), "task": config.task, "seed": config.seed,
+      "loader": config.loader, "load_kwargs": dict(config.load_kwargs), "task": config.task, "seed": config.seed,
       "eval_every": config.eval_every, "eval_episodes": config.eval_episodes,
       "eval_at_start": config.eval_at_start, "updates_per_call": k, "streaming": config.streaming,
       "shuffle_buffer": config.shuffle_buffer if config.streaming else None,  # the stream's state
@@ -144,8 +145,11 @@ def _fingerprint(config: ExperimentConfig, dataset: str, k: int) -> dict[str, An
 
 
 def _check_resume(saved: Mapping[str, Any], current: Mapping[str, Any], path: Path) -> None:
-  diffs = [f"{f}: checkpoint {saved.get(f)!r}, now {current.get(f)!r}" for f in _RESUME_FIELDS
-           if saved.get(f) != current.get(f)]
+  def value(values: Mapping[str, Any], f: str) -> Any:
+    return values.get(f, _RESUME_DEFAULTS.get(f))
+
+  diffs = [f"{f}: checkpoint {value(saved, f)!r}, now {value(current, f)!r}" for f in _RESUME_FIELDS
+           if value(saved, f) != value(current, f)]
   if diffs:
     raise ConfigError(f"{path} was written by a run with a different configuration "
                       f"({'; '.join(diffs)}): rerun with the same settings to resume, or use a new "
@@ -165,26 +169,28 @@ _STORE_CACHE: dict[tuple, Any] = {}
 _STORE_CACHE_MAX_BYTES = 256 * 2**20
 
 
-def _streaming_spec(builder: Any, dataset: str, load_kwargs: Mapping[str, Any], env_spec: Any) -> Any:
+def _streaming_spec(builder: Any, dataset: str, config: ExperimentConfig, env_spec: Any) -> Any:
   """The observation spec and action count of a dataset read without loading it (first episodes)."""
-  from rbve import datasets
   from rbve.agents import builders
+  from rbve.datasets import loaders
 
-  kwargs = builder.load_kwargs(**load_kwargs)
-  first = next(datasets.streaming_iterator(dataset, 1, shuffle_buffer=1, prefetch=1, repeat=False,
-                                           drop_remainder=False, **kwargs))
+  kwargs = builder.load_kwargs(**config.load_kwargs)
+  first = next(loaders.get(config.loader).stream(dataset, 1, shuffle_buffer=1, prefetch=1,
+                                                 repeat=False, drop_remainder=False, **kwargs))
   obs = np.asarray(first.observation)
   return builders.EnvironmentSpec(tuple(obs.shape[1:]), obs.dtype, env_spec.num_actions)
 
 
 def _open_stream(builder: Any, dataset: str, config: ExperimentConfig, k: int,
                  checkpoint: Path | None = None, step: int = 0):
-  """Batches stacked [K, B, ...] from the streaming iterator, seeded by the run's seed; from a
+  """Batches stacked [K, B, ...] from the streaming iterator, seeded by the run's seed (or by
+  load_kwargs' seed, which then picks the episode subset as it does for a store); from a
   checkpoint's saved position when `checkpoint` holds one (a resumed run then reads exactly the
   batches the uninterrupted run would have), else from the start of the stream."""
+  kwargs = {"seed": config.seed, **dict(config.load_kwargs)}
   stream = builder.make_dataset_iterator(dataset, streaming=True, updates_per_call=k,
-                                         seed=config.seed, shuffle_buffer=config.shuffle_buffer,
-                                         **dict(config.load_kwargs))
+                                         loader=config.loader, shuffle_buffer=config.shuffle_buffer,
+                                         **kwargs)
   if checkpoint is not None:
     saved = checkpoint / STREAM_STATE
     if saved.is_dir():
@@ -195,15 +201,15 @@ def _open_stream(builder: Any, dataset: str, config: ExperimentConfig, k: int,
   return stream
 
 
-def _load_store(builder: Any, dataset: str, load_kwargs: Mapping[str, Any]) -> Any:
-  """The DeviceStore of (dataset, load kwargs). The latest two small stores (< 256 MiB) are cached
-  in-process, so the demo's agents and repeated runs read a bsuite dataset once."""
+def _load_store(builder: Any, dataset: str, load_kwargs: Mapping[str, Any], loader: str) -> Any:
+  """The DeviceStore of (dataset, loader, load kwargs). The latest two small stores (< 256 MiB) are
+  cached in-process, so the demo's agents and repeated runs read a bsuite dataset once."""
   kwargs = builder.load_kwargs(**load_kwargs)
-  key = (os.path.abspath(dataset) if os.path.exists(dataset) else dataset,
+  key = (os.path.abspath(dataset) if os.path.exists(dataset) else dataset, loader,
          json.dumps(kwargs, sort_keys=True, default=repr))
   if key in _STORE_CACHE:
     return _STORE_CACHE[key]
-  store = builder.make_dataset_iterator(dataset, **load_kwargs)
+  store = builder.make_dataset_iterator(dataset, loader=loader, **load_kwargs)
   nbytes = sum(int(getattr(x, "nbytes", 0)) for x in jax.tree_util.tree_leaves(store))
   if nbytes < _STORE_CACHE_MAX_BYTES:
     while len(_STORE_CACHE) >= 2:
@@ -281,9 +287,9 @@ def run_experiment(
   env_spec = builders.EnvironmentSpec.from_environment(env_factory(0))
   if config.streaming:
     store = None
-    spec = _streaming_spec(builder, dataset, config.load_kwargs, env_spec)
+    spec = _streaming_spec(builder, dataset, config, env_spec)
   else:
-    store = _load_store(builder, dataset, config.load_kwargs)
+    store = _load_store(builder, dataset, config.load_kwargs, config.loader)
     spec = builders.EnvironmentSpec.from_store(store)
   if (tuple(env_spec.observation_shape) != tuple(spec.observation_shape)
       or env_spec.num_actions < spec.num_actions):

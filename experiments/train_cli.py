@@ -81,10 +81,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--updates-per-call", type=int, default=None,
                       help="learner updates per compiled call (default: chosen to fit the "
                            "cadences)")
+  parser.add_argument("--loader", choices=("rlds", "rlu_atari"), default="rlds",
+                      help="how --dataset is read: rlds (one split of any RLDS dataset, default) or "
+                           "rlu_atari (RL Unplugged Atari: a game's TFDS name or directory, every "
+                           "checkpoint split, --checkpoints)")
+  parser.add_argument("--data-dir", default=None,
+                      help="TFDS data_dir when --dataset is a TFDS name (e.g. "
+                           "rlu_atari_checkpoints/Pong_run_1 under gs://...)")
   parser.add_argument("--fraction", type=float, default=None,
                       help="train on a seeded fraction of the dataset (load_store fraction)")
-  parser.add_argument("--subsample", choices=("episodes", "transitions"), default=None,
-                      help="what --fraction subsamples (default episodes)")
+  parser.add_argument("--subsample", choices=("episodes", "transitions", "checkpoints"), default=None,
+                      help="what --fraction subsamples (default episodes; checkpoints: "
+                           "--loader rlu_atari)")
+  parser.add_argument("--checkpoints", type=int, nargs="+", default=None,
+                      help="RLU checkpoint ids to train on (--loader rlu_atari)")
   parser.add_argument("--data-seed", type=int, default=None,
                       help="seed of the --fraction subsample")
   parser.add_argument("--stop-after", type=int, default=None,
@@ -117,6 +127,13 @@ def config_from_args(args: argparse.Namespace):
     load_kwargs["subsample"] = args.subsample
   if args.data_seed is not None:
     load_kwargs["seed"] = args.data_seed
+  if args.data_dir is not None:
+    load_kwargs["data_dir"] = args.data_dir
+  if args.checkpoints is not None:
+    load_kwargs["checkpoints"] = list(args.checkpoints)
+  if load_kwargs.get("subsample") == "checkpoints" and args.loader != "rlu_atari":
+    raise ConfigError("--subsample checkpoints needs --loader rlu_atari (checkpoints are RL Unplugged "
+                      "Atari's 1M-step splits)")
   dataset, factory = args.dataset, None
   if dataset in (None, "", DEFAULT_DATASET):
     task = args.task
@@ -129,7 +146,7 @@ def config_from_args(args: argparse.Namespace):
   workdir = args.workdir or f"runs/{args.agent}_{args.task.replace('/', '_')}_seed{args.seed}"
   return ExperimentConfig(
       agent=args.agent, dataset=dataset, dataset_factory=factory, task=args.task,
-      num_steps=args.steps, agent_overrides=overrides, load_kwargs=load_kwargs,
+      num_steps=args.steps, agent_overrides=overrides, load_kwargs=load_kwargs, loader=args.loader,
       eval_every=args.eval_every, eval_episodes=args.eval_episodes,
       eval_at_start=args.eval_at_start, score_window=args.score_window, seed=args.seed,
       workdir=workdir, checkpoint_every=args.checkpoint_every,

@@ -338,7 +338,7 @@ def run_seeds_vmapped(configs: Sequence[Any]) -> list[SeedResult]:
   k = run_lib.choose_updates_per_call(c0, agent.updates_per_call,
                                       default_updates_per_call(agent.network))
   sources = [str(c.dataset if c.dataset is not None else c.dataset_factory()) for c in configs]
-  stores = [builder.make_dataset_iterator(src, **dict(c.load_kwargs))
+  stores = [builder.make_dataset_iterator(src, loader=c.loader, **dict(c.load_kwargs))
             for src, c in zip(sources, configs)]
   env_factory = c0.environment_factory or environments.environment_factory(c0.task)
   spec = builders.EnvironmentSpec.from_store(stores[0])

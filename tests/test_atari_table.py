@@ -204,3 +204,31 @@ def test_streaming_flag_reaches_the_experiment_config(tmp_path):
   assert plain[0].run_id != specs[0].run_id
   config = atari_table.experiment_config(specs[0], tmp_path, "x", {}, checkpoint_every=2, log_every=2)
   assert config.streaming
+
+
+def test_checkpoint_variant_subsampled_by_checkpoints_trains_through_the_table(tmp_path):
+  """--variant rlu_atari_checkpoints --subsample checkpoints --fraction 0.5 --streaming: the run reads
+  its dataset with the RLU loader, one of the two checkpoint splits (seeded by the run), streamed."""
+  from rbve.datasets import atari_generation, rlu_atari
+  root = tmp_path / "rlu"
+  atari_generation.generate_dataset("pong", root, episodes=1, max_frames=200, seed=0,
+                                    checkpoint_ids=(0, 1), variant="rlu_atari_checkpoints")
+  argv = ["--preset", "tiny", "--games", "pong", "--agents", "DDQN", "--runs", "1",
+          "--data-dir", str(root), "--out", str(tmp_path / "out"), "--variant",
+          "rlu_atari_checkpoints", "--subsample", "checkpoints", "--fraction", "0.5", "--streaming"]
+  _, specs = atari_table.specs_from_args(_args(*argv))
+  spec = specs[0]
+  assert (spec.variant, spec.subsample, spec.fraction) == ("rlu_atari_checkpoints", "checkpoints", 0.5)
+  dataset, kwargs = atari_table.dataset_source(root, "pong", 1, spec.variant)
+  config = atari_table.experiment_config(spec, tmp_path / "w", dataset, kwargs, checkpoint_every=2,
+                                         log_every=2)
+  assert config.loader == "rlu_atari" and config.streaming
+  assert dict(config.load_kwargs) == {"fraction": 0.5, "subsample": "checkpoints", "seed": 1}
+  chosen = rlu_atari.plan(dataset, **config.load_kwargs).checkpoints
+  assert len(chosen) == 1 and chosen[0] in (0, 1)
+  assert cli.main(["experiment", "atari", *argv, "--no-progress"]) == 0
+  rows = _rows(tmp_path / "out" / "runs.csv")
+  assert [(r["agent"], r["variant"], r["subsample"]) for r in rows] == [
+      ("DDQN", "rlu_atari_checkpoints", "checkpoints")]
+  with pytest.raises(DatasetError, match="rlu_atari/Pong_run_1"):  # only the checkpoint variant exists
+    atari_table.check_datasets(atari_table.specs_from_args(_args(*argv[:-7]))[1], str(root))

@@ -82,6 +82,8 @@ def test_train_command_end_to_end_paused_and_resumed_in_new_processes(tiny_catch
     (["--set", "ranking_coef"], "expected FIELD=VALUE"),
     (["--updates-per-call", "300"], "not a multiple of the agent's updates_per_call=300"),
     (["--task", "cartpole"], "does not fit task 'cartpole'"),
+    (["--checkpoints", "0"], "unknown keys ['checkpoints'] for loader 'rlds'"),
+    (["--subsample", "checkpoints", "--fraction", "0.5"], "needs --loader rlu_atari"),
 ])
 def test_train_command_reports_bad_input_without_traceback(tiny_catch, tmp_path, capsys, extra,
                                                            message):
@@ -117,3 +119,9 @@ def test_default_dataset_and_flag_parsing(monkeypatch, tmp_path):
                                           "refine_gates": False, "n_step": 3}
   assert dict(config.load_kwargs) == {"fraction": 0.5}
   assert config.workdir == "runs/QRr_cartpole_seed0" and config.num_steps == 20_000
+  rlu = train_cli.config_from_args(parser.parse_args(
+      ["--agent", "BRr", "--task", "atari/Pong", "--dataset", "rlu_atari_checkpoints/Pong_run_2",
+       "--data-dir", "gs://bucket/tfds", "--loader", "rlu_atari", "--checkpoints", "3", "7"]))
+  rlu.validate()
+  assert rlu.loader == "rlu_atari"
+  assert dict(rlu.load_kwargs) == {"data_dir": "gs://bucket/tfds", "checkpoints": [3, 7]}

@@ -293,11 +293,29 @@ def test_configuration_errors_are_clear(catch_dataset, tmp_path):
     run_experiment(small_config(catch_dataset, task="pong"))
   with pytest.raises(ConfigError, match="needs a dataset"):
     ExperimentConfig(agent="B").validate()
+  with pytest.raises(ConfigError, match="unknown keys \\['checkpoints'\\] for loader 'rlds'"):
+    small_config(catch_dataset, load_kwargs={"checkpoints": [0]}).validate()
+  small_config(catch_dataset, loader="rlu_atari", load_kwargs={"checkpoints": [0]}).validate()
+  with pytest.raises(ConfigError, match="loader 'tfrecord': expected one of rlds, rlu_atari"):
+    small_config(catch_dataset, loader="tfrecord").validate()
   # Without an explicit updates_per_call, K is the largest common divisor of the cadences up to
   # the default.
   auto = ExperimentConfig(agent="B", dataset=str(catch_dataset), num_steps=3000, eval_every=1500)
   assert choose_updates_per_call(auto, None, 1000) == 750
   assert choose_updates_per_call(auto.replace(log_every=100), None, 1000) == 100
+
+
+def test_checkpoints_from_before_the_loader_field_resume_as_rlds(catch_dataset, tmp_path):
+  """A checkpoint fingerprint without 'loader' was written by an 'rlds' run: it resumes as one, and
+  a run with another loader is refused."""
+  from rbve.experiments import run as run_lib
+  cfg = small_config(catch_dataset)
+  current = run_lib._fingerprint(cfg, str(catch_dataset), 100)
+  old = {k: v for k, v in current.items() if k != "loader"}
+  run_lib._check_resume(old, current, tmp_path)
+  other = run_lib._fingerprint(cfg.replace(loader="rlu_atari"), str(catch_dataset), 100)
+  with pytest.raises(ConfigError, match="loader: checkpoint 'rlds', now 'rlu_atari'"):
+    run_lib._check_resume(old, other, tmp_path)
 
 
 @pytest.mark.parametrize("agent", ["BR", "BRr"])

@@ -1,0 +1,66 @@
+"""Dataset loaders by name: how a training run turns its dataset source into a store or a stream.
+
+  'rlds'       any RLDS dataset (one split): `store.load_store` / `iterators.streaming_iterator`
+  'rlu_atari'  RL Unplugged Atari (`rlu_atari`, `rlu_atari_checkpoints`, `..._ordered`): game and run
+               names, every checkpoint split, subsampling by checkpoints (`rlu_atari.load_rlu_atari` /
+               `rlu_atari.stream_rlu_atari`)
+
+`ExperimentConfig.loader` names one; its `load_kwargs` are checked against the loader's `kwargs`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+from rbve.errors import ConfigError
+
+# Keyword arguments every loader takes besides the source (`load_store`'s), and each loader's.
+COMMON_KWARGS: tuple[str, ...] = (
+    "discount", "n_step", "frame_stack", "fraction", "subsample", "seed", "data_dir", "split")
+_KWARGS: dict[str, tuple[str, ...]] = {
+    "rlds": COMMON_KWARGS,
+    "rlu_atari": COMMON_KWARGS + ("run", "variant", "checkpoints"),
+}
+LOADERS: tuple[str, ...] = tuple(_KWARGS)
+
+
+@dataclasses.dataclass(frozen=True)
+class Loader:
+  """load(source, **kwargs) -> TransitionStore; stream(source, batch_size, *, shuffle_buffer,
+  prefetch, repeat, drop_remainder, **kwargs) -> ShuffleBufferIterator (save_state / restore_state)."""
+
+  name: str
+  load: Callable[..., Any]
+  stream: Callable[..., Any]
+  kwargs: tuple[str, ...]  # the load keyword arguments it accepts
+
+
+def _rlds() -> Loader:
+  from rbve.datasets.iterators import streaming_iterator
+  from rbve.datasets.store import load_store
+
+  return Loader("rlds", load_store, streaming_iterator, _KWARGS["rlds"])
+
+
+def _rlu_atari() -> Loader:
+  from rbve.datasets import rlu_atari
+
+  return Loader("rlu_atari", rlu_atari.load_rlu_atari, rlu_atari.stream_rlu_atari,
+                _KWARGS["rlu_atari"])
+
+
+_FACTORIES: dict[str, Callable[[], Loader]] = {"rlds": _rlds, "rlu_atari": _rlu_atari}
+
+
+def kwargs_of(name: str) -> tuple[str, ...]:
+  """The load keyword arguments of loader `name`, without importing its reader."""
+  if name not in _KWARGS:
+    raise ConfigError(f"loader {name!r}: expected one of {', '.join(LOADERS)}")
+  return _KWARGS[name]
+
+
+def get(name: str) -> Loader:
+  """The loader called `name` (ConfigError naming the choices otherwise)."""
+  kwargs_of(name)
+  return _FACTORIES[name]()
