@@ -307,7 +307,7 @@ def test_generator_writes_the_rlu_schema(generated):
   assert len(store) == 4 * 40 and store.observation_spec.shape == (84, 84, 4)
 
 
-def test_atari_agent_trains_on_generated_data_and_its_checkpoint_plays(generated, tmp_path):
+def test_atari_agent_trains_on_generated_data_and_its_checkpoint_plays(generated, tmp_path, monkeypatch):
   import jax
 
   from rbve import datasets
@@ -333,6 +333,19 @@ def test_atari_agent_trains_on_generated_data_and_its_checkpoint_plays(generated
   assert np.isfinite(metrics["loss"])
   moved = jax.tree.map(lambda a, b: float(np.abs(np.asarray(a) - b).max()), state.params, start)
   assert max(jax.tree.leaves(moved)) > 0.0
+  # The update loop as it runs on a GPU (K = 100 there, 3 here): K updates in one compiled call that
+  # samples the device store inside it. Under a transfer guard nothing moves between host and device
+  # implicitly, and the call fetches once: its K-averaged metrics, a few scalars.
+  learner_k = builder.make_learner(networks, spec, updates_per_call=3)
+  state_k = learner_k.init(jax.random.PRNGKey(0))
+  learner_k.update(state_k, ds)  # compiles
+  real_get, fetched = jax.device_get, []
+  monkeypatch.setattr(jax, "device_get", lambda x: fetched.append(jax.tree.leaves(x)) or real_get(x))
+  with jax.transfer_guard("disallow"):
+    after, _ = learner_k.update(state_k, ds)
+  monkeypatch.undo()
+  assert int(real_get(after.step)) == int(real_get(state_k.step)) + 3
+  assert len(fetched) == 1 and all(np.size(leaf) == 1 for leaf in fetched[0])
   # a run_experiment-style checkpoint plays as the behaviour policy of a new dataset
   run_dir = tmp_path / "run"
   checkpointing.save(run_dir / "checkpoints", 3, {"learner": state},
