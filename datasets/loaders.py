@@ -2,8 +2,8 @@
 
   'rlds'       any RLDS dataset (one split): `store.load_store` / `iterators.streaming_iterator`
   'rlu_atari'  RL Unplugged Atari (`rlu_atari`, `rlu_atari_checkpoints`, `..._ordered`): game and run
-               names, every checkpoint split, subsampling by checkpoints (`rlu_atari.load_rlu_atari` /
-               `rlu_atari.stream_rlu_atari`)
+               names, every checkpoint split, subsampling by checkpoints, return bins
+               (`rlu_atari.load_rlu_atari` / `rlu_atari.stream_rlu_atari`)
 
 `ExperimentConfig.loader` names one; its `load_kwargs` are checked against the loader's `kwargs`.
 """
@@ -20,7 +20,7 @@ COMMON_KWARGS: tuple[str, ...] = (
     "discount", "n_step", "frame_stack", "fraction", "subsample", "seed", "data_dir", "split")
 _KWARGS: dict[str, tuple[str, ...]] = {
     "rlds": COMMON_KWARGS,
-    "rlu_atari": COMMON_KWARGS + ("run", "variant", "checkpoints"),
+    "rlu_atari": COMMON_KWARGS + ("run", "variant", "checkpoints", "return_bin"),
 }
 LOADERS: tuple[str, ...] = tuple(_KWARGS)
 

@@ -8,7 +8,7 @@ The RLU-specific layer over the generic reader (rlds_reader), transforms and Tra
   * 4-frame stacks of the single 84x84x1 frames, built within episodes (the first frame repeated at an
     episode start), n-step targets, frames kept uint8 and stored once (int32 indices per transition);
   * subsampling by a fraction of the episodes, of the transitions or of the checkpoints, or by an explicit
-    list of checkpoints;
+    list of checkpoints; the episodes below or above the mean episode return (figure 10's bins);
   * `stream_rlu_atari`: batches streamed from disk for data far larger than memory (a run is 50M
     transitions, about 356 GB in memory).
 
@@ -35,6 +35,8 @@ CHECKPOINT_VARIANTS = VARIANTS[1:]
 _SHORT_GAMES = ("Carnival", "Gravitar", "StarGunner")
 FRAME_SHAPE = (84, 84, 1)
 SUBSAMPLE = ("episodes", "transitions", "checkpoints")
+# Figure 10's split of a dataset by episode return: episodes below / above the dataset's mean return.
+RETURN_BINS = ("below_mean", "above_mean")
 
 
 def num_checkpoints(game: str) -> int:
@@ -184,31 +186,58 @@ class Plan:
   checkpoints: tuple[int, ...] | None
   fraction: float  # what remains for the generic transforms (transitions / single-split episodes)
   subsample: str
+  return_bin: str | None = None
+  mean_return: float | None = None  # the mean episode return the bin was cut at
+
+
+def _episode_field(opened, field: str, fix: str) -> np.ndarray:
+  """An episode field of every episode of a split, in position order, reading only one scalar step
+  field (no frame decoding)."""
+  from rbve.datasets.rlds_reader import iter_episodes
+
+  if field not in opened.builder.info.features:
+    raise DatasetError(f"{opened.name}: has no episode field {field!r}; expected the RLU schema "
+                       f"(episode_id, episode_return, checkpoint_id). Fix: {fix}")
+  out = np.zeros(opened.num_episodes, np.float64)
+  for index, ep in iter_episodes(opened, step_fields=("is_last",), episode_fields=(field,)):
+    out[index] = float(ep[field])
+  return out
 
 
 def _checkpoint_ids(opened) -> np.ndarray:
-  """checkpoint_id of every episode of a split, reading only one scalar step field (no frame decoding)."""
-  from rbve.datasets.rlds_reader import iter_episodes
+  """checkpoint_id of every episode of a split."""
+  return _episode_field(opened, "checkpoint_id", "subsample by episodes instead").astype(np.int64)
 
-  if "checkpoint_id" not in opened.builder.info.features:
-    raise DatasetError(f"{opened.name}: has no episode field 'checkpoint_id'; expected the RLU schema "
-                       f"(episode_id, episode_return, checkpoint_id). Fix: subsample by episodes instead")
-  out = np.zeros(opened.num_episodes, np.int64)
-  for index, ep in iter_episodes(opened, step_fields=("is_last",), episode_fields=("checkpoint_id",)):
-    out[index] = int(ep["checkpoint_id"])
-  return out
+
+def return_bin_selection(returns: Sequence[np.ndarray], pools: Sequence[np.ndarray],
+                         which: str) -> tuple[list[np.ndarray], float]:
+  """The positions of `pools` (per split) whose episode return is below / above the mean return of all
+  of them: figure 10's two bins ('below_mean': R < mean, 'above_mean': R > mean; an episode exactly at
+  the mean is in neither). Returns (selections, mean)."""
+  if which not in RETURN_BINS:
+    raise ConfigError(f"return_bin={which!r}: expected one of {list(RETURN_BINS)} or None")
+  kept = [np.asarray(r)[p] for r, p in zip(returns, pools)]
+  if not sum(len(k) for k in kept):
+    raise DatasetError("the selection holds no episodes to split by return; expected at least one")
+  mean = float(np.mean(np.concatenate(kept)))
+  side = np.less if which == "below_mean" else np.greater
+  return [np.asarray(p)[side(k, mean)] for p, k in zip(pools, kept)], mean
 
 
 def plan(source: str | os.PathLike, *, run: int = 1, variant: str = "rlu_atari",
          data_dir: str | os.PathLike | None = None, fraction: float = 1.0, subsample: str = "episodes",
-         checkpoints: Sequence[int] | None = None, seed: int = 0, split: str | None = None) -> Plan:
-  """Resolves the source and decides which splits and episodes are read."""
+         checkpoints: Sequence[int] | None = None, seed: int = 0, split: str | None = None,
+         return_bin: str | None = None) -> Plan:
+  """Resolves the source and decides which splits and episodes are read: checkpoints, then the
+  return bin (cut at the mean return of the episodes the checkpoints keep), then a fraction."""
   from rbve.datasets.rlds_reader import select_episodes
 
   if subsample not in SUBSAMPLE:
     raise ConfigError(f"subsample={subsample!r}: expected one of {list(SUBSAMPLE)}")
   if not 0.0 < fraction <= 1.0:
     raise ConfigError(f"fraction={fraction}: expected 0 < fraction <= 1 (a percentage p is fraction p/100)")
+  if return_bin is not None and return_bin not in RETURN_BINS:
+    raise ConfigError(f"return_bin={return_bin!r}: expected one of {list(RETURN_BINS)} or None")
   src = resolve_source(source, run=run, variant=variant, data_dir=data_dir)
   variant_, game, all_splits, first = _describe(src)
   by_checkpoint = subsample == "checkpoints" or checkpoints is not None
@@ -243,6 +272,12 @@ def plan(source: str | os.PathLike, *, run: int = 1, variant: str = "rlu_atari",
       available = sorted(set(np.concatenate(ids).tolist()))
       chosen = select_checkpoints(available, fraction=cfrac, checkpoints=checkpoints, seed=seed)
       selections = [np.flatnonzero(np.isin(i, chosen)) for i in ids]
+  mean_return = None
+  if return_bin is not None:
+    returns = [_episode_field(first if first.split == s else _open(src, s), "episode_return",
+                              "pass return_bin=None") for s in splits]
+    pools = [np.arange(sizes[s]) if sel is None else sel for s, sel in zip(splits, selections)]
+    selections, mean_return = return_bin_selection(returns, pools, return_bin)
   remaining = 1.0 if subsample == "checkpoints" else fraction
   if subsample == "episodes" and remaining < 1.0:
     # a seeded fraction of the episodes of each split (of those kept by a checkpoint choice)
@@ -255,7 +290,7 @@ def plan(source: str | os.PathLike, *, run: int = 1, variant: str = "rlu_atari",
     remaining = 1.0
   return Plan(src, variant_, game, tuple(splits), tuple(selections), offsets,
               None if chosen is None else tuple(chosen), remaining,
-              "transitions" if subsample == "transitions" else "episodes")
+              "transitions" if subsample == "transitions" else "episodes", return_bin, mean_return)
 
 
 # -------------------------------------------------------------------------------------------- in memory
@@ -294,7 +329,8 @@ def _num_actions(p: Plan, metadata: dict) -> int | None:
 def load_rlu_atari(source: str | os.PathLike, *, run: int = 1, variant: str = "rlu_atari",
                    data_dir: str | os.PathLike | None = None, discount: float = 0.99, n_step: int = 1,
                    frame_stack: int = 4, fraction: float = 1.0, subsample: str = "episodes",
-                   checkpoints: Sequence[int] | None = None, seed: int = 0, split: str | None = None):
+                   checkpoints: Sequence[int] | None = None, seed: int = 0, split: str | None = None,
+                   return_bin: str | None = None):
   """An RLU Atari game/run (or directory) as a TransitionStore (uint8 frames stored once).
 
   Args:
@@ -306,6 +342,9 @@ def load_rlu_atari(source: str | os.PathLike, *, run: int = 1, variant: str = "r
     checkpoints: read only these checkpoint ids (splits of the checkpoint variants, or the
       `checkpoint_id` field of rlu_atari); combines with a fraction of episodes or transitions.
     split: one split to read (default: 'train', or every checkpoint split of the checkpoint variants).
+    return_bin: 'below_mean' / 'above_mean': only the episodes whose return (the `episode_return`
+      field, clipped rewards) is below / above the mean over the episodes the checkpoints keep
+      (figure 10); applied before `fraction`.
 
   Returns:
     rbve.datasets.TransitionStore; `len(store)` transitions, `ram_bytes_per_transition()` each.
@@ -313,7 +352,7 @@ def load_rlu_atari(source: str | os.PathLike, *, run: int = 1, variant: str = "r
   from rbve.datasets.store import TransitionStore
 
   p = plan(source, run=run, variant=variant, data_dir=data_dir, fraction=fraction, subsample=subsample,
-           checkpoints=checkpoints, seed=seed, split=split)
+           checkpoints=checkpoints, seed=seed, split=split, return_bin=return_bin)
   episodes = read_rlu_episodes(p)
   store = TransitionStore.from_episodes(
       episodes, discount=discount, n_step=n_step, frame_stack=frame_stack, fraction=p.fraction,
@@ -323,7 +362,8 @@ def load_rlu_atari(source: str | os.PathLike, *, run: int = 1, variant: str = "r
                        f"Fix: pass a larger fraction")
   store.options.update(variant=p.variant, game=p.game, splits=list(p.splits),
                        checkpoints=None if p.checkpoints is None else list(p.checkpoints),
-                       requested_fraction=fraction, requested_subsample=subsample)
+                       requested_fraction=fraction, requested_subsample=subsample,
+                       return_bin=p.return_bin, mean_return=p.mean_return)
   return store
 
 
@@ -335,7 +375,7 @@ def stream_rlu_atari(source: str | os.PathLike, batch_size: int, *, run: int = 1
                      frame_stack: int = 4, fraction: float = 1.0, subsample: str = "episodes",
                      checkpoints: Sequence[int] | None = None, seed: int = 0, split: str | None = None,
                      shuffle_buffer: int = 20_000, prefetch: int = 4, repeat: bool = True,
-                     drop_remainder: bool = True):
+                     drop_remainder: bool = True, return_bin: str | None = None):
   """Batches of Transitions streamed from disk (same structure and dtypes as DeviceStore.sample).
 
   Same selection as `load_rlu_atari`; several checkpoint splits are read as one seeded mixture of their
@@ -352,7 +392,7 @@ def stream_rlu_atari(source: str | os.PathLike, batch_size: int, *, run: int = 1
   if batch_size < 1:
     raise ConfigError(f"batch_size={batch_size}: expected >= 1")
   p = plan(source, run=run, variant=variant, data_dir=data_dir, fraction=fraction, subsample=subsample,
-           checkpoints=checkpoints, seed=seed, split=split)
+           checkpoints=checkpoints, seed=seed, split=split, return_bin=return_bin)
   parts = [StreamPart(_open(p.source, s), selection, offset)
            for s, selection, offset in zip(p.splits, p.selections, p.id_offsets)]
   if all(part.selection is not None and not len(part.selection) for part in parts):

@@ -5,6 +5,7 @@
       [--preset paper|tiny] [--launcher local|ray] [--ray-address ADDR] [--steps N]
       [--eval-episodes E] [--max-eval-frames F] [--fraction P] [--subsample episodes|checkpoints]
       [--variant rlu_atari|rlu_atari_checkpoints|rlu_atari_checkpoints_ordered] [--streaming]
+      [--return-bin below_mean|above_mean]
       [--set FIELD=VALUE ...] [--list]
 
 One run per (game, agent, run r). Run r trains on the RLU dataset `rlu_atari/<Game>_run_<r>` (D.1
@@ -12,7 +13,8 @@ step 2: five datasets per game) with seed r and table 5's settings (`atari_confi
 batch 256, target period 2500, lr 1e-4, discount 0.99, 4 stacked frames) for N learner updates
 (table 5: 2M), checkpointing every `checkpoint_every` updates. `--variant` reads the same data from a
 checkpoint variant (one split per checkpoint); `--fraction` keeps a seeded share of its episodes or,
-with `--subsample checkpoints`, of its checkpoints (figure 6's subsampled datasets). Then the final
+with `--subsample checkpoints`, of its checkpoints (figure 6's subsampled datasets); `--return-bin`
+keeps the episodes below or above the mean return (figure 10). Then the final
 snapshot is evaluated (D.1.1, Atari) in the RLU evaluation environment
 (`atari_envs.make_environment`: sticky actions, frame skip 4, at most `max_eval_frames` frames per
 episode) for E episodes with evaluation epsilon 0.4**8:
@@ -113,6 +115,7 @@ class AtariRun:
   fraction: float = 1.0  # share of the dataset's `subsample` units kept (seeded by the run)
   subsample: str = "episodes"  # what `fraction` counts: episodes, checkpoints or transitions
   variant: str = VARIANT  # which RLU dataset layout is read (rlu_atari.VARIANTS)
+  return_bin: str = ""  # '', or figure 10's 'below_mean' / 'above_mean' episodes (rlu_atari.RETURN_BINS)
   streaming: bool = False  # stream from disk instead of a store in memory (full 50M-transition runs)
   overrides: tuple[tuple[str, Any], ...] = ()  # AgentConfig overrides on top of table 5, sorted
   preset: str = "paper"
@@ -172,7 +175,7 @@ def make_runs(preset: Preset, *, games: Sequence[str], agents: Sequence[str] | N
               eval_episodes: int | None = None, max_eval_frames: int | None = None,
               fraction: float = 1.0, overrides: Mapping[str, Any] | None = None,
               streaming: bool = False, subsample: str = "episodes",
-              variant: str = VARIANT) -> list[AtariRun]:
+              variant: str = VARIANT, return_bin: str | None = None) -> list[AtariRun]:
   """games x agents x runs (that nesting order), each agent checked against atari_config."""
   from rbve.agents.config import atari_config
   agents = tuple(agents) if agents else preset.agents
@@ -200,10 +203,14 @@ def make_runs(preset: Preset, *, games: Sequence[str], agents: Sequence[str] | N
   from rbve.datasets import rlu_atari
   if variant not in rlu_atari.VARIANTS:
     raise errors.ConfigError(f"--variant {variant!r}: expected one of {', '.join(rlu_atari.VARIANTS)}")
+  if return_bin and return_bin not in rlu_atari.RETURN_BINS:
+    raise errors.ConfigError(f"--return-bin {return_bin!r}: expected one of "
+                             f"{', '.join(rlu_atari.RETURN_BINS)}")
   extra = tuple(sorted(merged.items()))
   return [AtariRun(game=g, agent=a, run=int(r), num_steps=steps, eval_episodes=episodes,
                    max_eval_frames=frames, fraction=float(fraction), subsample=subsample,
-                   variant=variant, overrides=extra, preset=preset.name, streaming=bool(streaming))
+                   variant=variant, return_bin=return_bin or "", overrides=extra, preset=preset.name,
+                   streaming=bool(streaming))
           for g in games for a in agents for r in runs]
 
 
@@ -262,6 +269,8 @@ def experiment_config(spec: AtariRun, run_dir: Path, dataset: str, load_kwargs: 
   load_kwargs = dict(load_kwargs)
   if spec.fraction < 1.0:
     load_kwargs.update(fraction=spec.fraction, subsample=spec.subsample, seed=spec.seed)
+  if spec.return_bin:
+    load_kwargs.update(return_bin=spec.return_bin)
   return ExperimentConfig(
       agent=spec.agent, dataset=dataset, task=spec.task, num_steps=spec.num_steps,
       agent_overrides=dict(spec.overrides), loader="rlu_atari", load_kwargs=load_kwargs,
@@ -498,6 +507,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   from rbve.datasets import rlu_atari
   parser.add_argument("--variant", default=VARIANT, choices=rlu_atari.VARIANTS,
                       help="RLU dataset layout read under --data-dir (default rlu_atari, as the paper)")
+  parser.add_argument("--return-bin", default=None, choices=rlu_atari.RETURN_BINS,
+                      help="train on the episodes whose return is below / above the dataset's mean "
+                           "(figure 10); default: all")
   parser.add_argument("--streaming", action="store_true",
                       help="stream each dataset from disk (shuffle buffer) instead of loading it into "
                            "memory: needed for full runs (about 7 GB of RAM per million transitions)")
@@ -517,7 +529,8 @@ def specs_from_args(args: argparse.Namespace) -> tuple[Preset, list[AtariRun]]:
   specs = make_runs(preset, games=games, agents=args.agents, runs=args.runs, num_steps=args.steps,
                     eval_episodes=args.eval_episodes, max_eval_frames=args.max_eval_frames,
                     fraction=args.fraction, overrides=parse_overrides(args.overrides),
-                    streaming=args.streaming, subsample=args.subsample, variant=args.variant)
+                    streaming=args.streaming, subsample=args.subsample, variant=args.variant,
+                    return_bin=args.return_bin)
   return preset, specs
 
 

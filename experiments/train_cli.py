@@ -95,6 +95,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                            "--loader rlu_atari)")
   parser.add_argument("--checkpoints", type=int, nargs="+", default=None,
                       help="RLU checkpoint ids to train on (--loader rlu_atari)")
+  parser.add_argument("--return-bin", choices=("below_mean", "above_mean"), default=None,
+                      help="train on the episodes whose return is below / above the mean (figure 10; "
+                           "--loader rlu_atari)")
   parser.add_argument("--data-seed", type=int, default=None,
                       help="seed of the --fraction subsample")
   parser.add_argument("--stop-after", type=int, default=None,
@@ -131,6 +134,8 @@ def config_from_args(args: argparse.Namespace):
     load_kwargs["data_dir"] = args.data_dir
   if args.checkpoints is not None:
     load_kwargs["checkpoints"] = list(args.checkpoints)
+  if args.return_bin is not None:
+    load_kwargs["return_bin"] = args.return_bin
   if load_kwargs.get("subsample") == "checkpoints" and args.loader != "rlu_atari":
     raise ConfigError("--subsample checkpoints needs --loader rlu_atari (checkpoints are RL Unplugged "
                       "Atari's 1M-step splits)")

@@ -230,5 +230,9 @@ def test_checkpoint_variant_subsampled_by_checkpoints_trains_through_the_table(t
   rows = _rows(tmp_path / "out" / "runs.csv")
   assert [(r["agent"], r["variant"], r["subsample"]) for r in rows] == [
       ("DDQN", "rlu_atari_checkpoints", "checkpoints")]
+  binned = atari_table.specs_from_args(_args(*argv, "--return-bin", "above_mean"))[1][0]
+  assert binned.run_id != spec.run_id
+  assert atari_table.experiment_config(binned, tmp_path / "b", dataset, kwargs, checkpoint_every=2,
+                                       log_every=2).load_kwargs["return_bin"] == "above_mean"
   with pytest.raises(DatasetError, match="rlu_atari/Pong_run_1"):  # only the checkpoint variant exists
     atari_table.check_datasets(atari_table.specs_from_args(_args(*argv[:-7]))[1], str(root))

@@ -121,7 +121,9 @@ def test_default_dataset_and_flag_parsing(monkeypatch, tmp_path):
   assert config.workdir == "runs/QRr_cartpole_seed0" and config.num_steps == 20_000
   rlu = train_cli.config_from_args(parser.parse_args(
       ["--agent", "BRr", "--task", "atari/Pong", "--dataset", "rlu_atari_checkpoints/Pong_run_2",
-       "--data-dir", "gs://bucket/tfds", "--loader", "rlu_atari", "--checkpoints", "3", "7"]))
+       "--data-dir", "gs://bucket/tfds", "--loader", "rlu_atari", "--checkpoints", "3", "7",
+       "--return-bin", "below_mean"]))
   rlu.validate()
   assert rlu.loader == "rlu_atari"
-  assert dict(rlu.load_kwargs) == {"data_dir": "gs://bucket/tfds", "checkpoints": [3, 7]}
+  assert dict(rlu.load_kwargs) == {"data_dir": "gs://bucket/tfds", "checkpoints": [3, 7],
+                                   "return_bin": "below_mean"}

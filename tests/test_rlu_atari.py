@@ -179,6 +179,35 @@ def test_subsampling_by_episodes_and_checkpoints(data_dir):
     rlu.load_rlu_atari("pong", data_dir=data_dir, checkpoints=[7])
 
 
+def test_return_bins_split_the_episodes_at_the_mean_return(data_dir):
+  """Figure 10's bins. Returns 2, 2, 3, -1 (mean 1.5): below = {3}, above = {0, 1, 2}. Within
+  checkpoints 0 and 1 (returns 2, 2, 3, mean 7/3): below = {0, 1}, above = {2}. The same split of the
+  checkpoint variant, and streamed, gives the same transitions."""
+  def episodes(store):
+    return sorted(set(store.episode_ids[store.episode_index].tolist()))
+
+  below = rlu.load_rlu_atari("pong", data_dir=data_dir, return_bin="below_mean")
+  above = rlu.load_rlu_atari("pong", data_dir=data_dir, return_bin="above_mean")
+  assert episodes(below) == [3] and episodes(above) == [0, 1, 2]
+  assert below.options["mean_return"] == pytest.approx(1.5) and below.options["return_bin"] == "below_mean"
+  for variant in ("rlu_atari", "rlu_atari_checkpoints"):
+    low = rlu.load_rlu_atari("pong", variant=variant, data_dir=data_dir, checkpoints=[0, 1],
+                             return_bin="below_mean")
+    high = rlu.load_rlu_atari("pong", variant=variant, data_dir=data_dir, checkpoints=[0, 1],
+                              return_bin="above_mean")
+    assert low.options["mean_return"] == pytest.approx(7 / 3)
+    assert len(low) == 5 + 4 and len(high) == 3
+  stream = rlu.stream_rlu_atari("pong", 2, variant="rlu_atari_checkpoints", data_dir=data_dir,
+                                checkpoints=[0, 1], return_bin="below_mean", repeat=False,
+                                drop_remainder=False, shuffle_buffer=20, frame_stack=4)
+  got = type(below.materialize())(*[np.concatenate(f) for f in zip(*list(stream))])
+  want = rlu.load_rlu_atari("pong", variant="rlu_atari_checkpoints", data_dir=data_dir, checkpoints=[0, 1],
+                            return_bin="below_mean", frame_stack=4).materialize()
+  assert _rows(got) == _rows(want)
+  with pytest.raises(ConfigError, match="return_bin='median'"):
+    rlu.load_rlu_atari("pong", data_dir=data_dir, return_bin="median")
+
+
 def _rows(t) -> list[tuple]:
   """Each transition as (stacked frame values, action, reward, discount, next frame values), sorted."""
   return sorted(zip(map(tuple, t.observation[:, 0, 0, :].tolist()), t.action.tolist(),
