@@ -133,6 +133,10 @@ class EvaluatorActor:
 
   The policy is jit-compiled once per actor; one host call per environment step (cheap for bsuite).
   Per-step keys are fold_in(fold_in(key, episode), t), so results do not depend on episode lengths.
+  With `num_envs` = N > 1 (a factory only) N environments play in lockstep, one batched policy call
+  per step for all of them (the Atari evaluation: 100 long episodes); environment i is seeded
+  episode_seed(seed, 1 + i) and plays episodes i, i + N, ... in turn, so the result depends only on
+  (params, seed, N).
   """
 
   def __init__(
@@ -165,6 +169,8 @@ class EvaluatorActor:
       return policy(params, step_key, observation)
 
     self._act = jax.jit(act) if jit else act
+    batched = jax.vmap(act, in_axes=(None, None, 0, 0, 0))
+    self._act_batch = jax.jit(batched) if jit else batched
 
   @property
   def discount(self) -> float:
@@ -177,6 +183,7 @@ class EvaluatorActor:
       *,
       seed: int | None = None,
       key: jax.Array | None = None,
+      num_envs: int = 1,
   ) -> EvalResult:
     """Plays `num_episodes` whole episodes greedily and returns what they measured.
 
@@ -186,14 +193,23 @@ class EvaluatorActor:
       seed: seeds both the policy key (unless `key` is given) and, with an environment factory, the
         environment. Default: the actor's seed plus the number of earlier calls.
       key: the policy's PRNG key (raw uint32[2] or typed); default derived from `seed`.
+      num_envs: environments played in lockstep with batched policy calls (needs a factory); 1
+        plays the episodes one after the other in one environment.
     """
     if num_episodes < 0:
       raise ValueError(f"num_episodes must be >= 0, got {num_episodes}")
+    if int(num_envs) != num_envs or num_envs < 1:
+      raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+    if num_envs > 1 and self._factory is None:
+      raise ValueError("num_envs > 1 needs an environment factory (seed -> dm_env.Environment), "
+                       "not a single environment")
     if seed is None:
       seed = self._seed + self._calls
     self._calls += 1
     if key is None:
       key = jax.random.PRNGKey(episode_seed(seed, 0))
+    if num_envs > 1:
+      return self._run_lockstep(policy_params, num_episodes, seed, key, int(num_envs))
     if self._factory is not None:
       environment = self._factory(episode_seed(seed, 1))
     else:
@@ -218,6 +234,9 @@ class EvaluatorActor:
       gs.append(discounted_returns(rewards_arr, self._discount))
       owners.append(np.full((t,), episode, np.int32))
 
+    return self._result(returns, lengths, qs, gs, owners)
+
+  def _result(self, returns, lengths, qs, gs, owners) -> EvalResult:
     def cat(parts, dtype):
       return np.concatenate(parts).astype(dtype) if parts else np.zeros((0,), dtype)
 
@@ -229,6 +248,65 @@ class EvaluatorActor:
         step_episode=cat(owners, np.int32),
         discount=self._discount,
     )
+
+  def _run_lockstep(self, policy_params: Any, num_episodes: int, seed: int, key: jax.Array,
+                    num_envs: int) -> EvalResult:
+    """`run_episodes` with N environments stepped together and one [N]-batched policy call per step.
+
+    Finished slots are padded with another slot's observation (fixed batch shape: one compilation)
+    and their outputs ignored; environment i plays episodes i, i + N, ... Results are in episode order.
+    """
+    n = min(num_envs, num_episodes)
+    if n == 0:
+      return self._result([], [], [], [], [])
+    envs = [self._factory(episode_seed(seed, 1 + i)) for i in range(n)]
+    episode = list(range(n))  # the episode each slot plays (>= num_episodes: the slot is done)
+    timesteps = [env.reset() for env in envs]
+    t = [0] * n
+    rewards: list[list[float]] = [[] for _ in range(n)]
+    q_values: list[list[float]] = [[] for _ in range(n)]
+    done: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # episode -> (rewards, predicted q)
+
+    def start(i: int) -> None:  # after a reset: skip first timesteps that are already last
+      while episode[i] < num_episodes and timesteps[i].last():
+        done[episode[i]] = (np.zeros((0,)), np.zeros((0,)))
+        episode[i] += n
+        if episode[i] < num_episodes:
+          timesteps[i] = envs[i].reset()
+
+    for i in range(n):
+      start(i)
+    while True:
+      active = [i for i in range(n) if episode[i] < num_episodes]
+      if not active:
+        break
+      rows = [i if i in active else active[0] for i in range(n)]
+      obs = np.stack([np.asarray(timesteps[i].observation) for i in rows])
+      actions, qs = self._act_batch(policy_params, key, np.asarray([episode[i] for i in rows], np.int32),
+                                    np.asarray([t[i] for i in rows], np.int32), obs)
+      actions, qs = jax.device_get((actions, qs))
+      for i in active:
+        q_values[i].append(float(qs[i]))
+        timesteps[i] = envs[i].step(int(actions[i]))
+        reward = timesteps[i].reward
+        rewards[i].append(0.0 if reward is None else float(reward))
+        t[i] += 1
+        if timesteps[i].last():
+          done[episode[i]] = (np.asarray(rewards[i], np.float64), np.asarray(q_values[i], np.float64))
+          rewards[i], q_values[i], t[i] = [], [], 0
+          episode[i] += n
+          if episode[i] < num_episodes:
+            timesteps[i] = envs[i].reset()
+            start(i)
+    returns, lengths, qs_out, gs, owners = [], [], [], [], []
+    for e in range(num_episodes):
+      r, q = done[e]
+      returns.append(float(np.sum(r)))
+      lengths.append(len(r))
+      qs_out.append(q)
+      gs.append(discounted_returns(r, self._discount))
+      owners.append(np.full((len(r),), e, np.int32))
+    return self._result(returns, lengths, qs_out, gs, owners)
 
 
 def random_policy(num_actions: int) -> Policy:

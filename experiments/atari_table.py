@@ -71,6 +71,7 @@ class Preset:
 
   num_steps: learner updates per run (table 5: 2M).
   eval_episodes: episodes of the final-snapshot evaluation (D.1.1's '100', read as 100 episodes).
+  eval_envs: environments the evaluation plays in lockstep (one batched policy call per step).
   max_eval_frames: per-episode frame cap of the evaluation environment (the protocol's 108,000).
   checkpoint_every / log_every: cadences (capped at num_steps); an interrupted run loses at most
     `checkpoint_every` updates.
@@ -88,10 +89,11 @@ class Preset:
   games: tuple[str, ...] = ()  # () : every RLU game
   agents: tuple[str, ...] = DEFAULT_AGENTS
   runs: tuple[int, ...] = RLU_RUNS
+  eval_envs: int = 1
 
 
 PAPER = Preset(name="paper", num_steps=2_000_000, eval_episodes=100, max_eval_frames=108_000,
-               checkpoint_every=100_000, log_every=10_000)
+               checkpoint_every=100_000, log_every=10_000, eval_envs=10)
 # CPU smoke test: 4 updates of batch 8, one evaluation episode of at most 200 frames (50 steps).
 TINY = Preset(name="tiny", num_steps=4, eval_episodes=1, max_eval_frames=200, checkpoint_every=2,
               log_every=2, agent_overrides=(("batch_size", 8),), games=("Pong",),
@@ -112,6 +114,7 @@ class AtariRun:
   num_steps: int
   eval_episodes: int
   max_eval_frames: int
+  eval_envs: int = 1  # environments of the final evaluation played in lockstep
   fraction: float = 1.0  # share of the dataset's `subsample` units kept (seeded by the run)
   subsample: str = "episodes"  # what `fraction` counts: episodes, checkpoints or transitions
   variant: str = VARIANT  # which RLU dataset layout is read (rlu_atari.VARIANTS)
@@ -175,7 +178,8 @@ def make_runs(preset: Preset, *, games: Sequence[str], agents: Sequence[str] | N
               eval_episodes: int | None = None, max_eval_frames: int | None = None,
               fraction: float = 1.0, overrides: Mapping[str, Any] | None = None,
               streaming: bool = False, subsample: str = "episodes",
-              variant: str = VARIANT, return_bin: str | None = None) -> list[AtariRun]:
+              variant: str = VARIANT, return_bin: str | None = None,
+              eval_envs: int | None = None) -> list[AtariRun]:
   """games x agents x runs (that nesting order), each agent checked against atari_config."""
   from rbve.agents.config import atari_config
   agents = tuple(agents) if agents else preset.agents
@@ -190,6 +194,9 @@ def make_runs(preset: Preset, *, games: Sequence[str], agents: Sequence[str] | N
   steps = preset.num_steps if num_steps is None else int(num_steps)
   episodes = preset.eval_episodes if eval_episodes is None else int(eval_episodes)
   frames = preset.max_eval_frames if max_eval_frames is None else int(max_eval_frames)
+  envs = preset.eval_envs if eval_envs is None else int(eval_envs)
+  if envs < 1:
+    raise errors.ConfigError(f"--eval-envs {envs}: expected at least 1")
   if steps < 1 or episodes < 1:
     raise errors.ConfigError(f"--steps and --eval-episodes must be >= 1; found {steps}, {episodes}")
   if frames < 4:
@@ -208,7 +215,7 @@ def make_runs(preset: Preset, *, games: Sequence[str], agents: Sequence[str] | N
                              f"{', '.join(rlu_atari.RETURN_BINS)}")
   extra = tuple(sorted(merged.items()))
   return [AtariRun(game=g, agent=a, run=int(r), num_steps=steps, eval_episodes=episodes,
-                   max_eval_frames=frames, fraction=float(fraction), subsample=subsample,
+                   max_eval_frames=frames, eval_envs=envs, fraction=float(fraction), subsample=subsample,
                    variant=variant, return_bin=return_bin or "", overrides=extra, preset=preset.name,
                    streaming=bool(streaming))
           for g in games for a in agents for r in runs]
@@ -275,7 +282,8 @@ def experiment_config(spec: AtariRun, run_dir: Path, dataset: str, load_kwargs: 
       agent=spec.agent, dataset=dataset, task=spec.task, num_steps=spec.num_steps,
       agent_overrides=dict(spec.overrides), loader="rlu_atari", load_kwargs=load_kwargs,
       environment_factory=environment_factory(spec.game, spec.max_eval_frames),
-      eval_every=0, eval_episodes=spec.eval_episodes, score_window=1.0, seed=spec.seed,
+      eval_every=0, eval_episodes=spec.eval_episodes, eval_envs=spec.eval_envs, score_window=1.0,
+      seed=spec.seed,
       workdir=str(run_dir), checkpoint_every=checkpoint_every, log_every=log_every,
       keep_checkpoints=2, progress=progress, print_evaluations=progress, tensorboard=tensorboard,
       streaming=spec.streaming)
@@ -495,6 +503,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="learner updates per run (paper 2000000)")
   parser.add_argument("--eval-episodes", type=int, default=None,
                       help="episodes of the final evaluation (paper preset 100)")
+  parser.add_argument("--eval-envs", type=int, default=None,
+                      help="environments the final evaluation plays in lockstep, one batched policy "
+                           "call per step (paper preset 10, tiny 1)")
   parser.add_argument("--max-eval-frames", type=int, default=None,
                       help="frame cap per evaluation episode (protocol 108000)")
   parser.add_argument("--checkpoint-every", type=int, default=None,
@@ -530,7 +541,7 @@ def specs_from_args(args: argparse.Namespace) -> tuple[Preset, list[AtariRun]]:
                     eval_episodes=args.eval_episodes, max_eval_frames=args.max_eval_frames,
                     fraction=args.fraction, overrides=parse_overrides(args.overrides),
                     streaming=args.streaming, subsample=args.subsample, variant=args.variant,
-                    return_bin=args.return_bin)
+                    return_bin=args.return_bin, eval_envs=args.eval_envs)
   return preset, specs
 
 

@@ -34,6 +34,8 @@ class ExperimentConfig:
     num_steps: learner updates in total; a multiple of the agent's updates_per_call.
     eval_every: evaluate every this many updates (and at the end); 0 disables periodic evaluation.
     eval_episodes: episodes per evaluation.
+    eval_envs: environments an evaluation plays in lockstep, one batched policy call per step for
+      all of them (EvaluatorActor.run_episodes num_envs; 1: one after the other).
     eval_at_start: also evaluate the untrained parameters at step 0.
     score_window: the final score is the mean evaluation return over the evaluations in the final
       `score_window` share of training (appendix D.1.1), the last evaluation at least.
@@ -65,6 +67,7 @@ class ExperimentConfig:
   environment_factory: Callable[[int], Any] | None = None
   eval_every: int = 2_000
   eval_episodes: int = 20
+  eval_envs: int = 1
   eval_at_start: bool = False
   score_window: float = 0.1
   seed: int = 0
@@ -108,7 +111,7 @@ class ExperimentConfig:
         raise ConfigError(f"dataset {str(self.dataset)!r} does not exist: pass the directory of an "
                           f"RLDS dataset (e.g. one written by `rbve dataset bsuite --out DIR`), "
                           f"or a TFDS name together with load_kwargs['data_dir']")
-    for name in ("num_steps", "eval_episodes"):
+    for name in ("num_steps", "eval_episodes", "eval_envs"):
       value = getattr(self, name)
       if not isinstance(value, int) or value < 1:
         raise ConfigError(f"{name} must be a positive integer, got {value!r}")

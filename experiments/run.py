@@ -48,9 +48,9 @@ CSV_LABELS = ("train", "eval", "timing")
 RESULT_FILE = "experiment.json"
 # Config fields a resumed run must share with the run that wrote the checkpoint.
 _RESUME_FIELDS = ("agent", "agent_overrides", "dataset", "loader", "load_kwargs", "task", "seed",
-                  "eval_every", "eval_episodes", "eval_at_start", "updates_per_call", "streaming",
-                  "shuffle_buffer")
-_RESUME_DEFAULTS = {"loader": "rlds"}  # fields added later: what a checkpoint without them meant
+                  "eval_every", "eval_episodes", "eval_envs", "eval_at_start", "updates_per_call",
+                  "streaming", "shuffle_buffer")
+_RESUME_DEFAULTS = {"loader": "rlds", "eval_envs": 1}  # fields added later: what a checkpoint without them meant
 STREAM_STATE = "stream"  # a checkpoint's subdirectory holding the streaming iterator's position
 
 Callback = Callable[[int, Any], None]  # (step after the call, learner state) -> None
@@ -138,6 +138,7 @@ def _fingerprint(config: ExperimentConfig, dataset: str, k: int) -> dict[str, An
       "agent": config.agent, "agent_overrides": dict(config.agent_overrides), "dataset": dataset,
       "loader": config.loader, "load_kwargs": dict(config.load_kwargs), "task": config.task, "seed": config.seed,
       "eval_every": config.eval_every, "eval_episodes": config.eval_episodes,
+      "eval_envs": config.eval_envs,
       "eval_at_start": config.eval_at_start, "updates_per_call": k, "streaming": config.streaming,
       "shuffle_buffer": config.shuffle_buffer if config.streaming else None,  # the stream's state
   }
@@ -351,7 +352,7 @@ def run_experiment(
 
   def evaluate(at: int) -> None:
     result = actor.run_episodes(learner.policy_params(state), config.eval_episodes,
-                                seed=evaluation_seed(config.seed, at))
+                                seed=evaluation_seed(config.seed, at), num_envs=config.eval_envs)
     row = {"step": int(at), **result.summary()}
     if not has_values:  # BC's policy reports logits, not action values: no value errors
       row.update(overestimation_error=float("nan"), value_error=float("nan"),

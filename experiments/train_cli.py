@@ -60,6 +60,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--steps", type=int, default=20_000, help="learner updates (default 20000)")
   parser.add_argument("--eval-every", type=int, default=2_000, help="updates between evaluations")
   parser.add_argument("--eval-episodes", type=int, default=20, help="episodes per evaluation")
+  parser.add_argument("--eval-envs", type=int, default=1,
+                      help="environments an evaluation plays in lockstep (batched policy calls)")
   parser.add_argument("--eval-at-start", action="store_true", help="also evaluate at step 0")
   parser.add_argument("--score-window", type=float, default=0.1,
                       help="final score: mean return of the evaluations in this final share of "
@@ -152,7 +154,7 @@ def config_from_args(args: argparse.Namespace):
   return ExperimentConfig(
       agent=args.agent, dataset=dataset, dataset_factory=factory, task=args.task,
       num_steps=args.steps, agent_overrides=overrides, load_kwargs=load_kwargs, loader=args.loader,
-      eval_every=args.eval_every, eval_episodes=args.eval_episodes,
+      eval_every=args.eval_every, eval_episodes=args.eval_episodes, eval_envs=args.eval_envs,
       eval_at_start=args.eval_at_start, score_window=args.score_window, seed=args.seed,
       workdir=workdir, checkpoint_every=args.checkpoint_every,
       keep_checkpoints=args.keep_checkpoints, log_every=args.log_every,

@@ -175,12 +175,13 @@ def checkpoint_evaluate_fn(spec: dict[str, Any]) -> EvaluateFn:
   actor = builder.make_actor(policy, env_factory, seed=seed)
   template = {"learner": learner.init(jax.random.PRNGKey(seed))}
   episodes = int(spec.get("eval_episodes", 10))
+  num_envs = int(spec.get("eval_envs", 1))
 
   def evaluate(path: Path, step: int) -> dict[str, Any]:
     restored = checkpointing.restore(path, like=template)
     state = restored.tree["learner"]
     result = actor.run_episodes(learner.policy_params(state), episodes,
-                                seed=run_lib.evaluation_seed(seed, step))
+                                seed=run_lib.evaluation_seed(seed, step), num_envs=num_envs)
     return result.summary()
 
   return evaluate
@@ -223,6 +224,7 @@ def run_learner_and_evaluator(config: Any, *, poll_interval: float = 0.5,
   save_eval_config(workdir, {"agent": config.agent, "agent_overrides": dict(config.agent_overrides),
                              "task": config.task, "seed": int(config.seed),
                              "eval_episodes": int(config.eval_episodes),
+                             "eval_envs": int(config.eval_envs),
                              "num_steps": int(config.num_steps)})
   ctx = mp.get_context("spawn")
   learner = ctx.Process(target=_learner_entry, args=(learner_config,), name="learner")
@@ -257,6 +259,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="evaluation task (default: from the config file)")
   parser.add_argument("--seed", type=int, default=None)
   parser.add_argument("--eval-episodes", type=int, default=None)
+  parser.add_argument("--eval-envs", type=int, default=None,
+                      help="environments played in lockstep (default: the config file's, else 1)")
   parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                       help="agent config override (as for rbve train), repeatable")
   parser.add_argument("--poll-interval", type=float, default=2.0, help="seconds between polls")
@@ -285,7 +289,7 @@ def run(args: argparse.Namespace) -> int:
   if config_path(workdir).exists():
     spec = json.loads(config_path(workdir).read_text())
   for key, value in (("agent", args.agent), ("task", args.task), ("seed", args.seed),
-                     ("eval_episodes", args.eval_episodes)):
+                     ("eval_episodes", args.eval_episodes), ("eval_envs", args.eval_envs)):
     if value is not None:
       spec[key] = value
   if args.set:

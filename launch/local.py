@@ -377,7 +377,7 @@ def run_seeds_vmapped(configs: Sequence[Any]) -> list[SeedResult]:
       for i, c in enumerate(configs):
         state_i = jax.tree.map(lambda x, i=i: x[i], states)
         res = actor.run_episodes(learner.policy_params(state_i), c.eval_episodes,
-                                 seed=run_lib.evaluation_seed(c.seed, step))
+                                 seed=run_lib.evaluation_seed(c.seed, step), num_envs=c.eval_envs)
         row = {"step": int(step), **res.summary()}
         evaluations[i].append(row)
         if loggers[i] is not None:

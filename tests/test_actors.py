@@ -156,3 +156,73 @@ def test_random_policy_on_catch_is_around_minus_0_6():
   actor = actors.EvaluatorActor(actors.random_policy(3), catch_factory)
   result = actor.run_episodes(None, 200, seed=0)
   assert -0.9 < result.mean_return < -0.3
+
+
+class CountingEnvironment(dm_env.Environment):
+  """Episodes of varying length seeded by `seed`: episode k of this environment lasts
+  1 + (7 k + seed) % 5 steps, the reward is the action taken, observation = 1000 seed + 100 k + t."""
+
+  def __init__(self, seed: int):
+    self.seed, self._k, self._t = int(seed) % 97, -1, 0
+
+  def _obs(self):
+    return np.float32(1000 * self.seed + 100 * self._k + self._t)
+
+  def length(self, k: int) -> int:
+    return 1 + (7 * k + self.seed) % 5
+
+  def reset(self):
+    self._k, self._t = self._k + 1, 0
+    return dm_env.restart(self._obs())
+
+  def step(self, action):
+    self._t += 1
+    if self._t == self.length(self._k):
+      return dm_env.termination(float(action), self._obs())
+    return dm_env.transition(float(action), self._obs())
+
+  def observation_spec(self):
+    return specs.Array((), np.float32)
+
+  def action_spec(self):
+    return specs.DiscreteArray(3)
+
+
+def test_lockstep_environments_play_every_episode_in_its_slot():
+  """num_envs = 3 over 8 episodes: environment i (seeded episode_seed(seed, 1 + i)) plays episodes
+  i, i + 3, ...; each episode's steps and Q (here the observation) are where they belong; episode 0
+  is the sequential evaluation's episode 0 (same environment seed, same keys: same actions, and the
+  reward is the action)."""
+  def echo_policy(params, key, observation):
+    del params
+    noise = jax.random.uniform(key)  # key-dependent action, to compare keys with the sequential path
+    return (noise * 3).astype(jnp.int32), jnp.asarray(observation, jnp.float32)
+
+  actor = actors.EvaluatorActor(echo_policy, CountingEnvironment)
+  result = actor.run_episodes(None, 8, seed=11, num_envs=3)
+  assert result.num_episodes == 8
+  np.testing.assert_array_equal(result.step_episode, np.repeat(np.arange(8), result.episode_lengths))
+  for e in range(8):
+    env = CountingEnvironment(actors.episode_seed(11, 1 + e % 3))
+    k = e // 3
+    assert result.episode_lengths[e] == env.length(k)
+    q = result.predicted_q[result.step_episode == e]
+    np.testing.assert_array_equal(q, 1000 * env.seed + 100 * k + np.arange(env.length(k)))
+  sequential = actor.run_episodes(None, 1, seed=11)
+  assert sequential.episode_lengths[0] == result.episode_lengths[0]
+  assert sequential.episode_returns[0] == result.episode_returns[0]
+  assert len(set(result.episode_returns.tolist())) > 2  # actions vary with the keys
+  again = actor.run_episodes(None, 8, seed=11, num_envs=3)
+  np.testing.assert_array_equal(again.predicted_q, result.predicted_q)
+  with pytest.raises(ValueError, match="needs an environment factory"):
+    actors.EvaluatorActor(echo_policy, CountingEnvironment(0)).run_episodes(None, 2, num_envs=2)
+
+
+def test_lockstep_catch_scores_like_the_sequential_evaluation():
+  """On catch with the tracking policy both paths catch every ball; with the random policy the
+  lockstep mean return is the sequential one's to within noise."""
+  assert actors.EvaluatorActor(tracking_policy, catch_factory).run_episodes(
+      None, 10, seed=5, num_envs=4).episode_returns.tolist() == [1.0] * 10
+  random = actors.EvaluatorActor(actors.random_policy(3), catch_factory)
+  lockstep = random.run_episodes(None, 300, seed=0, num_envs=16).mean_return
+  assert -0.9 < lockstep < -0.3

@@ -47,6 +47,7 @@ def test_run_list_follows_games_agents_runs_and_the_preset():
   first = specs[0]
   assert (first.agent, first.run, first.num_steps, first.eval_episodes, first.max_eval_frames) == (
       "QRr", 1, 2_000_000, 100, 108_000)
+  assert first.eval_envs == 10  # 100 episodes played 10 at a time
   assert first.overrides == () and first.setting == "table5"
   assert len({s.run_id for s in specs}) == len(specs)
 
@@ -70,6 +71,7 @@ def test_run_list_follows_games_agents_runs_and_the_preset():
     (("--runs", "6"), "expected values in"),
     (("--set", "no_such_field=1"), "unknown field"),
     (("--fraction", "0"), "fraction"),
+    (("--eval-envs", "0"), "--eval-envs 0"),
 ])
 def test_bad_arguments_are_config_errors(argv, match):
   with pytest.raises(ConfigError, match=match):

@@ -298,11 +298,24 @@ def test_configuration_errors_are_clear(catch_dataset, tmp_path):
   small_config(catch_dataset, loader="rlu_atari", load_kwargs={"checkpoints": [0]}).validate()
   with pytest.raises(ConfigError, match="loader 'tfrecord': expected one of rlds, rlu_atari"):
     small_config(catch_dataset, loader="tfrecord").validate()
+  with pytest.raises(ConfigError, match="eval_envs must be a positive integer"):
+    small_config(catch_dataset, eval_envs=0).validate()
   # Without an explicit updates_per_call, K is the largest common divisor of the cadences up to
   # the default.
   auto = ExperimentConfig(agent="B", dataset=str(catch_dataset), num_steps=3000, eval_every=1500)
   assert choose_updates_per_call(auto, None, 1000) == 750
   assert choose_updates_per_call(auto.replace(log_every=100), None, 1000) == 100
+
+
+def test_lockstep_evaluation_is_seeded_and_differs_from_sequential_only_in_play(catch_dataset):
+  """eval_envs = 4: the same config gives the same evaluations; the trained parameters are those
+  of the sequential evaluation's run (evaluation never touches training)."""
+  cfg = small_config(catch_dataset, num_steps=200, eval_every=200, eval_episodes=8)
+  a = run_experiment(cfg.replace(eval_envs=4))
+  b = run_experiment(cfg.replace(eval_envs=4))
+  seq = run_experiment(cfg)
+  assert a.evaluations == b.evaluations and a.evaluations[0]["episodes"] == 8
+  _assert_bitwise_equal(a.state, seq.state)
 
 
 def test_checkpoints_from_before_the_loader_field_resume_as_rlds(catch_dataset, tmp_path):
