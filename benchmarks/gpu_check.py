@@ -41,7 +41,12 @@ def _bootstrap_package() -> None:
     return
   except ImportError:
     pass
-  sys.path.insert(0, str(REPO))
+  if "rbve" not in sys.modules:  # the top package is core/ (pyproject package-dir)
+    top = importlib.util.spec_from_file_location("rbve", REPO / "core" / "__init__.py",
+                                                 submodule_search_locations=[str(REPO / "core")])
+    module = importlib.util.module_from_spec(top)
+    sys.modules["rbve"] = module
+    top.loader.exec_module(module)
   import rbve
 
   pending = []
