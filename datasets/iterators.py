@@ -394,13 +394,22 @@ def stream_parts(parts: Sequence[StreamPart], batch_size: int, *, shuffle_buffer
   if episodes_per_chunk < 1:
     raise ConfigError(f"episodes_per_chunk={episodes_per_chunk}: expected >= 1")
   name = first.name
+  starts = np.asarray([part.id_offset for part in parts])
+  order = np.argsort(starts, kind="stable")
+
+  def name_of(index) -> str:
+    """How errors name the chunk's source: the dataset, and its split when several are streamed."""
+    if len(parts) == 1 or not len(index):
+      return name
+    part = parts[order[max(0, np.searchsorted(starts[order], int(index[0]), side="right") - 1)]]
+    return f"{part.opened.name} (split {part.opened.split!r})"
   errors: list[RbveError] = []
   options = dict(discount=discount, n_step=n_step, frame_stack=frame_stack, fraction=fraction,
                  subsample=subsample, seed=seed)
 
   def transform(index, row_splits, *arrays):
     try:
-      out = chunk_transitions(name, dict(zip(_STREAM_STEPS, arrays)), row_splits, index,
+      out = chunk_transitions(name_of(index), dict(zip(_STREAM_STEPS, arrays)), row_splits, index,
                               metadata=first.metadata, **options)
       return tuple(np.asarray(getattr(out, f)) for f in _FIELDS)
     except RbveError as e:

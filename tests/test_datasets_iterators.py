@@ -153,6 +153,17 @@ def test_streaming_reports_a_bad_episode_clearly(tmp_path):
     list(streaming_iterator(path, 4, repeat=False))
 
 
+def test_a_bad_episode_of_a_multi_part_stream_names_its_split(tmp_path):
+  from rbve.datasets import StreamPart, open_source, stream_parts
+  clean = helpers_rlds.write_episodes(tmp_path / "clean", helpers_rlds.standard_episodes())
+  eps = helpers_rlds.standard_episodes()
+  eps[2]["steps"]["reward"][0] = np.nan
+  bad = helpers_rlds.write_episodes(tmp_path / "bad", eps)
+  parts = [StreamPart(open_source(clean)), StreamPart(open_source(bad), id_offset=3)]
+  with pytest.raises(DatasetError, match=r"bad.*\(split 'train'\).*episode 5 \(2 steps\): reward"):
+    list(stream_parts(parts, 4, repeat=False, episodes_per_chunk=1))
+
+
 def _chunks(sizes):
   start = 0
   for n in sizes:
