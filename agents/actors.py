@@ -261,21 +261,23 @@ class EvaluatorActor:
       return self._result([], [], [], [], [])
     envs = [self._factory(episode_seed(seed, 1 + i)) for i in range(n)]
     episode = list(range(n))  # the episode each slot plays (>= num_episodes: the slot is done)
-    timesteps = [env.reset() for env in envs]
+    timesteps: list[Any] = [None] * n
     t = [0] * n
     rewards: list[list[float]] = [[] for _ in range(n)]
     q_values: list[list[float]] = [[] for _ in range(n)]
     done: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # episode -> (rewards, predicted q)
 
-    def start(i: int) -> None:  # after a reset: skip first timesteps that are already last
-      while episode[i] < num_episodes and timesteps[i].last():
+    def begin(i: int) -> None:
+      """Resets slot i for its episode; an episode whose first timestep is already last is empty."""
+      while episode[i] < num_episodes:
+        timesteps[i] = envs[i].reset()
+        if not timesteps[i].last():
+          return
         done[episode[i]] = (np.zeros((0,)), np.zeros((0,)))
         episode[i] += n
-        if episode[i] < num_episodes:
-          timesteps[i] = envs[i].reset()
 
     for i in range(n):
-      start(i)
+      begin(i)
     while True:
       active = [i for i in range(n) if episode[i] < num_episodes]
       if not active:
@@ -295,9 +297,7 @@ class EvaluatorActor:
           done[episode[i]] = (np.asarray(rewards[i], np.float64), np.asarray(q_values[i], np.float64))
           rewards[i], q_values[i], t[i] = [], [], 0
           episode[i] += n
-          if episode[i] < num_episodes:
-            timesteps[i] = envs[i].reset()
-            start(i)
+          begin(i)
     returns, lengths, qs_out, gs, owners = [], [], [], [], []
     for e in range(num_episodes):
       r, q = done[e]

@@ -387,7 +387,7 @@ def stream_parts(parts: Sequence[StreamPart], batch_size: int, *, shuffle_buffer
   sizes = [part.opened.num_episodes if part.selection is None else len(part.selection) for part in parts]
   if not sum(sizes):
     raise DatasetError(f"{first.name}: has no episodes; expected at least one")
-  spec = ObservationSpec(stacked_shape(shape, frame_stack), canonical_dtype(dtype))
+  spec = stream_spec(first, frame_stack)
   if episodes_per_chunk is None:
     frame_bytes = int(np.prod([d or 1 for d in shape])) * np.dtype(dtype).itemsize
     episodes_per_chunk = 8 if frame_bytes <= 1024 else 1
@@ -448,6 +448,13 @@ def stream_parts(parts: Sequence[StreamPart], batch_size: int, *, shuffle_buffer
   ds = ds.ragged_batch(episodes_per_chunk)  # a few whole episodes per vectorised transform call
   ds = ds.map(to_transitions, num_parallel_calls=2, deterministic=True).prefetch(prefetch)
   return ShuffleBufferIterator(ds, errors, spec, batch_size, shuffle_buffer, seed, drop_remainder, name)
+
+
+def stream_spec(opened, frame_stack: int) -> ObservationSpec:
+  """The observation spec of a stream of `opened` (frames stacked `frame_stack` deep), from the
+  dataset's features alone: nothing is read."""
+  shape, dtype = _observation_feature(opened)
+  return ObservationSpec(stacked_shape(shape, frame_stack), canonical_dtype(dtype))
 
 
 def _observation_feature(opened) -> tuple[tuple[int, ...], np.dtype]:

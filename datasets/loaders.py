@@ -28,26 +28,32 @@ LOADERS: tuple[str, ...] = tuple(_KWARGS)
 @dataclasses.dataclass(frozen=True)
 class Loader:
   """load(source, **kwargs) -> TransitionStore; stream(source, batch_size, *, shuffle_buffer,
-  prefetch, repeat, drop_remainder, **kwargs) -> ShuffleBufferIterator (save_state / restore_state)."""
+  prefetch, repeat, drop_remainder, **kwargs) -> ShuffleBufferIterator (save_state / restore_state);
+  spec(source, **kwargs) -> the stream's ObservationSpec, from the dataset's features alone."""
 
-  name: str
   load: Callable[..., Any]
   stream: Callable[..., Any]
-  kwargs: tuple[str, ...]  # the load keyword arguments it accepts
+  spec: Callable[..., Any]
+
+
+def _rlds_spec(source, *, frame_stack: int = 1, data_dir=None, split: str = "train", **unused: Any):
+  from rbve.datasets.iterators import stream_spec
+  from rbve.datasets.rlds_reader import open_source
+
+  return stream_spec(open_source(source, data_dir=data_dir, split=split), frame_stack)
 
 
 def _rlds() -> Loader:
   from rbve.datasets.iterators import streaming_iterator
   from rbve.datasets.store import load_store
 
-  return Loader("rlds", load_store, streaming_iterator, _KWARGS["rlds"])
+  return Loader(load_store, streaming_iterator, _rlds_spec)
 
 
 def _rlu_atari() -> Loader:
   from rbve.datasets import rlu_atari
 
-  return Loader("rlu_atari", rlu_atari.load_rlu_atari, rlu_atari.stream_rlu_atari,
-                _KWARGS["rlu_atari"])
+  return Loader(rlu_atari.load_rlu_atari, rlu_atari.stream_rlu_atari, rlu_atari.observation_spec)
 
 
 _FACTORIES: dict[str, Callable[[], Loader]] = {"rlds": _rlds, "rlu_atari": _rlu_atari}

@@ -190,23 +190,24 @@ class Plan:
   mean_return: float | None = None  # the mean episode return the bin was cut at
 
 
-def _episode_field(opened, field: str, fix: str) -> np.ndarray:
-  """An episode field of every episode of a split, in position order, reading only one scalar step
-  field (no frame decoding)."""
+# What to do when an episode field the selection reads is missing.
+_FIELD_FIXES = {"checkpoint_id": "subsample by episodes instead", "episode_return": "pass return_bin=None"}
+
+
+def _episode_fields(opened, fields: Sequence[str]) -> dict[str, np.ndarray]:
+  """The given episode fields of every episode of a split, in position order: one pass over the split
+  that decodes one scalar step field and no frames."""
   from rbve.datasets.rlds_reader import iter_episodes
 
-  if field not in opened.builder.info.features:
-    raise DatasetError(f"{opened.name}: has no episode field {field!r}; expected the RLU schema "
-                       f"(episode_id, episode_return, checkpoint_id). Fix: {fix}")
-  out = np.zeros(opened.num_episodes, np.float64)
-  for index, ep in iter_episodes(opened, step_fields=("is_last",), episode_fields=(field,)):
-    out[index] = float(ep[field])
+  for field in fields:
+    if field not in opened.builder.info.features:
+      raise DatasetError(f"{opened.name}: has no episode field {field!r}; expected the RLU schema "
+                         f"(episode_id, episode_return, checkpoint_id). Fix: {_FIELD_FIXES[field]}")
+  out = {field: np.zeros(opened.num_episodes, np.float64) for field in fields}
+  for index, ep in iter_episodes(opened, step_fields=("is_last",), episode_fields=tuple(fields)):
+    for field in fields:
+      out[field][index] = float(ep[field])
   return out
-
-
-def _checkpoint_ids(opened) -> np.ndarray:
-  """checkpoint_id of every episode of a split."""
-  return _episode_field(opened, "checkpoint_id", "subsample by episodes instead").astype(np.int64)
 
 
 def return_bin_selection(returns: Sequence[np.ndarray], pools: Sequence[np.ndarray],
@@ -258,26 +259,30 @@ def plan(source: str | os.PathLike, *, run: int = 1, variant: str = "rlu_atari",
   offsets = tuple(int(x) for x in np.concatenate([[0], np.cumsum(counts)])[:-1])
   chosen: list[int] | None = None
   selections: list[np.ndarray | None] = [None] * len(splits)
-  if by_checkpoint:
-    cfrac = fraction if subsample == "checkpoints" else 1.0
-    if all(s.startswith("checkpoint_") for s in splits):
-      available = [int(s.split("_")[1]) for s in splits]
-      chosen = select_checkpoints(available, fraction=cfrac, checkpoints=checkpoints, seed=seed)
-      keep = [i for i, s in enumerate(splits) if int(s.split("_")[1]) in chosen]
-      splits = [splits[i] for i in keep]
-      offsets = tuple(offsets[i] for i in keep)
-      selections = [None] * len(splits)
-    else:
-      ids = [_checkpoint_ids(first if first.split == s else _open(src, s)) for s in splits]
-      available = sorted(set(np.concatenate(ids).tolist()))
-      chosen = select_checkpoints(available, fraction=cfrac, checkpoints=checkpoints, seed=seed)
-      selections = [np.flatnonzero(np.isin(i, chosen)) for i in ids]
+  cfrac = fraction if subsample == "checkpoints" else 1.0
+  by_split = by_checkpoint and all(s.startswith("checkpoint_") for s in splits)
+  if by_split:  # a checkpoint variant: a checkpoint is a split, chosen without reading
+    available = [int(s.split("_")[1]) for s in splits]
+    chosen = select_checkpoints(available, fraction=cfrac, checkpoints=checkpoints, seed=seed)
+    keep = [i for i, s in enumerate(splits) if int(s.split("_")[1]) in chosen]
+    splits = [splits[i] for i in keep]
+    offsets = tuple(offsets[i] for i in keep)
+    selections = [None] * len(splits)
+  # the episode fields the rest of the selection needs, read in one pass per split
+  needed = (["checkpoint_id"] if by_checkpoint and not by_split else []) + (
+      ["episode_return"] if return_bin is not None else [])
+  fields = [_episode_fields(first if first.split == s else _open(src, s), needed) if needed else {}
+            for s in splits]
+  if by_checkpoint and not by_split:
+    ids = [f["checkpoint_id"].astype(np.int64) for f in fields]
+    available = sorted(set(np.concatenate(ids).tolist()))
+    chosen = select_checkpoints(available, fraction=cfrac, checkpoints=checkpoints, seed=seed)
+    selections = [np.flatnonzero(np.isin(i, chosen)) for i in ids]
   mean_return = None
   if return_bin is not None:
-    returns = [_episode_field(first if first.split == s else _open(src, s), "episode_return",
-                              "pass return_bin=None") for s in splits]
     pools = [np.arange(sizes[s]) if sel is None else sel for s, sel in zip(splits, selections)]
-    selections, mean_return = return_bin_selection(returns, pools, return_bin)
+    selections, mean_return = return_bin_selection([f["episode_return"] for f in fields], pools,
+                                                   return_bin)
   remaining = 1.0 if subsample == "checkpoints" else fraction
   if subsample == "episodes" and remaining < 1.0:
     # a seeded fraction of the episodes of each split (of those kept by a checkpoint choice)
@@ -402,6 +407,18 @@ def stream_rlu_atari(source: str | os.PathLike, batch_size: int, *, run: int = 1
   return stream_parts(parts, batch_size, shuffle_buffer=shuffle_buffer, prefetch=prefetch, seed=seed,
                       repeat=repeat, drop_remainder=drop_remainder, discount=discount, n_step=n_step,
                       frame_stack=frame_stack, fraction=p.fraction, subsample=p.subsample)
+
+
+def observation_spec(source: str | os.PathLike, *, run: int = 1, variant: str = "rlu_atari",
+                     data_dir: str | os.PathLike | None = None, split: str | None = None,
+                     frame_stack: int = 4, **unused: Any):
+  """The observation spec of `stream_rlu_atari` with these arguments, from the dataset's features
+  alone (no episode is read; the selection arguments in `unused` do not change it)."""
+  from rbve.datasets.iterators import stream_spec
+
+  src = resolve_source(source, run=run, variant=variant, data_dir=data_dir)
+  first = _describe(src)[3]
+  return stream_spec(first if split is None else _open(src, split), frame_stack)
 
 
 def ram_bytes_per_transition(frame_stack: int = 4, *, mean_episode_length: float = math.inf,

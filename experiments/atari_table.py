@@ -60,7 +60,6 @@ from rbve.launch import ray_sweep
 LAUNCHERS: tuple[str, ...] = ("local", "ray")
 GAME_SETS: tuple[str, ...] = ("online", "offline", "all")
 VARIANT = "rlu_atari"  # the paper's variant: one 'train' split holding every checkpoint
-SUBSAMPLES: tuple[str, ...] = ("episodes", "checkpoints", "transitions")
 RLU_RUNS: tuple[int, ...] = (1, 2, 3, 4, 5)
 DEFAULT_AGENTS: tuple[str, ...] = ("QRr", "BRr", "CQL", "DDQN")
 
@@ -205,9 +204,10 @@ def make_runs(preset: Preset, *, games: Sequence[str], agents: Sequence[str] | N
   if not 0.0 < fraction <= 1.0:
     raise errors.ConfigError(f"--fraction {fraction}: expected 0 < fraction <= 1 (a percentage p is "
                              f"fraction p/100)")
-  if subsample not in SUBSAMPLES:
-    raise errors.ConfigError(f"--subsample {subsample!r}: expected one of {', '.join(SUBSAMPLES)}")
   from rbve.datasets import rlu_atari
+  if subsample not in rlu_atari.SUBSAMPLE:
+    raise errors.ConfigError(f"--subsample {subsample!r}: expected one of "
+                             f"{', '.join(rlu_atari.SUBSAMPLE)}")
   if variant not in rlu_atari.VARIANTS:
     raise errors.ConfigError(f"--variant {variant!r}: expected one of {', '.join(rlu_atari.VARIANTS)}")
   if return_bin and return_bin not in rlu_atari.RETURN_BINS:
@@ -510,12 +510,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="frame cap per evaluation episode (protocol 108000)")
   parser.add_argument("--checkpoint-every", type=int, default=None,
                       help="updates between checkpoints (paper preset 100000)")
+  from rbve.datasets import rlu_atari
   parser.add_argument("--fraction", type=float, default=1.0,
                       help="share of each dataset kept, counted in --subsample units (default 1)")
-  parser.add_argument("--subsample", choices=SUBSAMPLES, default="episodes",
+  parser.add_argument("--subsample", choices=rlu_atari.SUBSAMPLE, default="episodes",
                       help="what --fraction counts: episodes, 1M-step checkpoints or transitions "
                            "(seeded by the run)")
-  from rbve.datasets import rlu_atari
   parser.add_argument("--variant", default=VARIANT, choices=rlu_atari.VARIANTS,
                       help="RLU dataset layout read under --data-dir (default rlu_atari, as the paper)")
   parser.add_argument("--return-bin", default=None, choices=rlu_atari.RETURN_BINS,

@@ -171,15 +171,13 @@ _STORE_CACHE_MAX_BYTES = 256 * 2**20
 
 
 def _streaming_spec(builder: Any, dataset: str, config: ExperimentConfig, env_spec: Any) -> Any:
-  """The observation spec and action count of a dataset read without loading it (first episodes)."""
+  """The observation spec of a streamed dataset, from its features (nothing is read: the stream
+  itself opens at the first update), and the environment's action count."""
   from rbve.agents import builders
   from rbve.datasets import loaders
 
-  kwargs = builder.load_kwargs(**config.load_kwargs)
-  first = next(loaders.get(config.loader).stream(dataset, 1, shuffle_buffer=1, prefetch=1,
-                                                 repeat=False, drop_remainder=False, **kwargs))
-  obs = np.asarray(first.observation)
-  return builders.EnvironmentSpec(tuple(obs.shape[1:]), obs.dtype, env_spec.num_actions)
+  spec = loaders.get(config.loader).spec(dataset, **builder.load_kwargs(**config.load_kwargs))
+  return builders.EnvironmentSpec(tuple(spec.shape), np.dtype(spec.dtype), env_spec.num_actions)
 
 
 def _open_stream(builder: Any, dataset: str, config: ExperimentConfig, k: int,

@@ -83,7 +83,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--updates-per-call", type=int, default=None,
                       help="learner updates per compiled call (default: chosen to fit the "
                            "cadences)")
-  parser.add_argument("--loader", choices=("rlds", "rlu_atari"), default="rlds",
+  from rbve.datasets import loaders, rlu_atari
+  parser.add_argument("--loader", choices=loaders.LOADERS, default="rlds",
                       help="how --dataset is read: rlds (one split of any RLDS dataset, default) or "
                            "rlu_atari (RL Unplugged Atari: a game's TFDS name or directory, every "
                            "checkpoint split, --checkpoints)")
@@ -97,7 +98,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                            "--loader rlu_atari)")
   parser.add_argument("--checkpoints", type=int, nargs="+", default=None,
                       help="RLU checkpoint ids to train on (--loader rlu_atari)")
-  parser.add_argument("--return-bin", choices=("below_mean", "above_mean"), default=None,
+  parser.add_argument("--return-bin", choices=rlu_atari.RETURN_BINS, default=None,
                       help="train on the episodes whose return is below / above the mean (figure 10; "
                            "--loader rlu_atari)")
   parser.add_argument("--data-seed", type=int, default=None,
