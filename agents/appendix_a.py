@@ -31,7 +31,7 @@ import numpy as np
 
 from rbve.agents import losses
 from rbve.agents.networks import AgentNetworks, NetworkOutput
-from rbve.datasets.types import Transitions
+from rbve.types import Transitions
 
 NUM_ACTIONS = 3
 DEFAULT_BETA = 2.0

@@ -36,7 +36,7 @@ import optax
 from rbve.agents import losses
 from rbve.agents.config import AgentConfig
 from rbve.agents.networks import AgentNetworks, NetworkOutput
-from rbve.datasets.types import Transitions
+from rbve.types import Transitions
 from rbve.errors import ConfigError, NonFiniteLossError
 
 # Loss terms checked for finiteness (those the agent uses appear in its metrics).

@@ -29,7 +29,7 @@ def main() -> None:
   import jax
 
   from rbve.agents import builders
-  from rbve.experiments import environments
+  from rbve import environments
 
   factory = environments.environment_factory(f"atari/{args.game}", max_frames=args.max_frames)
   builder = builders.builder_for(args.agent, atari=True)

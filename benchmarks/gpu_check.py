@@ -78,7 +78,8 @@ def _has_tfds() -> bool:
 
 def make_store(game: str, episodes: int, max_frames: int, seed: int, use_tfds: bool, workdir: Path):
   """(TransitionStore, facts) of `episodes` random-policy episodes of `game`."""
-  from rbve.datasets import atari_envs, atari_generation as gen, rlu_atari
+  from rbve.datasets import atari_generation as gen, rlu_atari
+  from rbve.environments import atari_envs
 
   facts: dict[str, Any] = {"game": game, "episodes": episodes, "max_frames": max_frames}
   t0 = time.perf_counter()
@@ -145,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
   import jax
 
   from rbve.agents import builders
-  from rbve.datasets import atari_envs, device_store
+  from rbve.datasets import device_store
+  from rbve.environments import atari_envs
 
   summary: dict[str, Any] = {"jax": jax.__version__, "backend": jax.default_backend(),
                              "devices": [str(d) for d in jax.devices()], "tiny": args.tiny}

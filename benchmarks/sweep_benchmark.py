@@ -22,7 +22,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from rbve.experiments import bsuite_study, sweeps
+from rbve.experiments import sweeps
+from rbve.studies import bsuite_study
 from rbve.experiments.sweeps import RunSpec
 
 
@@ -77,7 +78,7 @@ def eval_step_cost(method: str, task: str, episodes: int = 3) -> float:
   """Seconds per environment step of the evaluator actor (jitted greedy policy, untrained)."""
   import jax
   from rbve.agents import builders
-  from rbve.experiments import environments
+  from rbve import environments
 
   builder = builders.builder_for(method)
   factory = environments.environment_factory(task)

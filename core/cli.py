@@ -14,17 +14,17 @@ from rbve import errors
 
 # (command words) -> (module, one-line help)
 COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
-    ("demo",): ("rbve.experiments.demo", "main job: train the paper's agents on the default bsuite dataset"),
-    ("train",): ("rbve.experiments.train_cli", "train one agent on an RLDS dataset"),
+    ("demo",): ("rbve.studies.demo", "main job: train the paper's agents on the default bsuite dataset"),
+    ("train",): ("rbve.commands.train", "train one agent on an RLDS dataset"),
     ("dataset", "stats"): ("rbve.datasets.stats", "print table-2 statistics of an RLDS dataset"),
-    ("dataset", "bsuite"): ("rbve.datasets.bsuite_cli", "generate one bsuite dataset (appendix C.1)"),
-    ("dataset", "bsuite-grid"): ("rbve.datasets.bsuite_cli_grid", "generate the whole bsuite grid, resumable"),
-    ("dataset", "atari"): ("rbve.datasets.atari_cli", "play ALE and write an RLDS dataset of the RLU schema"),
-    ("experiment", "bsuite"): ("rbve.experiments.bsuite_study", "the paper's bsuite study (appendix D.1)"),
-    ("experiment", "analysis"): ("rbve.experiments.analyses", "the paper's analyses (appendix A, figs 6, 8, 11, 12)"),
-    ("experiment", "memory-coverage"): ("rbve.experiments.memory_coverage",
+    ("dataset", "bsuite"): ("rbve.commands.dataset_bsuite", "generate one bsuite dataset (appendix C.1)"),
+    ("dataset", "bsuite-grid"): ("rbve.commands.dataset_bsuite_grid", "generate the whole bsuite grid, resumable"),
+    ("dataset", "atari"): ("rbve.commands.dataset_atari", "play ALE and write an RLDS dataset of the RLU schema"),
+    ("experiment", "bsuite"): ("rbve.studies.bsuite_study", "the paper's bsuite study (appendix D.1)"),
+    ("experiment", "analysis"): ("rbve.studies.analyses", "the paper's analyses (appendix A, figs 6, 8, 11, 12)"),
+    ("experiment", "memory-coverage"): ("rbve.studies.memory_coverage",
                                         "coverage study (fig. 8) on the partially observable memory testbed"),
-    ("experiment", "atari"): ("rbve.experiments.atari_table", "the RL Unplugged Atari table"),
+    ("experiment", "atari"): ("rbve.studies.atari_table", "the RL Unplugged Atari table"),
     ("evaluator",): ("rbve.launch.evaluator", "evaluate a learner's checkpoints as they appear"),
 }
 

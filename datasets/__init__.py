@@ -10,7 +10,7 @@ from rbve.datasets.rlds_writer import episode_from_steps, read_metadata, write_r
 from rbve.datasets.stats import dataset_stats
 from rbve.datasets.store import ObservationSpec, TransitionStore, load_store, load_transitions
 from rbve.datasets.transforms import build_transitions, episode_returns
-from rbve.datasets.types import Transitions
+from rbve.types import Transitions
 
 __all__ = [
     "DeviceIterator", "DeviceStore", "Episodes", "ObservationSpec", "ShuffleBufferIterator",

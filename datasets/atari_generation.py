@@ -1,7 +1,7 @@
 """Local Atari datasets of the RL Unplugged schema, played on ALE with the RLU protocol.
 
 A behaviour policy (uniform random, or a trained agent's greedy policy played epsilon-greedily) plays the
-evaluation environment of rbve.datasets.atari_envs; each step logs the newest single 84x84x1 frame (not the
+evaluation environment of rbve.environments.atari_envs; each step logs the newest single 84x84x1 frame (not the
 stack, as RLU does) and the dataset is written with rbve.datasets.write_rlds in the exact RLU schema:
 
   steps:   observation uint8 (84, 84, 1) PNG, action int64, reward float32 = clip(r, -1, 1),
@@ -32,7 +32,7 @@ from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from rbve.datasets import atari_envs
+from rbve.environments import atari_envs
 from rbve.datasets import rlds_writer
 from rbve.errors import ConfigError, DatasetError
 

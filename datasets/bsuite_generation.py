@@ -1,7 +1,7 @@
 """The bsuite datasets of appendix C.1: an online DQN's whole training experience, as RLDS.
 
 A DQN (rbve.datasets.online_dqn) learns from scratch in the bsuite task made stochastic with action
-noise epsilon (rbve.datasets.bsuite_envs). Every step of every training episode is logged; a seeded
+noise epsilon (rbve.environments.bsuite_envs). Every step of every training episode is logged; a seeded
 uniform `fraction` of the episodes is kept and written as an RLDS dataset (TFDS, split 'train') with
   steps:    observation [d] float32, action (the EXECUTED action) int64, reward float32,
             discount float32, is_first / is_last / is_terminal bool,
@@ -24,7 +24,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from rbve.datasets import bsuite_envs
+from rbve.environments import bsuite_envs
 from rbve.datasets import online_dqn
 from rbve.datasets import rlds_writer
 from rbve.errors import ConfigError, DatasetError

@@ -19,7 +19,7 @@ from rbve.datasets import transforms
 from rbve.datasets.rlds_reader import (Episodes, check_features, episode_dataset, open_source,
                                        select_episodes, tf_module, validate_episodes)
 from rbve.datasets.store import ObservationSpec, TransitionStore, canonical_dtype, stack_frames, stacked_shape
-from rbve.datasets.types import Transitions, transition_dtypes
+from rbve.types import Transitions, transition_dtypes
 from rbve.errors import ConfigError, DatasetError, RbveError
 
 

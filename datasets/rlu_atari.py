@@ -26,7 +26,7 @@ from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
-from rbve.datasets import atari_envs
+from rbve.environments import atari_envs
 from rbve.errors import ConfigError, DatasetError
 
 VARIANTS: tuple[str, ...] = ("rlu_atari", "rlu_atari_checkpoints", "rlu_atari_checkpoints_ordered")

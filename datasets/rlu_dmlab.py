@@ -16,7 +16,7 @@ flipped here; 1.0.0 lacks is_last and is refused).
 Schema (per step): observation {pixels uint8 [72, 96, 3] (PNG), last_action int64, last_reward
 float32}, action int64, reward float32, discount float32, is_first / is_last / is_terminal; per
 episode: episode_id int64, episode_return float32. Actions index the 15-action R2D2 set
-(rbve.agents.dmlab_env.ACTION_SET). Episodes end by time limit: is_terminal is False and discounts are
+(rbve.environments.dmlab_env.ACTION_SET). Episodes end by time limit: is_terminal is False and discounts are
 1, so every backup bootstraps from the final observation.
 
 The loader opens `<data_dir>/<name>/<config>/<version>` directly when it exists (a local copy of

@@ -17,7 +17,7 @@ import numpy as np
 
 from rbve.datasets import transforms
 from rbve.datasets.rlds_reader import REQUIRED_STEP_FIELDS, Episodes, read_episodes
-from rbve.datasets.types import Transitions
+from rbve.types import Transitions
 from rbve.errors import DatasetError
 
 

@@ -39,7 +39,7 @@ import numpy as np
 
 from rbve.errors import ConfigError
 from rbve.experiments import checkpointing
-from rbve.experiments import environments
+from rbve import environments
 from rbve.experiments.config import ExperimentConfig
 from rbve.experiments.logging import ExperimentLogger, ProgressBar
 

@@ -161,7 +161,8 @@ def checkpoint_evaluate_fn(spec: dict[str, Any]) -> EvaluateFn:
   those run_experiment's in-process evaluation at that step gives.
   """
   from rbve.agents import builders
-  from rbve.experiments import checkpointing, environments
+  from rbve.experiments import checkpointing
+  from rbve import environments
   from rbve.experiments import run as run_lib
   import jax
 

@@ -319,7 +319,7 @@ def run_seeds_vmapped(configs: Sequence[Any]) -> list[SeedResult]:
   import numpy as np
   from rbve.agents import builders
   from rbve.agents.learning import default_updates_per_call
-  from rbve.experiments import environments
+  from rbve import environments
   from rbve.experiments import run as run_lib
   from rbve.experiments.logging import CsvLogger
 

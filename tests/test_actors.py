@@ -10,7 +10,7 @@ import pytest
 from dm_env import specs
 
 from rbve.agents import actors
-from rbve.datasets import bsuite_envs
+from rbve.environments import bsuite_envs
 
 GAMMA = 0.99
 ROWS, COLUMNS = 10, 5

@@ -7,7 +7,8 @@ import argparse
 import pytest
 
 from rbve import errors
-from rbve.experiments import analyses, tables
+from rbve.studies import analyses
+from rbve.studies import tables
 
 
 @pytest.fixture(scope="module")

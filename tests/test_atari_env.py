@@ -12,7 +12,7 @@ import pytest
 
 ale_py = pytest.importorskip("ale_py")
 
-from rbve.datasets import atari_envs as ae  # noqa: E402
+from rbve.environments import atari_envs as ae  # noqa: E402
 from rbve.errors import ConfigError  # noqa: E402
 
 REFERENCE = Path(__file__).resolve().parents[1] / "core" / "data" / "rlu_atari_reference_scores.json"

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from rbve.errors import ConfigError
-from rbve.experiments import atari_scores as s
+from rbve.studies import atari_scores as s
 
 
 def test_reference_data_is_shipped():

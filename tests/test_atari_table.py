@@ -12,8 +12,8 @@ import pytest
 import rbve.agents  # noqa: F401  # before TensorFlow (dataset generation imports it)
 from rbve import cli
 from rbve.errors import ConfigError, DatasetError
-from rbve.experiments import atari_scores
-from rbve.experiments import atari_table
+from rbve.studies import atari_scores
+from rbve.studies import atari_table
 from rbve.experiments import run as run_lib
 
 

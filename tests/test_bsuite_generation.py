@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from rbve import cli
-from rbve.datasets import bsuite_envs, bsuite_generation, online_dqn
+from rbve.datasets import bsuite_generation, online_dqn
+from rbve.environments import bsuite_envs
 from rbve.datasets.rlds_writer import METADATA_FILE, read_metadata
 from rbve.errors import ConfigError, DatasetError
 
@@ -230,7 +231,7 @@ def test_generation_is_deterministic(tmp_path):
 
 
 def test_grid_is_resumable(tmp_path, capsys):
-  from rbve.datasets import bsuite_cli_grid
+  from rbve.commands import dataset_bsuite_grid as bsuite_cli_grid
 
   root = tmp_path / "grid"
   base = ["dataset", "bsuite-grid", "--out", str(root), "--tasks", "catch", "--seeds", "0",

@@ -15,7 +15,8 @@ import pytest
 
 import rbve.agents  # noqa: F401  # rlax (via distrax/tfp) must load before TensorFlow; see notes
 from rbve import cli
-from rbve.experiments import checkpointing, train_cli
+from rbve.experiments import checkpointing
+from rbve.commands import train as train_cli
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 import helpers_rlds  # noqa: E402
 
 from rbve.datasets import device_store, load_store, load_transitions, streaming_iterator  # noqa: E402
-from rbve.datasets.types import Transitions  # noqa: E402
+from rbve.types import Transitions  # noqa: E402
 from rbve.errors import ConfigError, DatasetError  # noqa: E402
 
 

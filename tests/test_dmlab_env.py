@@ -6,7 +6,7 @@ import types
 import numpy as np
 import pytest
 
-from rbve.agents import dmlab_env as E
+from rbve.environments import dmlab_env as E
 from rbve.errors import ConfigError
 
 

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from rbve.experiments import sweeps, tables
+from rbve.experiments import sweeps
+from rbve.studies import tables
 from rbve.launch import evaluator as evaluator_lib
 from rbve.launch import local
 
@@ -268,7 +269,7 @@ def _tiny_specs(methods=("DDQN", "BR")):
 
 @pytest.fixture(scope="module")
 def data_root(tmp_path_factory):
-  from rbve.experiments import bsuite_study
+  from rbve.studies import bsuite_study
   root = tmp_path_factory.mktemp("data")
   bsuite_study.prepare_datasets(_tiny_specs(), launcher="local", data_root=str(root),
                                 progress=False)
@@ -277,7 +278,7 @@ def data_root(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def local_study(tmp_path_factory, data_root):
-  from rbve.experiments import bsuite_study
+  from rbve.studies import bsuite_study
   out = tmp_path_factory.mktemp("local")
   res = bsuite_study.run_study(_tiny_specs(), out, launcher="local", data_root=data_root,
                                progress=False)
@@ -305,7 +306,7 @@ def test_tiny_local_sweep_writes_the_protocol_csv_table_and_figure(local_study):
 
 
 def test_vmapped_seeds_reproduce_the_sequential_runs(tmp_path, data_root, local_study):
-  from rbve.experiments import bsuite_study
+  from rbve.studies import bsuite_study
   out, _ = local_study
   specs = _tiny_specs(("DDQN",))
   res = bsuite_study.run_study(specs, tmp_path, launcher="local", data_root=data_root,
@@ -321,7 +322,7 @@ def test_vmapped_seeds_reproduce_the_sequential_runs(tmp_path, data_root, local_
 
 def test_learner_and_evaluator_processes_match_the_in_process_evaluation(tmp_path, data_root,
                                                                          local_study):
-  from rbve.experiments import bsuite_study
+  from rbve.studies import bsuite_study
   out, _ = local_study
   spec = _tiny_specs(("DDQN",))[0]
   res = bsuite_study.run_study([spec], tmp_path, launcher="processes", data_root=data_root,
@@ -345,7 +346,7 @@ def test_learner_and_evaluator_processes_match_the_in_process_evaluation(tmp_pat
 
 def test_tiny_ray_sweep_with_two_cpus_matches_the_local_sweep(tmp_path, data_root, local_study,
                                                               local_ray):
-  from rbve.experiments import bsuite_study
+  from rbve.studies import bsuite_study
   out, _ = local_study
   specs = _tiny_specs(("BR",))
   res = bsuite_study.run_study(specs, tmp_path, launcher="ray", num_cpus=2, data_root=data_root,

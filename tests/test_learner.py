@@ -13,7 +13,7 @@ from rbve.agents import losses
 from rbve.agents.builders import AgentBuilder, EnvironmentSpec, builder_for, stacked_batches
 from rbve.agents.config import AGENTS, AgentConfig, agent_config, atari_config
 from rbve.agents.learning import default_updates_per_call
-from rbve.datasets.types import Transitions
+from rbve.types import Transitions
 from rbve.errors import ConfigError, NonFiniteLossError
 
 OBS_DIM, NUM_ACTIONS, SIZE = 4, 3, 40

@@ -2,7 +2,7 @@
 
 import argparse
 
-from rbve.experiments import memory_coverage
+from rbve.studies import memory_coverage
 
 
 def test_study_writes_runs_curves_and_figure_and_resumes(tmp_path):

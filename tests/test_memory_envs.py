@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from rbve.datasets import memory_envs as M
+from rbve.datasets import memory_generation as G
+from rbve.environments import memory_envs as M
 from rbve.datasets import sequences as S
 from rbve.datasets.rlds_writer import read_metadata
 from rbve.errors import ConfigError, DatasetError
@@ -29,9 +30,9 @@ def test_environment_hides_the_context_until_the_decision():
 
 
 def test_scripted_policy_is_optimal_and_epsilon_sets_the_noise():
-  perfect = [float(e["episode_return"]) for e in M.run_episodes(40, epsilon=0.0, seed=1, memory_length=5)]
+  perfect = [float(e["episode_return"]) for e in G.run_episodes(40, epsilon=0.0, seed=1, memory_length=5)]
   assert perfect == [1.0] * 40
-  eps = list(M.run_episodes(400, epsilon=0.25, seed=1, memory_length=5))
+  eps = list(G.run_episodes(400, epsilon=0.25, seed=1, memory_length=5))
   # The decision is replaced w.p. 0.25 and then wrong half the time: E[return] = 1 - 2 * 0.125.
   assert np.mean([float(e["episode_return"]) for e in eps]) == pytest.approx(0.75, abs=0.08)
   steps = np.concatenate([e["steps"]["action"][:-1] != e["steps"]["policy_action"][:-1] for e in eps])
@@ -39,21 +40,21 @@ def test_scripted_policy_is_optimal_and_epsilon_sets_the_noise():
   ep = eps[0]["steps"]
   assert len(ep["action"]) == 5 + 2 and ep["is_terminal"][-1] and ep["discount"][-2] == 0.0
   # epsilon = 0: the intermediate actions are all 0, only the decision depends on the context.
-  zero = next(M.run_episodes(1, epsilon=0.0, seed=3, memory_length=5))["steps"]
+  zero = next(G.run_episodes(1, epsilon=0.0, seed=3, memory_length=5))["steps"]
   assert list(zero["action"][:5]) == [0] * 5
   with pytest.raises(ConfigError):
     M.make_environment(memory_length=1)
   with pytest.raises(ConfigError):
-    next(M.run_episodes(1, epsilon=1.5, seed=0))
+    next(G.run_episodes(1, epsilon=1.5, seed=0))
 
 
 def test_generated_dataset_round_trips_into_sequences(tmp_path):
-  path = M.generate_dataset(tmp_path / "mem", epsilon=0.1, seed=2, episodes=12, memory_length=4)
+  path = G.generate_dataset(tmp_path / "mem", epsilon=0.1, seed=2, episodes=12, memory_length=4)
   meta = read_metadata(path)
   assert meta["task"] == "memory_chain" and meta["epsilon"] == 0.1 and meta["num_actions"] == 2
   assert meta["episodes"] == 12 and meta["memory_length"] == 4
   store = S.load_sequences(str(path), n_step=5, discount=0.99)
-  expected = list(M.run_episodes(12, epsilon=0.1, seed=2, memory_length=4))  # same seed, same episodes
+  expected = list(G.run_episodes(12, epsilon=0.1, seed=2, memory_length=4))  # same seed, same episodes
   b = store.materialize()
   assert len(store) == 12 and store.sequence_length == 6 and store.num_actions == 2
   for i, ep in enumerate(expected):
@@ -68,7 +69,7 @@ def test_generated_dataset_round_trips_into_sequences(tmp_path):
   batch = next(stream)
   assert batch.observation.shape == (3, 6, 3) and batch.mask.sum() == 3 * 5
   with pytest.raises(DatasetError, match="already exists"):
-    M.generate_dataset(path, epsilon=0.1, seed=2, episodes=12, memory_length=4)
-  cached = M.ensure_dataset(0.1, 2, episodes=12, memory_length=4, root=tmp_path / "cache")
+    G.generate_dataset(path, epsilon=0.1, seed=2, episodes=12, memory_length=4)
+  cached = G.ensure_dataset(0.1, 2, episodes=12, memory_length=4, root=tmp_path / "cache")
   assert cached.name == "seed2" and read_metadata(cached)["mean_return"] == meta["mean_return"]
-  assert M.ensure_dataset(0.1, 2, episodes=12, memory_length=4, root=tmp_path / "cache") == cached
+  assert G.ensure_dataset(0.1, 2, episodes=12, memory_length=4, root=tmp_path / "cache") == cached

@@ -6,7 +6,8 @@ import pytest
 
 from rbve.agents import recurrent_agents as RA
 from rbve.agents import recurrent_networks as RN
-from rbve.datasets import memory_envs as M
+from rbve.datasets import memory_generation as G
+from rbve.environments import memory_envs as M
 from rbve.datasets import sequences as S
 from rbve.errors import ConfigError
 
@@ -15,7 +16,7 @@ MEMORY = 3
 
 @pytest.fixture(scope="module")
 def memory_data():
-  episodes = list(M.run_episodes(200, epsilon=0.25, seed=0, memory_length=MEMORY))
+  episodes = list(G.run_episodes(200, epsilon=0.25, seed=0, memory_length=MEMORY))
   return episodes, S.load_sequences(episodes, n_step=5, discount=0.99)
 
 

@@ -18,7 +18,7 @@ import pytest
 from rbve.agents import actors
 from rbve.errors import ConfigError
 from rbve.experiments import checkpointing
-from rbve.experiments import environments
+from rbve import environments
 from rbve.experiments import logging as exp_logging
 from rbve.experiments.config import ExperimentConfig
 from rbve.experiments.run import choose_updates_per_call, final_score, run_experiment
@@ -169,7 +169,8 @@ def tracking_action(observation: np.ndarray) -> int:
 
 def write_catch_dataset(path, episodes: int, epsilon: float, seed: int):
   """Plays real bsuite catch with an epsilon-noisy ball-tracking behaviour and writes it as RLDS."""
-  from rbve.datasets import bsuite_envs, write_rlds
+  from rbve.datasets import write_rlds
+  from rbve.environments import bsuite_envs
   from rbve.datasets.rlds_writer import episode_from_steps
 
   env = bsuite_envs.make_environment("catch", seed=seed)

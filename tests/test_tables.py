@@ -8,7 +8,9 @@ import math
 import pytest
 
 from rbve import errors
-from rbve.experiments import figures, sweeps, tables
+from rbve.experiments import sweeps
+from rbve.studies import figures
+from rbve.studies import tables
 
 # method, setting, task, epsilon, seed, score
 _FIXTURE = [

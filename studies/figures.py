@@ -14,7 +14,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from rbve.experiments import tables  # noqa: E402
+from rbve.studies import tables  # noqa: E402
 
 Series = Mapping[str, tuple[Sequence[float], Sequence[float], Sequence[float] | None]]
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from rbve.datasets import bsuite_envs
+from rbve.environments import bsuite_envs
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

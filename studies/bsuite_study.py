@@ -222,7 +222,8 @@ def _dataset_ready(key: tuple, data_root: str | None) -> bool:
 
 def write_outputs(out: Path, *, select: str = "cell", method_order: Sequence[str] = sweeps.METHODS,
                   prefix: str = "score_vs_epsilon") -> tuple[Path | None, list[Path]]:
-  from rbve.experiments import figures, tables
+  from rbve.studies import figures
+  from rbve.studies import tables
   csv_path = out / "runs.csv"
   if not csv_path.exists():
     return None, []

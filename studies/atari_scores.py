@@ -36,7 +36,7 @@ def reference_data() -> dict[str, Any]:
 
 def game_key(game: str) -> str:
   """Snake-case key of the reference JSON for any spelling of an RLU game ('MsPacman' -> 'ms_pacman')."""
-  from rbve.datasets.atari_envs import canonical_game, snake_case
+  from rbve.environments.atari_envs import canonical_game, snake_case
 
   return snake_case(canonical_game(game))
 

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from rbve.datasets import bsuite_envs
+from rbve.environments import bsuite_envs
 
 DEFAULT_EPSILONS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)
 DEFAULT_SEEDS = (0, 1, 2, 3, 4)

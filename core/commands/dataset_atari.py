@@ -51,7 +51,7 @@ def _policy(args: argparse.Namespace, num_actions: int):
 
 
 def run(args: argparse.Namespace) -> int:
-  from rbve.datasets import atari_envs
+  from rbve.environments import atari_envs
   from rbve.datasets import atari_generation as gen
   from rbve.datasets.rlds_writer import read_metadata
 

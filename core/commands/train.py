@@ -12,40 +12,12 @@ numbers an uninterrupted run gives.
 from __future__ import annotations
 
 import argparse
-import ast
 from typing import Any
 
 from rbve.errors import ConfigError
+from rbve.overrides import parse_overrides
 
 DEFAULT_DATASET = "default"
-
-
-def parse_value(text: str) -> Any:
-  """'0.1' -> 0.1, '(64, 64)' -> (64, 64), 'true' -> True, 'none' -> None, 'huber' -> 'huber'."""
-  lowered = text.strip().lower()
-  if lowered in ("true", "false"):
-    return lowered == "true"
-  if lowered in ("none", "null"):
-    return None
-  try:
-    return ast.literal_eval(text)
-  except (ValueError, SyntaxError):
-    return text
-
-
-def parse_overrides(items: list[str] | None) -> dict[str, Any]:
-  """['ranking_coef=0.1', ...] -> {'ranking_coef': 0.1, ...}."""
-  out: dict[str, Any] = {}
-  for item in items or []:
-    if "=" not in item:
-      raise ConfigError(f"--set {item!r}: expected FIELD=VALUE (an AgentConfig field, e.g. "
-                        f"--set ranking_coef=0.1)")
-    key, value = item.split("=", 1)
-    key = key.strip().replace("-", "_")
-    if not key:
-      raise ConfigError(f"--set {item!r}: the field name is empty")
-    out[key] = parse_value(value)
-  return out
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

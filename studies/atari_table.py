@@ -155,7 +155,7 @@ class AtariRun:
 def select_games(games: Sequence[str] | None, game_set: str | None) -> list[str]:
   """CamelCase RLU games: the named ones (any spelling, order kept), or a set ('online': the 9
   tuning games, 'offline': the other 37, 'all': 46)."""
-  from rbve.datasets import atari_envs
+  from rbve.environments import atari_envs
   if games and game_set:
     raise errors.ConfigError("pass either --games or --game-set, not both")
   if games:
@@ -264,7 +264,7 @@ def environment_factory(game: str, max_frames: int) -> Callable[[int], Any]:
 
   Cached, so runs of one process share one factory and run_experiment reuses compiled programs.
   """
-  from rbve.experiments import environments
+  from rbve import environments
   return environments.environment_factory(f"atari/{game}", max_frames=int(max_frames))
 
 
@@ -306,7 +306,7 @@ def train_and_evaluate(spec: AtariRun, run_dir: Path, *, data_dir: str, checkpoi
   """Trains one run (resuming from its checkpoint), evaluates the final snapshot; returns the
   metrics of its CSV row (score: the raw evaluation score)."""
   import rbve.agents  # noqa: F401  # before TensorFlow (rlax -> distrax -> tfp)
-  from rbve.experiments import atari_scores
+  from rbve.studies import atari_scores
   from rbve.experiments import run as run_lib
   run_dir = Path(run_dir)
   dataset, load_kwargs = dataset_source(data_dir, spec.game, spec.run, spec.variant)
@@ -372,7 +372,7 @@ def agent_scores(rows: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, list[
 
 def write_outputs(out: Path, specs: Sequence[AtariRun], *, reps: int = 2000) -> dict[str, Any]:
   """Tables and summary.json from the runs.csv rows of `specs` (other rows of the CSV are left out)."""
-  from rbve.experiments import atari_scores
+  from rbve.studies import atari_scores
   from rbve.launch import local
   ids = {s.run_id for s in specs}
   rows = [r for r in local.ResultsStore(out).rows() if r["run_id"] in ids]
@@ -533,7 +533,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def specs_from_args(args: argparse.Namespace) -> tuple[Preset, list[AtariRun]]:
-  from rbve.experiments.train_cli import parse_overrides
+  from rbve.overrides import parse_overrides
   preset = PRESETS[args.preset]
   game_list = args.games or (None if args.game_set else list(preset.games) or None)
   games = select_games(game_list, None if game_list else (args.game_set or "all"))

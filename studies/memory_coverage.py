@@ -1,4 +1,4 @@
-"""The coverage study of the paper's figure 8, on the memory-chain testbed (rbve.datasets.memory_envs).
+"""The coverage study of the paper's figure 8, on the memory-chain testbed (rbve.environments.memory_envs).
 
   rbve experiment memory-coverage --out DIR [--agents BC R2D2 CQL B BR] [--epsilons 0 0.01 0.1 0.25]
       [--seeds 0 1 2] [--memory-length 10] [--episodes 1000] [--updates 2000] [--eval-every 500]
@@ -66,14 +66,15 @@ def run_study(out: str | Path, *, agents: Sequence[str] = DEFAULTS["agents"],
               batch_size: int = DEFAULTS["batch_size"], hidden: int = DEFAULTS["hidden"],
               discount: float = DEFAULTS["discount"], data_root: str | None = None) -> dict[str, Path]:
   """Runs the study (see the module docstring); returns the paths it wrote."""
-  import rbve.agents  # noqa: F401  (before TensorFlow, see rbve.experiments.bsuite_study)
+  import rbve.agents  # noqa: F401  (before TensorFlow, see rbve.studies.bsuite_study)
   import jax
 
   from rbve.agents import recurrent_agents as ra
   from rbve.agents import recurrent_networks as rn
-  from rbve.datasets import memory_envs, sequences
+  from rbve.datasets import memory_generation, sequences
+  from rbve.environments import memory_envs
   from rbve.errors import ConfigError
-  from rbve.experiments.figures import line_figure
+  from rbve.studies.figures import line_figure
   from rbve.experiments.logging import CsvLogger
 
   for name in agents:
@@ -97,7 +98,7 @@ def run_study(out: str | Path, *, agents: Sequence[str] = DEFAULTS["agents"],
 
   def store_for(epsilon: float, seed: int):
     if (epsilon, seed) not in stores:
-      path = memory_envs.ensure_dataset(epsilon, seed, episodes=episodes, memory_length=memory_length,
+      path = memory_generation.ensure_dataset(epsilon, seed, episodes=episodes, memory_length=memory_length,
                                         root=data_root)
       stores[(epsilon, seed)] = sequences.device_sequence_store(
           sequences.load_sequences(str(path), n_step=5, discount=discount))

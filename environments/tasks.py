@@ -3,7 +3,7 @@
   'catch' | 'cartpole' | 'mountain_car'  bsuite '/0' settings without action noise (epsilon = 0,
                                          the paper's noise-free evaluation environment)
   'atari/<Game>' (e.g. 'atari/Pong')    the RL Unplugged evaluation protocol
-                                         (rbve.datasets.atari_envs)
+                                         (rbve.environments.atari_envs)
 
 `environment_factory(task)` returns a callable seed -> dm_env.Environment, which is what the
 evaluator actor takes so that every evaluation builds a freshly seeded environment.
@@ -15,6 +15,7 @@ from typing import Any, Callable
 
 import dm_env
 
+from rbve.environments import bsuite_envs
 from rbve.errors import ConfigError
 
 ATARI_PREFIX = "atari/"
@@ -22,7 +23,6 @@ EnvironmentFactory = Callable[[int], dm_env.Environment]
 
 
 def bsuite_tasks() -> tuple[str, ...]:
-  from rbve.datasets import bsuite_envs
   return tuple(bsuite_envs.TASKS)
 
 
@@ -30,8 +30,8 @@ def environment_factory(task: str, **kwargs: Any) -> EnvironmentFactory:
   """seed -> evaluation environment of `task`; kwargs go to the environment constructor."""
   if task.startswith(ATARI_PREFIX):
     game = task[len(ATARI_PREFIX):]
-    try:
-      from rbve.datasets import atari_envs
+    try:  # ale-py, the Atari emulator, is the optional `atari` extra
+      from rbve.environments import atari_envs
     except ImportError as e:  # ale-py is the optional `atari` extra
       raise ConfigError(f"task {task!r} needs the Atari extra: pip install 'rbve[atari]' ({e})"
                         ) from e
@@ -41,7 +41,6 @@ def environment_factory(task: str, **kwargs: Any) -> EnvironmentFactory:
   if task not in tasks:
     raise ConfigError(f"unknown task {task!r}: expected a bsuite task ({', '.join(tasks)}) or "
                       f"'{ATARI_PREFIX}<Game>' (e.g. {ATARI_PREFIX}Pong)")
-  from rbve.datasets import bsuite_envs
   epsilon = float(kwargs.pop("epsilon", 0.0))
   if kwargs:
     raise ConfigError(f"bsuite task {task!r} takes no options besides epsilon, got "

@@ -57,7 +57,7 @@ def parse_agents(text: str) -> list[str]:
 def random_baseline(task: str, seed: int, steps: Sequence[int], episodes: int) -> dict[str, Any]:
   """A uniformly random policy evaluated with the same seeds as the agents' scored evaluations."""
   from rbve.agents.actors import EvaluatorActor, random_policy
-  from rbve.experiments import environments
+  from rbve import environments
   from rbve.experiments.run import evaluation_seed
 
   factory = environments.environment_factory(task)
