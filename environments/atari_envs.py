@@ -69,9 +69,7 @@ def rom_id(name: str) -> str:
 
 
 def rom_path(name: str) -> str:
-  import ale_py.roms
-
-  path = ale_py.roms.get_rom_path(rom_id(name))
+  path = _import_ale().roms.get_rom_path(rom_id(name))
   if path is None:
     raise ConfigError(f"ale-py has no ROM {rom_id(name)!r} for game {name!r}; "
                       f"install ale-py>=0.9 (it bundles the ROMs)")
@@ -102,9 +100,18 @@ class AtariConfig:
     return self.max_frames // self.frame_skip
 
 
-def _new_ale(game: str, seed: int, sticky: float):
-  import ale_py
+def _import_ale():
+  """ale_py, the Atari emulator: the optional `atari` extra, imported when a game is played."""
+  try:
+    import ale_py
+    import ale_py.roms
+  except ImportError as e:
+    raise ConfigError(f"Atari games need the Atari extra: pip install 'rbve[atari]' ({e})") from e
+  return ale_py
 
+
+def _new_ale(game: str, seed: int, sticky: float):
+  ale_py = _import_ale()
   ale_py.ALEInterface.setLoggerMode(ale_py.LoggerMode.Error)
   ale = ale_py.ALEInterface()
   ale.setInt("random_seed", int(seed) % (2**31 - 1))

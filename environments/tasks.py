@@ -17,6 +17,7 @@ import dm_env
 
 from rbve.environments import bsuite_envs
 from rbve.errors import ConfigError
+from rbve.environments import atari_envs
 
 ATARI_PREFIX = "atari/"
 EnvironmentFactory = Callable[[int], dm_env.Environment]
@@ -30,11 +31,6 @@ def environment_factory(task: str, **kwargs: Any) -> EnvironmentFactory:
   """seed -> evaluation environment of `task`; kwargs go to the environment constructor."""
   if task.startswith(ATARI_PREFIX):
     game = task[len(ATARI_PREFIX):]
-    try:  # ale-py, the Atari emulator, is the optional `atari` extra
-      from rbve.environments import atari_envs
-    except ImportError as e:  # ale-py is the optional `atari` extra
-      raise ConfigError(f"task {task!r} needs the Atari extra: pip install 'rbve[atari]' ({e})"
-                        ) from e
     game = atari_envs.canonical_game(game)
     return lambda seed: atari_envs.make_environment(game, seed=seed, **kwargs)
   tasks = bsuite_tasks()

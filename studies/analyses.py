@@ -27,6 +27,14 @@ from rbve import errors
 from rbve.launch import ray_sweep
 from rbve.experiments import sweeps
 from rbve.experiments.sweeps import RunSpec
+from rbve.studies import figures
+from rbve.studies import tables
+from rbve.agents import appendix_a
+from rbve.agents.networks import AgentNetworks, NetworkOutput
+from rbve.agents import config as agent_config_lib
+from rbve.agents.learning import Learner
+from rbve.studies.bsuite_study import import_agents_first
+from rbve.studies import bsuite_study
 
 ANALYSES = ("appendix_a", "fraction", "ranking", "coverage")
 FRACTIONS = (1.0, 0.5, 0.1, 0.01)
@@ -140,8 +148,6 @@ def _series(points: Sequence[dict[str, Any]], x: str, metric: str, by: str = "me
 
 
 def summarise_fraction(rows: Sequence[dict[str, Any]], out_dir: Path) -> tuple[Path, Path]:
-  from rbve.studies import figures
-  from rbve.studies import tables
   points = tables.aggregate(rows, ("method", "load_fraction"), ("overestimation_error", "score"))
   csv_path = tables.write_csv(out_dir / "fraction.csv", points)
   fig = figures.panels_figure(
@@ -154,8 +160,6 @@ def summarise_fraction(rows: Sequence[dict[str, Any]], out_dir: Path) -> tuple[P
 
 
 def summarise_ranking(rows: Sequence[dict[str, Any]], out_dir: Path) -> tuple[Path, Path]:
-  from rbve.studies import figures
-  from rbve.studies import tables
   points = tables.aggregate(rows, ("method", "coefficient"),
                             ("train_action_gap", "overestimation_error", "score"))
   csv_path = tables.write_csv(out_dir / "ranking.csv", points)
@@ -170,8 +174,6 @@ def summarise_ranking(rows: Sequence[dict[str, Any]], out_dir: Path) -> tuple[Pa
 
 
 def summarise_coverage(rows: Sequence[dict[str, Any]], out_dir: Path) -> tuple[Path, list[Path]]:
-  from rbve.studies import figures
-  from rbve.studies import tables
   points = tables.aggregate(rows, ("method", "task", "epsilon"), ("score", "overestimation_error"))
   csv_path = tables.write_csv(out_dir / "coverage.csv", points)
   figs = figures.score_vs_epsilon(rows, out_dir, method_order=COVERAGE_METHODS, prefix="coverage")
@@ -185,13 +187,11 @@ def summarise_coverage(rows: Sequence[dict[str, Any]], out_dir: Path) -> tuple[P
 def appendix_a_networks(reparametrized: bool, w0: float = 1.0):
   """Eq. 8's network as AgentNetworks: head 'q' (rbve.agents.appendix_a.networks), or for the
   reparametrised agents head 'tanh' with Qhat = tanh(eq. 8), so Q = alpha tanh(eq. 8)."""
-  from rbve.agents import appendix_a
   base = appendix_a.networks(w0)
   if not reparametrized:
     return base
   import haiku as hk
   import jax.numpy as jnp
-  from rbve.agents.networks import AgentNetworks, NetworkOutput
 
   def fn(observation, taus=None):
     del taus
@@ -218,11 +218,6 @@ def appendix_a_study(out_dir: str | Path, *, steps: int = 2_000, learning_rate: 
   import jax
   import jax.numpy as jnp
   import numpy as np
-  from rbve.agents import appendix_a
-  from rbve.agents import config as agent_config_lib
-  from rbve.agents.learning import Learner
-  from rbve.studies import figures
-  from rbve.studies import tables
 
   if steps % record_every:
     raise errors.ConfigError(f"--steps {steps} must be a multiple of --record-every {record_every}")
@@ -322,7 +317,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
   out = Path(args.out) / args.analysis
   if args.analysis == "appendix_a":
-    from rbve.studies.bsuite_study import import_agents_first
     import_agents_first()
     csv_path, fig = appendix_a_study(out, steps=args.steps, learning_rate=args.learning_rate,
                                      record_every=args.record_every,
@@ -345,8 +339,6 @@ def run(args: argparse.Namespace) -> int:
   else:
     specs = coverage_runs(preset, methods=args.methods or COVERAGE_METHODS, tasks=args.tasks,
                           epsilons=args.epsilons, seeds=args.seeds)
-  from rbve.studies import bsuite_study
-  from rbve.studies import tables
   print(f"analysis {args.analysis}, preset {preset.name}: {len(specs)} runs -> {out}", flush=True)
   res = bsuite_study.run_study(specs, out, launcher=args.launcher, ray_address=args.ray_address,
                                num_cpus=args.num_cpus, data_root=args.data_root,
@@ -371,7 +363,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _print_appendix_a(csv_path: Path) -> None:
-  from rbve.studies import tables
   rows = tables.read_rows(csv_path)
   last: dict[tuple[str, str], dict[str, str]] = {}
   for r in rows:

@@ -22,6 +22,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from rbve.errors import ConfigError
+from rbve.environments.atari_envs import canonical_game, snake_case
 
 BASELINES: tuple[str, ...] = ("BC", "BCQ", "DQN", "IQN", "REM")
 REFERENCE_FILE = "data/rlu_atari_reference_scores.json"
@@ -36,7 +37,6 @@ def reference_data() -> dict[str, Any]:
 
 def game_key(game: str) -> str:
   """Snake-case key of the reference JSON for any spelling of an RLU game ('MsPacman' -> 'ms_pacman')."""
-  from rbve.environments.atari_envs import canonical_game, snake_case
 
   return snake_case(canonical_game(game))
 

@@ -56,6 +56,15 @@ from typing import Any, Callable, Mapping, Sequence
 
 from rbve import errors
 from rbve.launch import ray_sweep
+from rbve.environments import atari_envs
+from rbve.agents.config import atari_config
+from rbve.datasets import rlu_atari
+from rbve import environments
+from rbve.experiments.config import ExperimentConfig
+from rbve.studies import atari_scores
+from rbve.experiments import run as run_lib
+from rbve.launch import local
+from rbve.overrides import parse_overrides
 
 LAUNCHERS: tuple[str, ...] = ("local", "ray")
 GAME_SETS: tuple[str, ...] = ("online", "offline", "all")
@@ -155,7 +164,6 @@ class AtariRun:
 def select_games(games: Sequence[str] | None, game_set: str | None) -> list[str]:
   """CamelCase RLU games: the named ones (any spelling, order kept), or a set ('online': the 9
   tuning games, 'offline': the other 37, 'all': 46)."""
-  from rbve.environments import atari_envs
   if games and game_set:
     raise errors.ConfigError("pass either --games or --game-set, not both")
   if games:
@@ -180,7 +188,6 @@ def make_runs(preset: Preset, *, games: Sequence[str], agents: Sequence[str] | N
               variant: str = VARIANT, return_bin: str | None = None,
               eval_envs: int | None = None) -> list[AtariRun]:
   """games x agents x runs (that nesting order), each agent checked against atari_config."""
-  from rbve.agents.config import atari_config
   agents = tuple(agents) if agents else preset.agents
   runs = tuple(runs) if runs else preset.runs
   merged = {**dict(preset.agent_overrides), **dict(overrides or {})}
@@ -204,7 +211,6 @@ def make_runs(preset: Preset, *, games: Sequence[str], agents: Sequence[str] | N
   if not 0.0 < fraction <= 1.0:
     raise errors.ConfigError(f"--fraction {fraction}: expected 0 < fraction <= 1 (a percentage p is "
                              f"fraction p/100)")
-  from rbve.datasets import rlu_atari
   if subsample not in rlu_atari.SUBSAMPLE:
     raise errors.ConfigError(f"--subsample {subsample!r}: expected one of "
                              f"{', '.join(rlu_atari.SUBSAMPLE)}")
@@ -244,7 +250,6 @@ def dataset_source(data_dir: str | os.PathLike, game: str, run: int,
   A local data_dir gives the dataset's directory `<data_dir>/<variant>/<Game>_run_<run>` (the layout
   of TFDS and of `rbve dataset atari --out DIR`); a remote one (gs://...) the TFDS name + data_dir.
   """
-  from rbve.datasets import rlu_atari
   text = os.fspath(data_dir)
   if "://" in text:
     return rlu_atari.tfds_name(game, run, variant), {"data_dir": text}
@@ -264,7 +269,6 @@ def environment_factory(game: str, max_frames: int) -> Callable[[int], Any]:
 
   Cached, so runs of one process share one factory and run_experiment reuses compiled programs.
   """
-  from rbve import environments
   return environments.environment_factory(f"atari/{game}", max_frames=int(max_frames))
 
 
@@ -272,7 +276,6 @@ def experiment_config(spec: AtariRun, run_dir: Path, dataset: str, load_kwargs: 
                       *, checkpoint_every: int, log_every: int, progress: bool = False,
                       tensorboard: bool = False) -> Any:
   """The run_experiment config of one run: no evaluation during training, one at the end."""
-  from rbve.experiments.config import ExperimentConfig
   load_kwargs = dict(load_kwargs)
   if spec.fraction < 1.0:
     load_kwargs.update(fraction=spec.fraction, subsample=spec.subsample, seed=spec.seed)
@@ -305,9 +308,6 @@ def train_and_evaluate(spec: AtariRun, run_dir: Path, *, data_dir: str, checkpoi
                        tensorboard: bool = False) -> dict[str, Any]:
   """Trains one run (resuming from its checkpoint), evaluates the final snapshot; returns the
   metrics of its CSV row (score: the raw evaluation score)."""
-  import rbve.agents  # noqa: F401  # before TensorFlow (rlax -> distrax -> tfp)
-  from rbve.studies import atari_scores
-  from rbve.experiments import run as run_lib
   run_dir = Path(run_dir)
   dataset, load_kwargs = dataset_source(data_dir, spec.game, spec.run, spec.variant)
   config = experiment_config(spec, run_dir, dataset, load_kwargs,
@@ -372,8 +372,6 @@ def agent_scores(rows: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, list[
 
 def write_outputs(out: Path, specs: Sequence[AtariRun], *, reps: int = 2000) -> dict[str, Any]:
   """Tables and summary.json from the runs.csv rows of `specs` (other rows of the CSV are left out)."""
-  from rbve.studies import atari_scores
-  from rbve.launch import local
   ids = {s.run_id for s in specs}
   rows = [r for r in local.ResultsStore(out).rows() if r["run_id"] in ids]
   if not rows:
@@ -452,7 +450,6 @@ def run_table(specs: Sequence[AtariRun], out: str | Path, *, data_dir: str,
   """Every unfinished run on `launcher`, then the tables from every finished run of `specs`."""
   if launcher not in LAUNCHERS:
     raise errors.ConfigError(f"--launcher {launcher!r}: expected one of {', '.join(LAUNCHERS)}")
-  from rbve.launch import local
   out = Path(out)
   out.mkdir(parents=True, exist_ok=True)
   t0 = time.perf_counter()
@@ -510,7 +507,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="frame cap per evaluation episode (protocol 108000)")
   parser.add_argument("--checkpoint-every", type=int, default=None,
                       help="updates between checkpoints (paper preset 100000)")
-  from rbve.datasets import rlu_atari
   parser.add_argument("--fraction", type=float, default=1.0,
                       help="share of each dataset kept, counted in --subsample units (default 1)")
   parser.add_argument("--subsample", choices=rlu_atari.SUBSAMPLE, default="episodes",
@@ -533,7 +529,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def specs_from_args(args: argparse.Namespace) -> tuple[Preset, list[AtariRun]]:
-  from rbve.overrides import parse_overrides
   preset = PRESETS[args.preset]
   game_list = args.games or (None if args.game_set else list(preset.games) or None)
   games = select_games(game_list, None if game_list else (args.game_set or "all"))
@@ -546,7 +541,6 @@ def specs_from_args(args: argparse.Namespace) -> tuple[Preset, list[AtariRun]]:
 
 
 def run(args: argparse.Namespace) -> int:
-  import rbve.agents  # noqa: F401  # before anything imports TensorFlow
   preset, specs = specs_from_args(args)
   steps = specs[0].num_steps
   ckpt, log = cadences(steps, args.checkpoint_every or preset.checkpoint_every, preset.log_every)

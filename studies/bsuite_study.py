@@ -30,6 +30,14 @@ from rbve import errors
 from rbve.launch import ray_sweep
 from rbve.experiments import sweeps
 from rbve.experiments.sweeps import RunSpec
+from rbve.datasets import bsuite_generation as gen
+from rbve.experiments.config import ExperimentConfig
+from rbve.experiments import run as run_lib
+from rbve.launch import evaluator
+from rbve.experiments.run import run_experiment
+from rbve.launch import local
+from rbve.studies import figures
+from rbve.studies import tables
 
 LAUNCHERS = ("local", "ray", "processes")
 DatasetKey = tuple[str, float, int, float, int | None]  # task, epsilon, seed, fraction, episodes
@@ -42,7 +50,6 @@ def import_agents_first() -> None:
   package; imported first it does not. Dataset generation imports TensorFlow, so every entry point
   calls this.
   """
-  import rbve.agents  # noqa: F401
 
 
 # ------------------------------------------------------------------------------------------------
@@ -56,7 +63,6 @@ def dataset_key(spec: RunSpec) -> DatasetKey:
 def dataset_path(key: DatasetKey, data_root: str | None = None) -> Path:
   """Where the dataset of `key` lives. The paper's (all episodes, fraction 0.1) shares
   ensure_dataset's cache; other episode budgets get their own root `bsuite-ep<N>-frac<f>`."""
-  from rbve.datasets import bsuite_generation as gen
   task, eps, seed, fraction, episodes = key
   base = Path(data_root) if data_root else gen.cache_root()
   name = f"bsuite-frac{fraction:g}" if episodes is None else f"bsuite-ep{episodes}-frac{fraction:g}"
@@ -67,7 +73,6 @@ def ensure_study_dataset(key: DatasetKey, data_root: str | None = None,
                          progress: bool = False) -> str:
   """Generates (once) and returns the dataset of `key`; safe when several processes race for it."""
   import_agents_first()
-  from rbve.datasets import bsuite_generation as gen
   task, eps, seed, fraction, episodes = key
   path = dataset_path(key, data_root)
   if episodes is None:
@@ -89,7 +94,6 @@ def ensure_study_dataset(key: DatasetKey, data_root: str | None = None,
 
 
 def experiment_config(spec: RunSpec, run_dir: Path, dataset: str, *, progress: bool = False) -> Any:
-  from rbve.experiments.config import ExperimentConfig
   load_kwargs: dict[str, Any] = {}
   if spec.load_fraction != 1.0:
     load_kwargs = {"fraction": spec.load_fraction, "subsample": "episodes", "seed": spec.seed}
@@ -102,7 +106,6 @@ def experiment_config(spec: RunSpec, run_dir: Path, dataset: str, *, progress: b
 
 
 def _window_mean(evaluations: Sequence[dict[str, Any]], spec: RunSpec, key: str) -> float:
-  from rbve.experiments import run as run_lib
   return run_lib.final_score(list(evaluations), spec.num_steps, spec.score_window, key=key)
 
 
@@ -152,13 +155,11 @@ def run_spec(spec: RunSpec, run_dir: Path, *, data_root: str | None = None, prog
   config = experiment_config(spec, Path(run_dir), dataset, progress=progress)
   t0 = time.perf_counter()
   if evaluator_process:
-    from rbve.launch import evaluator
     evaluations = evaluator.run_learner_and_evaluator(config)
     if not evaluations:
       raise errors.RbveError(f"run {spec.run_id}: the evaluator process wrote no evaluations")
     extra = {"evaluator": "process"}
   else:
-    from rbve.experiments.run import run_experiment
     result = run_experiment(config)
     evaluations = list(result.evaluations)
     extra = {"evaluator": "in-process", "updates_per_call": result.updates_per_call}
@@ -171,7 +172,6 @@ def run_group(specs: Sequence[RunSpec], run_dirs: Sequence[Path], *, data_root: 
               progress: bool = False) -> list[dict[str, Any]]:
   """The seeds of one cell (same method, setting, task, epsilon) as one vmapped program."""
   import_agents_first()
-  from rbve.launch import local
   configs = [experiment_config(s, Path(d), ensure_study_dataset(dataset_key(s), data_root),
                                progress=progress) for s, d in zip(specs, run_dirs)]
   t0 = time.perf_counter()
@@ -216,14 +216,11 @@ def prepare_datasets(specs: Sequence[RunSpec], *, launcher: str, data_root: str 
 
 
 def _dataset_ready(key: tuple, data_root: str | None) -> bool:
-  from rbve.datasets import bsuite_generation as gen
   return gen.is_complete(dataset_path(key, data_root))
 
 
 def write_outputs(out: Path, *, select: str = "cell", method_order: Sequence[str] = sweeps.METHODS,
                   prefix: str = "score_vs_epsilon") -> tuple[Path | None, list[Path]]:
-  from rbve.studies import figures
-  from rbve.studies import tables
   csv_path = out / "runs.csv"
   if not csv_path.exists():
     return None, []
@@ -248,7 +245,6 @@ def run_study(specs: Sequence[RunSpec], out: str | Path, *, launcher: str = "loc
   out = Path(out)
   out.mkdir(parents=True, exist_ok=True)
   t0 = time.perf_counter()
-  from rbve.launch import local
   pending = local.ResultsStore(out).pending(specs)
   if launcher == "ray" and pending:
     started = ray_sweep.init_ray(ray_address, num_cpus)

@@ -22,6 +22,13 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from rbve.errors import ConfigError
+from rbve.agents.config import AGENTS, agent_config
+from rbve.agents.actors import EvaluatorActor, random_policy
+from rbve import environments
+from rbve.experiments.run import evaluation_seed
+from rbve.datasets import bsuite_generation
+from rbve.experiments.config import ExperimentConfig
+from rbve.experiments.run import run_experiment
 
 DEFAULT_AGENTS: tuple[str, ...] = ("B", "BR", "BRr", "QRr", "DDQN", "CQL", "BC")
 DEFAULT_STEPS = 5_000
@@ -44,7 +51,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def parse_agents(text: str) -> list[str]:
-  from rbve.agents.config import AGENTS, agent_config
 
   agents = [a.strip() for a in text.split(",") if a.strip()]
   if not agents:
@@ -56,9 +62,6 @@ def parse_agents(text: str) -> list[str]:
 
 def random_baseline(task: str, seed: int, steps: Sequence[int], episodes: int) -> dict[str, Any]:
   """A uniformly random policy evaluated with the same seeds as the agents' scored evaluations."""
-  from rbve.agents.actors import EvaluatorActor, random_policy
-  from rbve import environments
-  from rbve.experiments.run import evaluation_seed
 
   factory = environments.environment_factory(task)
   num_actions = int(factory(0).action_spec().num_values)
@@ -106,10 +109,6 @@ def _write_results(workdir: Path, rows: Sequence[dict[str, Any]], table: str, no
 
 def run(args: argparse.Namespace) -> int:
   # rbve.agents before TensorFlow: tfp (rlax -> distrax) breaks when TF was imported first.
-  import rbve.agents  # noqa: F401
-  from rbve.datasets import bsuite_generation
-  from rbve.experiments.config import ExperimentConfig
-  from rbve.experiments.run import run_experiment
 
   t0 = time.perf_counter()
   agents = parse_agents(args.agents)

@@ -25,6 +25,14 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
+from rbve.agents import recurrent_agents as ra
+from rbve.agents import recurrent_networks as rn
+from rbve.datasets import memory_generation, sequences
+from rbve.environments import memory_envs
+from rbve.errors import ConfigError
+from rbve.studies.figures import line_figure
+from rbve.experiments.logging import CsvLogger
+
 DEFAULTS = dict(agents=("BC", "R2D2", "CQL", "B", "BR"), epsilons=(0.0, 0.01, 0.1, 0.25), seeds=(0, 1, 2),
                 memory_length=10, episodes=1000, updates=2000, eval_every=500, eval_episodes=100,
                 learning_rate=1e-3, batch_size=8, hidden=64, discount=0.99)
@@ -66,16 +74,8 @@ def run_study(out: str | Path, *, agents: Sequence[str] = DEFAULTS["agents"],
               batch_size: int = DEFAULTS["batch_size"], hidden: int = DEFAULTS["hidden"],
               discount: float = DEFAULTS["discount"], data_root: str | None = None) -> dict[str, Path]:
   """Runs the study (see the module docstring); returns the paths it wrote."""
-  import rbve.agents  # noqa: F401  (before TensorFlow, see rbve.studies.bsuite_study)
   import jax
 
-  from rbve.agents import recurrent_agents as ra
-  from rbve.agents import recurrent_networks as rn
-  from rbve.datasets import memory_generation, sequences
-  from rbve.environments import memory_envs
-  from rbve.errors import ConfigError
-  from rbve.studies.figures import line_figure
-  from rbve.experiments.logging import CsvLogger
 
   for name in agents:
     if name not in ra.RECURRENT_AGENTS:

@@ -13,10 +13,12 @@ import argparse
 import sys
 
 from rbve.errors import ConfigError
+from rbve.datasets import atari_generation as gen
+from rbve.environments import atari_envs
+from rbve.datasets.rlds_writer import read_metadata
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-  from rbve.datasets import atari_generation as gen
 
   parser.add_argument("--game", required=True, help="RLU game, CamelCase or snake_case (pong, MsPacman, ...)")
   parser.add_argument("--episodes", type=int, required=True, help="episodes per checkpoint id")
@@ -40,7 +42,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _policy(args: argparse.Namespace, num_actions: int):
-  from rbve.datasets import atari_generation as gen
 
   kind, *rest = args.policy
   if kind == "random" and not rest:
@@ -51,9 +52,6 @@ def _policy(args: argparse.Namespace, num_actions: int):
 
 
 def run(args: argparse.Namespace) -> int:
-  from rbve.environments import atari_envs
-  from rbve.datasets import atari_generation as gen
-  from rbve.datasets.rlds_writer import read_metadata
 
   game = atari_envs.canonical_game(args.game)
   policy = _policy(args, atari_envs.num_actions(game, args.action_set))

@@ -6,6 +6,8 @@ import argparse
 import json
 
 from rbve.environments import bsuite_envs
+from rbve.datasets import bsuite_generation
+from rbve.datasets.rlds_writer import read_metadata
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,8 +43,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-  from rbve.datasets import bsuite_generation
-  from rbve.datasets.rlds_writer import read_metadata
 
   path = bsuite_generation.generate_dataset(
     args.task,

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Sequence
 
 from rbve.environments import bsuite_envs
+from rbve.datasets import bsuite_generation as gen
 
 DEFAULT_EPSILONS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)
 DEFAULT_SEEDS = (0, 1, 2, 3, 4)
@@ -51,7 +52,6 @@ def generate_grid(
   progress: bool = True,
 ) -> dict[str, list[str]]:
   """Generates every missing dataset of the grid; returns {'generated': paths, 'skipped': paths}."""
-  from rbve.datasets import bsuite_generation as gen
 
   for t in tasks:
     bsuite_envs.check_task(t)

@@ -16,6 +16,10 @@ from typing import Any
 
 from rbve.errors import ConfigError
 from rbve.overrides import parse_overrides
+from rbve.datasets import loaders, rlu_atari
+from rbve.experiments.config import ExperimentConfig
+from rbve.datasets import bsuite_generation
+from rbve.experiments.run import RESULT_FILE, run_experiment
 
 DEFAULT_DATASET = "default"
 
@@ -55,7 +59,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--updates-per-call", type=int, default=None,
                       help="learner updates per compiled call (default: chosen to fit the "
                            "cadences)")
-  from rbve.datasets import loaders, rlu_atari
   parser.add_argument("--loader", choices=loaders.LOADERS, default="rlds",
                       help="how --dataset is read: rlds (one split of any RLDS dataset, default) or "
                            "rlu_atari (RL Unplugged Atari: a game's TFDS name or directory, every "
@@ -88,7 +91,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace):
-  from rbve.experiments.config import ExperimentConfig
 
   overrides = parse_overrides(args.overrides)
   for flag, field in (("n_step", "n_step"), ("updates_per_call", "updates_per_call")):
@@ -120,7 +122,6 @@ def config_from_args(args: argparse.Namespace):
     dataset = None
 
     def factory():
-      from rbve.datasets import bsuite_generation
       return bsuite_generation.ensure_dataset(task, progress=not args.no_progress)
 
   workdir = args.workdir or f"runs/{args.agent}_{args.task.replace('/', '_')}_seed{args.seed}"
@@ -137,8 +138,6 @@ def config_from_args(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
   # rbve.agents before TensorFlow: tfp (rlax -> distrax) breaks when TF was imported first.
-  import rbve.agents  # noqa: F401
-  from rbve.experiments.run import RESULT_FILE, run_experiment
 
   config = config_from_args(args)
   print(f"rbve train: {config.agent} on {config.task}, {config.num_steps} updates, seed "
