@@ -28,6 +28,9 @@ from rbve.environments import bsuite_envs
 from rbve.datasets import online_dqn
 from rbve.datasets import rlds_writer
 from rbve.errors import ConfigError, DatasetError
+import rbve
+from rbve.datasets.rlds_writer import write_rlds
+from rbve.datasets.rlds_writer import METADATA_FILE, read_metadata
 
 DEFAULT_EPISODES: dict[str, int] = {"catch": 2000, "cartpole": 1000, "mountain_car": 500}
 DEFAULT_FRACTION = 0.1
@@ -184,8 +187,6 @@ def generate_dataset(
 
   Returns the dataset path (written atomically: nothing appears at `out` unless generation ends).
   """
-  import rbve
-  from rbve.datasets.rlds_writer import write_rlds
 
   bsuite_envs.check_task(task)
   epsilon = bsuite_envs.check_epsilon(epsilon)
@@ -262,7 +263,6 @@ def cache_root() -> Path:
 
 def is_complete(path: str | os.PathLike) -> bool:
   """True when `path` holds a finished dataset: its metadata and the training log it names."""
-  from rbve.datasets.rlds_writer import METADATA_FILE, read_metadata
 
   path = Path(path)
   if not (path / METADATA_FILE).is_file():
@@ -297,7 +297,6 @@ def ensure_dataset(
 
   Location: <root>/<task>/eps<E>/seed<S> with root defaulting to cache_root()/bsuite-frac<fraction>.
   """
-  from rbve.datasets.rlds_writer import read_metadata
 
   fraction = check_fraction(fraction)
   root = Path(root) if root is not None else cache_root() / f"bsuite-frac{fraction:g}"
