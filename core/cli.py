@@ -17,6 +17,8 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("demo",): ("rbve.studies.demo", "main job: train the paper's agents on the default bsuite dataset"),
     ("train",): ("rbve.commands.train", "train one agent on an RLDS dataset"),
     ("dataset", "stats"): ("rbve.datasets.stats", "print table-2 statistics of an RLDS dataset"),
+    ("dataset", "verify"): ("rbve.commands.dataset_verify",
+                          "read every record of an RLDS dataset; list each bad shard (exit 1 if any)"),
     ("dataset", "bsuite"): ("rbve.commands.dataset_bsuite", "generate one bsuite dataset (appendix C.1)"),
     ("dataset", "bsuite-grid"): ("rbve.commands.dataset_bsuite_grid", "generate the whole bsuite grid, resumable"),
     ("dataset", "atari"): ("rbve.commands.dataset_atari", "play ALE and write an RLDS dataset of the RLU schema"),

@@ -17,7 +17,7 @@ import numpy as np
 
 from rbve.datasets import transforms
 from rbve.datasets.rlds_reader import (Episodes, check_features, episode_dataset, open_source,
-                                       select_episodes, tf_module, validate_episodes)
+                                       read_failure, select_episodes, tf_module, validate_episodes)
 from rbve.datasets.store import ObservationSpec, TransitionStore, canonical_dtype, stack_frames, stacked_shape
 from rbve.types import Transitions, transition_dtypes
 from rbve.errors import ConfigError, DatasetError, RbveError
@@ -158,8 +158,9 @@ class ShuffleBufferIterator:
   """
 
   def __init__(self, chunks, errors: list, spec: ObservationSpec, batch_size: int, capacity: int, seed: int,
-               drop_remainder: bool, name: str = "stream"):
+               drop_remainder: bool, name: str = "stream", sources: Sequence[Any] = ()):
     tf = tf_module()
+    self._sources = list(sources)  # the OpenedSources read, to name the shard of a storage fault
     self._tf_iterator = iter(chunks) if isinstance(chunks, tf.data.Dataset) else None
     self._chunks = self._tf_iterator if self._tf_iterator is not None else chunks
     self._name = name
@@ -188,10 +189,13 @@ class ShuffleBufferIterator:
     except StopIteration:
       self._exhausted = True
       return False
-    except tf.errors.OpError as e:
+    except (tf.errors.OpError, OSError) as e:
       if self._errors:
         raise self._errors[0] from None
-      raise DatasetError(f"reading failed: {str(e).splitlines()[0]}") from None
+      if self._sources:
+        raise read_failure(self._sources, e) from e
+      raise DatasetError(f"{self._name}: reading failed ({type(e).__name__}: {str(e).splitlines()[0]}). "
+                         "Fix: check the dataset with `rbve dataset verify PATH`") from e
     rows = len(chunk["action"])
     if rows:
       self._pending.append(chunk)
@@ -302,7 +306,7 @@ class ShuffleBufferIterator:
                         f"{state['batch_size']}, this stream has {self._capacity} and {self._batch}: "
                         "resume with the same settings")
     tf.train.Checkpoint(iterator=self._tf_iterator).read(str(directory / "tf_data")).assert_consumed()
-    with np.load(directory / "buffer.npz") as data:
+    with np.load(directory / "buffer.npz", allow_pickle=False) as data:
       saved = {k: data[k] for k in data.files}
     buffer = {k.split("/", 1)[1]: v for k, v in saved.items() if k.startswith("buffer/")}
     pending = {k.split("/", 1)[1]: v for k, v in saved.items() if k.startswith("pending/")}
@@ -447,7 +451,8 @@ def stream_parts(parts: Sequence[StreamPart], batch_size: int, *, shuffle_buffer
     ds = ds.repeat()  # epochs follow each other in one stream (shards reshuffled each epoch)
   ds = ds.ragged_batch(episodes_per_chunk)  # a few whole episodes per vectorised transform call
   ds = ds.map(to_transitions, num_parallel_calls=2, deterministic=True).prefetch(prefetch)
-  return ShuffleBufferIterator(ds, errors, spec, batch_size, shuffle_buffer, seed, drop_remainder, name)
+  return ShuffleBufferIterator(ds, errors, spec, batch_size, shuffle_buffer, seed, drop_remainder, name,
+                               sources=[part.opened for part in parts])
 
 
 def stream_spec(opened, frame_stack: int) -> ObservationSpec:

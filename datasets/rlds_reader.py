@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+import re
 from pathlib import Path
 from typing import Any, Iterator, Mapping, Sequence
 
@@ -138,7 +139,7 @@ class OpenedSource:
 
 
 def _first_line(e: Exception) -> str:
-  return f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+  return f"{type(e).__name__}: {_message_line(e)}"
 
 
 def _looks_like_path(s: str) -> bool:
@@ -162,8 +163,11 @@ def _find_info_dir(path: Path) -> Path:
 
 
 def open_source(source: str | os.PathLike, *, data_dir: str | os.PathLike | None = None,
-                split: str = "train") -> OpenedSource:
-  """Resolves a TFDS directory or a registered TFDS name to a builder, with clear errors."""
+                split: str | None = "train") -> OpenedSource:
+  """Resolves a TFDS directory or a registered TFDS name to a builder, with clear errors.
+
+  split=None opens 'train' if the dataset has it, else its first split in sorted order.
+  """
   tfds = tfds_module()
   from tensorflow_datasets.core.registered import DatasetNotFoundError
 
@@ -183,8 +187,9 @@ def open_source(source: str | os.PathLike, *, data_dir: str | os.PathLike | None
     try:
       builder = tfds.builder_from_directory(str(info_dir))
     except Exception as e:  # noqa: BLE001
-      raise DatasetError(f"{path}: dataset_info.json cannot be read by tfds ({_first_line(e)}). "
-                         f"Fix: rewrite the dataset") from None
+      raise DatasetError(f"{path}: {info_dir / 'dataset_info.json'} (or features.json beside it) cannot be "
+                         f"read by tfds ({_first_line(e)}). Fix: fetch the dataset's metadata files again "
+                         f"(or rewrite the dataset), then run `rbve dataset verify {path}`") from e
     from rbve.datasets.rlds_writer import read_metadata
 
     metadata = read_metadata(info_dir)
@@ -210,6 +215,9 @@ def open_source(source: str | os.PathLike, *, data_dir: str | os.PathLike | None
   if "steps" not in builder.info.features:
     raise DatasetError(f"{name}: has no 'steps' feature, so it is not an RLDS dataset; found features "
                        f"{sorted(builder.info.features.keys())}. Fix: {_FIX_WRITE}")
+  if split is None:
+    names = sorted(builder.info.splits.keys())
+    split = "train" if "train" in names or not names else names[0]
   if split not in builder.info.splits and split.split("[")[0] not in builder.info.splits:
     if not builder.info.splits and not _is_prepared(builder):
       raise DatasetError(_not_prepared(name, data_dir))
@@ -347,6 +355,141 @@ def _more(bad: np.ndarray) -> str:
   return f" ({bad.size} such episodes in all)" if bad.size > 1 else ""
 
 
+# -------------------------------------------------------------------------------------- storage faults
+
+
+@dataclasses.dataclass(frozen=True)
+class Shard:
+  """One file of a split: its path, the split, the position of its first episode in the split and the
+  number of records dataset_info.json says it holds."""
+
+  path: str
+  split: str
+  first_episode: int
+  num_records: int
+
+  @property
+  def name(self) -> str:
+    return os.path.basename(self.path)
+
+  def episodes(self) -> str:
+    last = self.first_episode + self.num_records - 1
+    return f"episodes {self.first_episode}-{last}" if self.num_records != 1 else f"episode {last}"
+
+
+def split_shards(opened: OpenedSource, split: str | None = None) -> list[Shard]:
+  """The shard files of a whole split (a slice such as 'train[:10]' lists its whole split), in file order."""
+  base = (split or opened.split).split("[")[0]
+  shards, first = [], 0
+  for fi in opened.builder.info.splits[base].file_instructions:
+    count = int(fi.examples_in_shard)
+    shards.append(Shard(os.fspath(fi.filename), base, first, count))
+    first += count
+  return shards
+
+
+def probe_shard(shard: Shard) -> tuple[int, str | None]:
+  """Reads one shard's records (no decoding): (records read, the problem found or None if sound).
+
+  The TFRecord checksums catch overwritten bytes; a short count against dataset_info.json catches a
+  truncated file.
+  """
+  tf = tf_module()
+  try:
+    if not tf.io.gfile.exists(shard.path):
+      return 0, "the file is missing"
+  except (tf.errors.OpError, OSError) as e:
+    return 0, f"it cannot be opened ({_first_line(e)})"
+  count = 0
+  try:
+    for _ in tf.data.TFRecordDataset(shard.path):
+      count += 1
+  except (tf.errors.OpError, OSError) as e:
+    return count, f"{_tf_reason(e)} ({_first_line(e).rstrip('.')})"
+  if count != shard.num_records:
+    return count, (f"it holds {count} record(s), dataset_info.json says {shard.num_records} "
+                   f"(the file is truncated or from another copy of the dataset)")
+  return count, None
+
+
+def _tf_reason(e: Exception) -> str:
+  name = type(e).__name__
+  return {"DataLossError": "a record is corrupt", "PermissionDeniedError": "permission denied",
+          "NotFoundError": "the file is missing", "OutOfRangeError": "the file ends early (truncated)",
+          "UnavailableError": "the storage became unavailable",
+          "DeadlineExceededError": "a read timed out"}.get(name, "reading failed")
+
+
+def dataset_path(opened: OpenedSource) -> str:
+  """The directory `rbve dataset verify` takes for this source."""
+  data_dir = getattr(opened.builder, "data_dir", None)
+  return os.fspath(data_dir) if data_dir else opened.name
+
+
+def verify_hint(opened: OpenedSource) -> str:
+  return f"run `rbve dataset verify {dataset_path(opened)}`"
+
+
+def read_failure(sources: Sequence[OpenedSource], error: Exception, *, after: int | None = None
+                 ) -> DatasetError:
+  """The DatasetError for a storage fault met while reading `sources` (one, or the splits of a stream).
+
+  The shard is the file the error names; otherwise the shards are read one by one (only on this error
+  path), starting with the one holding episode `after + 1` (the episode after the last one read), until
+  one is missing, unreadable, corrupt or short. The message names the dataset, the shard, the episode
+  where known, and what to do.
+  """
+  found = _first_line(error).rstrip(".")
+  shards = [shard for opened in sources for shard in split_shards(opened)]
+  owner = {}
+  for opened in sources:
+    for shard in split_shards(opened):
+      owner[shard.path] = opened
+  text = str(error)
+  named = [shard for shard in shards if shard.path in text or shard.name in text]
+  if named:
+    order = named[:1] + [s for s in shards if s is not named[0]]
+  elif after is not None and len(sources) == 1:
+    start = next((i for i, s in enumerate(shards) if s.first_episode + s.num_records > after + 1), 0)
+    order = shards[start:] + shards[:start]
+  else:
+    order = shards
+  for shard in order:
+    count, problem = probe_shard(shard)
+    if problem is None:
+      continue
+    opened = owner[shard.path]
+    where = f" (split {shard.split!r})" if len(sources) > 1 or shard.split != "train" else ""
+    at = ""
+    if 0 < count < shard.num_records or "corrupt" in problem:
+      episode = shard.first_episode + count
+      last = shard.first_episode + shard.num_records - 1
+      at = (f"; episode {episode} (record {count} of the shard) is the first that cannot be read"
+            if episode < last else f"; episode {episode} (its last record) cannot be read")
+    stopped = "" if found in problem else f" Reading stopped with {found}."
+    return DatasetError(
+        f"{opened.name}{where}: shard {shard.path} ({shard.episodes()}) is unreadable: {problem}{at}."
+        f"{stopped} Fix: fetch that shard again (or rewrite the dataset), then {verify_hint(opened)}")
+  if named:
+    opened = owner[named[0].path]
+    return DatasetError(
+        f"{opened.name}: reading shard {named[0].path} ({named[0].episodes()}) failed with {found}; the "
+        f"shard reads back whole now, so the fault was transient (a remote or network read). Fix: retry; "
+        f"if it recurs, fetch that shard again and {verify_hint(opened)}")
+  opened = sources[0]
+  return DatasetError(
+      f"{opened.name}: reading failed with {found}; every shard reads back whole now, so the fault was "
+      f"transient (a remote or network read) or in decoding a record. Fix: retry; if it recurs, "
+      f"{verify_hint(opened)}")
+
+
+def _message_line(e: Exception) -> str:
+  """The first line of a TensorFlow error without its '{{function_node ...}}' prefix and op suffix."""
+  line = str(e).splitlines()[0] if str(e) else ""
+  line = re.sub(r"^\{\{function_node [^}]*\}\}\s*", "", line)
+  return re.sub(r"\s*\[Op:[^\]]*\].*$", "", line)
+
+
 # --------------------------------------------------------------------------------------------- reading
 
 
@@ -447,10 +590,24 @@ def _whole_steps_decoder(tfds):
 
 
 def iter_episodes(opened: OpenedSource, **kwargs) -> Iterator[tuple[int, dict[str, Any]]]:
-  """(episode position, numpy episode dict) in reading order; see `episode_dataset` for kwargs."""
+  """(episode position, numpy episode dict) in reading order; see `episode_dataset` for kwargs.
+
+  A storage fault while reading (truncated, corrupt or missing shard, permission denied, a remote read
+  failing) raises one DatasetError naming the shard (see `read_failure`).
+  """
+  tf = tf_module()
   tfds = tfds_module()
-  for ep in tfds.as_numpy(episode_dataset(opened, **kwargs)):
+  iterator = iter(tfds.as_numpy(episode_dataset(opened, **kwargs)))
+  last = None
+  while True:
+    try:
+      ep = next(iterator)
+    except StopIteration:
+      return
+    except (tf.errors.OpError, OSError) as e:
+      raise read_failure([opened], e, after=last) from e
     index = int(ep.pop("_index"))
+    last = index
     yield index, ep
 
 

@@ -23,6 +23,8 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from rbve.errors import DatasetError
+
 METADATA_FILE = "rbve_metadata.json"
 
 
@@ -80,8 +82,6 @@ def write_rlds(
   """
   tfds = _tfds()
   from tensorflow_datasets.rlds import rlds_base
-
-  from rbve.errors import DatasetError
 
   path = Path(path)
   if path.exists() and not overwrite:
@@ -175,7 +175,18 @@ def episode_from_steps(
 def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
   """The metadata dict written beside a dataset, or {} if it has none."""
   f = Path(path) / METADATA_FILE
-  return json.loads(f.read_text()) if f.exists() else {}
+  if not f.exists():
+    return {}
+  try:
+    meta = json.loads(f.read_text())
+  except (OSError, UnicodeDecodeError, ValueError) as e:
+    raise DatasetError(f"{path}: {f} cannot be read ({type(e).__name__}: {e}); expected the JSON "
+                       f"metadata write_rlds writes. Fix: fetch that file again (or rewrite the "
+                       f"dataset)") from e
+  if not isinstance(meta, dict):
+    raise DatasetError(f"{path}: {f} holds a JSON {type(meta).__name__}; expected an object. Fix: fetch "
+                       f"that file again (or rewrite the dataset)")
+  return meta
 
 
 def _to_example(episode: Mapping[str, Any]) -> dict[str, Any]:

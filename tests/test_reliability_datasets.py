@@ -1,0 +1,208 @@
+"""Storage faults in real TFDS files written by write_rlds: one DatasetError naming the shard, in every
+reading path (in memory, streaming, the CLI), and `rbve dataset verify` listing each bad shard.
+
+The dataset has 12 episodes in 3 shards of 4 (episodes 0-3, 4-7, 8-11). Each fault damages a copy.
+"""
+
+import os
+import shutil
+import struct
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+import helpers_rlds  # noqa: E402
+
+from rbve import cli  # noqa: E402
+from rbve.datasets import read_episodes  # noqa: E402
+from rbve.datasets.iterators import streaming_iterator  # noqa: E402
+from rbve.datasets.rlds_reader import iter_episodes, open_source, read_failure, tf_module  # noqa: E402
+from rbve.datasets.verify import verify_dataset  # noqa: E402
+from rbve.errors import DatasetError  # noqa: E402
+
+SHARD = "rbve_dataset-train.tfrecord-{:05d}"
+
+
+@pytest.fixture(scope="module")
+def sound(tmp_path_factory):
+  episodes = helpers_rlds.random_episodes(12, seed=1, min_len=3, max_len=10, obs_shape=(50,))  # catch-shaped
+  return helpers_rlds.write_episodes(tmp_path_factory.mktemp("sound") / "ds", episodes,
+                                     max_examples_per_shard=4, metadata={"num_actions": 3})
+
+
+def record_offsets(path: Path) -> list[tuple[int, int]]:
+  """(start, length of data) of each TFRecord: [u64 length][u32 crc][data][u32 crc]."""
+  data, out, at = path.read_bytes(), [], 0
+  while at < len(data):
+    (n,) = struct.unpack("<Q", data[at:at + 8])
+    out.append((at, n))
+    at += 8 + 4 + n + 4
+  return out
+
+
+def truncate(ds: Path, shard: int) -> None:
+  """Cuts the shard in the middle of its third record (two whole records stay)."""
+  f = ds / SHARD.format(shard)
+  start, n = record_offsets(f)[2]
+  os.truncate(f, start + 12 + n // 2)
+
+
+def corrupt(ds: Path, shard: int) -> None:
+  """Overwrites 8 bytes in the middle of the data of the shard's second record."""
+  f = ds / SHARD.format(shard)
+  start, n = record_offsets(f)[1]
+  with open(f, "r+b") as fh:
+    fh.seek(start + 12 + n // 2)
+    fh.write(b"\xde\xad\xbe\xef" * 2)
+
+
+def remove(ds: Path, shard: int) -> None:
+  (ds / SHARD.format(shard)).unlink()
+
+
+def unreadable(ds: Path, shard: int) -> None:
+  f = ds / SHARD.format(shard)
+  f.chmod(0)
+  if os.access(f, os.R_OK):
+    pytest.skip("running as a user who reads any file (root): permission faults cannot be made")
+
+
+FAULTS = {"truncated": truncate, "corrupt": corrupt, "missing": remove, "permission": unreadable}
+# the record of the shard that is the first that cannot be read (the message names its episode)
+FIRST_BAD = {"truncated": 2, "corrupt": 1, "missing": None, "permission": None}
+
+
+def damaged(sound: Path, tmp_path: Path, fault: str, shard: int = 1) -> Path:
+  ds = tmp_path / f"ds_{fault}"
+  shutil.copytree(sound, ds)
+  FAULTS[fault](ds, shard)
+  return ds
+
+
+def assert_names_shard(error: DatasetError, ds: Path, shard: int, fault: str) -> None:
+  text = str(error)
+  assert str(ds) in text and SHARD.format(shard) in text, text
+  assert "fetch that shard again" in text and f"rbve dataset verify {ds}" in text, text
+  if FIRST_BAD[fault] is not None:
+    assert f"episode {4 * shard + FIRST_BAD[fault]} (record {FIRST_BAD[fault]} of the shard)" in text, text
+  assert isinstance(error.__cause__, tf_module().errors.OpError), repr(error.__cause__)
+
+
+def test_sound_dataset_reads_and_verifies(sound):
+  assert read_episodes(sound).num_episodes == 12
+  report = verify_dataset(sound)
+  assert report.ok and report.episodes == 12 and [s.ok for s in report.shards] == [True] * 3
+
+
+@pytest.mark.parametrize("fault", sorted(FAULTS))
+def test_fault_in_memory_names_the_shard(sound, tmp_path, fault):
+  ds = damaged(sound, tmp_path, fault)
+  with pytest.raises(DatasetError) as info:
+    read_episodes(ds)
+  assert_names_shard(info.value, ds, 1, fault)
+
+
+@pytest.mark.parametrize("fault", sorted(FAULTS))
+def test_fault_while_streaming_names_the_shard(sound, tmp_path, fault):
+  ds = damaged(sound, tmp_path, fault, shard=2)
+  stream = streaming_iterator(ds, 4, shuffle_buffer=8, repeat=False, drop_remainder=False)
+  with pytest.raises(DatasetError) as info:
+    for _ in range(1000):
+      next(stream)
+  assert_names_shard(info.value, ds, 2, fault)
+
+
+def test_read_failing_after_episodes_were_delivered_is_named(sound, tmp_path):
+  """A path failing mid-read: episodes of the first shards come out, then the read of shard 2 fails."""
+  ds = damaged(sound, tmp_path, "missing", shard=2)
+  got = []
+  with pytest.raises(DatasetError) as info:
+    for index, _ in iter_episodes(open_source(ds)):
+      got.append(index)
+  assert got == list(range(8))  # shards 0 and 1 were read whole before the failure
+  assert_names_shard(info.value, ds, 2, "missing")
+  assert "the file is missing" in str(info.value)
+
+
+def test_errors_naming_a_shard_are_mapped(sound):
+  """Errors that name their file (permission denied, a remote read failing) name that shard, even when
+  it reads back whole afterwards (then the message says the fault was transient)."""
+  tf = tf_module()
+  path = str(sound / SHARD.format(2))
+  opened = open_source(sound)
+  for error in (tf.errors.PermissionDeniedError(None, None, f"{path}; Permission denied"),
+                tf.errors.UnavailableError(None, None, f"Error reading {path}: connection reset")):
+    mapped = read_failure([opened], error)
+    assert isinstance(mapped, DatasetError) and "transient" in str(mapped), str(mapped)
+    assert SHARD.format(2) in str(mapped) and type(error).__name__ in str(mapped), str(mapped)
+
+
+@pytest.mark.parametrize("name, content", [("dataset_info.json", "{not json"), ("features.json", "[1, 2"),
+                                           ("rbve_metadata.json", "\x00\x01")])
+def test_unreadable_metadata_is_one_dataset_error(sound, tmp_path, name, content):
+  ds = tmp_path / "ds"
+  shutil.copytree(sound, ds)
+  (ds / name).write_text(content)
+  with pytest.raises(DatasetError, match=name.replace(".", r"\.")):
+    read_episodes(ds)
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+
+
+def _cli(argv, capsys) -> tuple[int, str]:
+  code = cli.main(argv)
+  err = capsys.readouterr().err
+  lines = [line for line in err.splitlines() if line.startswith("rbve")]
+  return code, "\n".join(lines) + ("" if "Traceback" not in err else "\nTraceback")
+
+
+@pytest.mark.parametrize("fault", ["truncated", "corrupt", "missing"])
+def test_cli_dataset_stats_prints_one_line(sound, tmp_path, capsys, fault):
+  ds = damaged(sound, tmp_path, fault)
+  code, err = _cli(["dataset", "stats", str(ds)], capsys)
+  assert code == 2 and err.count("\n") == 0 and err.startswith("rbve: error: ") and SHARD.format(1) in err
+
+
+@pytest.mark.parametrize("streaming", [False, True])
+def test_cli_train_prints_one_line(sound, tmp_path, capsys, streaming):
+  ds = damaged(sound, tmp_path, "corrupt", shard=2)
+  argv = ["train", "--agent", "DDQN", "--dataset", str(ds), "--steps", "20", "--eval-every", "10",
+          "--eval-episodes", "1", "--workdir", str(tmp_path / "run")] + (["--streaming"] if streaming else [])
+  code, err = _cli(argv, capsys)
+  lines = [line for line in err.splitlines() if line.startswith("rbve: error")]
+  assert code == 2 and "Traceback" not in err and len(lines) == 1 and SHARD.format(2) in lines[0], err
+
+
+# --------------------------------------------------------------------------------------------- verify
+
+
+@pytest.mark.parametrize("fault", ["truncated", "corrupt", "missing"])
+def test_verify_lists_the_bad_shard(sound, tmp_path, capsys, fault):
+  ds = damaged(sound, tmp_path, fault)
+  report = verify_dataset(ds)
+  assert not report.ok
+  bad = [s for s in report.shards if not s.ok]
+  assert [Path(s.path).name for s in bad] == [SHARD.format(1)], report
+  code = cli.main(["dataset", "verify", str(ds)])
+  out = capsys.readouterr().out
+  assert code == 1 and SHARD.format(1) in out and SHARD.format(0) in out
+
+
+def test_verify_finds_rlds_rule_breaks_and_count_mismatch(tmp_path, capsys):
+  episodes = helpers_rlds.random_episodes(6, seed=2, min_len=3, max_len=6)
+  episodes[4]["steps"]["reward"][1] = np.nan  # episode 4, in the second shard
+  ds = helpers_rlds.write_episodes(tmp_path / "ds", episodes, max_examples_per_shard=3)
+  report = verify_dataset(ds)
+  bad = [s for s in report.shards if not s.ok]
+  assert [Path(s.path).name for s in bad] == [SHARD.format(1)] and "episode 4" in bad[0].problem, report
+  assert cli.main(["dataset", "verify", str(ds)]) == 1
+  # a sound copy whose metadata counts one episode more than the files hold
+  good = helpers_rlds.write_episodes(tmp_path / "good", episodes[:3], metadata={"episodes": 4})
+  report = verify_dataset(good)
+  assert not report.ok and any("4" in p and "3" in p for p in report.problems), report
+  assert cli.main(["dataset", "verify", str(good)]) == 1
+  assert "rbve_metadata.json" in capsys.readouterr().out
