@@ -36,8 +36,10 @@ from rbve.environments import atari_envs
 from rbve.datasets import rlds_writer
 from rbve.errors import ConfigError, DatasetError
 
-Policy = Callable[[np.ndarray], int]  # uint8 [84, 84, 4] stack -> action
-CheckpointLoader = Callable[..., Policy]
+# uint8 [84, 84, 4] stack -> action; a trained agent's greedy policy is
+# rbve.experiments.restore.checkpoint_policy(RUN, ...), which `rbve dataset atari --policy checkpoint RUN`
+# passes in.
+Policy = Callable[[np.ndarray], int]
 
 # TFDS builder versions in tensorflow-datasets 4.9 (tensorflow_datasets/rl_unplugged/rlu_atari*).
 VERSIONS: dict[str, str] = {
@@ -90,85 +92,6 @@ def epsilon_greedy(policy: Policy, num_actions: int, epsilon: float, seed: int =
     return int(policy(obs))
 
   return act
-
-
-def from_agent_policy(policy: Callable, policy_params: Any, seed: int = 0, jit: bool = True) -> Policy:
-  """Adapts an agent policy `policy(params, key, obs) -> (action, q)` (AgentBuilder.make_policy)."""
-  import jax
-
-  fn = jax.jit(policy) if jit else policy
-  key = jax.random.PRNGKey(seed)
-  count = [0]
-
-  def act(obs: np.ndarray) -> int:
-    count[0] += 1
-    action, _ = fn(policy_params, jax.random.fold_in(key, count[0]), obs)
-    return int(np.asarray(action))
-
-  return act
-
-
-_CHECKPOINT_LOADERS: list[CheckpointLoader] = []
-
-
-def register_checkpoint_loader(loader: CheckpointLoader) -> None:
-  """Registers `loader(path, *, game, num_actions, seed) -> Policy` (greedy policy of a checkpoint).
-
-  The most recently registered loader is used by `policy_from_checkpoint` and `--policy checkpoint`.
-  """
-  _CHECKPOINT_LOADERS.append(loader)
-
-
-def policy_from_checkpoint(path: str | os.PathLike, *, game: str, num_actions: int, seed: int = 0) -> Policy:
-  """The greedy policy stored in an agent checkpoint at `path` (before the epsilon-greedy wrapper).
-
-  Uses the last registered loader, else `experiment_checkpoint_policy` (run_experiment's checkpoints).
-  """
-  if _CHECKPOINT_LOADERS:
-    return _CHECKPOINT_LOADERS[-1](str(path), game=game, num_actions=num_actions, seed=seed)
-  return experiment_checkpoint_policy(path, game=game, num_actions=num_actions, seed=seed)
-
-
-def experiment_checkpoint_policy(path: str | os.PathLike, *, game: str, num_actions: int,
-                                 seed: int = 0) -> Policy:
-  """Greedy policy of a run_experiment checkpoint: a ckpt_<step> directory, a checkpoints root or a workdir.
-
-  The agent comes from the checkpoint's state.json ('config': {'agent', 'agent_overrides'}), as the
-  evaluator process rebuilds it; networks take the RLU observation (84, 84, 4) uint8 and `num_actions`.
-  """
-  import jax
-
-  from rbve.agents import builders
-  from rbve.experiments import checkpointing
-
-  root = Path(path)
-  if (root / "checkpoints").is_dir():
-    root = root / "checkpoints"
-  ckpt = root if (root / "state.json").is_file() else checkpointing.latest_checkpoint(root)
-  if ckpt is None or not (Path(ckpt) / "state.json").is_file():
-    raise ConfigError(f"--policy checkpoint {path}: no complete checkpoint there (expected a ckpt_<step> "
-                      f"directory, a checkpoints/ root or a run_experiment workdir)")
-  state_json = json.loads((Path(ckpt) / "state.json").read_text())
-  config = state_json.get("config", {})
-  if "agent" not in config:
-    raise ConfigError(f"{ckpt}/state.json: has no config.agent, so the agent cannot be rebuilt; found keys "
-                      f"{sorted(config)}. Fix: register a loader with register_checkpoint_loader(fn)")
-  builder = builders.builder_for(config["agent"], **dict(config.get("agent_overrides", {})))
-  if builder.config.frame_stack != 4:
-    raise ConfigError(f"{ckpt}: agent {config['agent']} was trained on "
-                      f"frame_stack={builder.config.frame_stack}; "
-                      f"the RLU protocol plays 4-frame stacks. Fix: use an Atari checkpoint (atari_config)")
-  spec = builders.EnvironmentSpec((84, 84, 4), np.dtype(np.uint8), int(num_actions))
-  networks = builder.make_networks(spec)
-  learner = builder.make_learner(networks, spec, updates_per_call=1)
-  template = {"learner": learner.init(jax.random.PRNGKey(0))}
-  try:
-    restored = checkpointing.restore(ckpt, like=template)
-  except ValueError as e:
-    raise ConfigError(f"{ckpt}: does not match agent {config['agent']} with {num_actions} actions on "
-                      f"{atari_envs.canonical_game(game)} ({e})") from None
-  params = learner.policy_params(restored.tree["learner"])
-  return from_agent_policy(builder.make_policy(networks, evaluation=False), params, seed=seed)
 
 
 # ----------------------------------------------------------------------------------------- generation

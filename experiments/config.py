@@ -30,6 +30,8 @@ class ExperimentConfig:
     loader: how the dataset is read (rbve.datasets.loaders): 'rlds' (one split of any RLDS
       dataset) or 'rlu_atari' (RL Unplugged Atari names, checkpoint splits, checkpoint subsets).
     task: evaluation environment: a bsuite task (catch, cartpole, mountain_car) or 'atari/<Game>'.
+    task_kwargs: options of the task's environment (rbve.environments.environment_factory), e.g.
+      {'max_frames': 400} for a short Atari evaluation; recorded in run.json with the task.
     environment_factory: alternatively, a callable seed -> dm_env.Environment.
     num_steps: learner updates in total; a multiple of the agent's updates_per_call.
     eval_every: evaluate every this many updates (and at the end); 0 disables periodic evaluation.
@@ -59,6 +61,7 @@ class ExperimentConfig:
   agent: str
   dataset: str | os.PathLike | None = None
   task: str = "catch"
+  task_kwargs: Mapping[str, Any] = dataclasses.field(default_factory=dict)
   num_steps: int = 20_000
   agent_overrides: Mapping[str, Any] = dataclasses.field(default_factory=dict)
   dataset_factory: Callable[[], str | os.PathLike] | None = None

@@ -17,9 +17,15 @@ the CSV rows written after it, and repeats the same updates: final parameters, e
 and CSV rows equal those of a run never interrupted (wall-clock figures go to timing.csv and
 TensorBoard only).
 
-Files under `workdir`: checkpoints/ckpt_<step>/ (see checkpointing.py),
-logs/{train,eval,timing}.csv, logs/tensorboard/ (events), experiment.json (the final summary,
-written when the run completes).
+The loop itself is rbve.experiments.loop.train; this module gives it its data source (a device
+store, or a stream whose position each checkpoint saves) and its hooks (logs, evaluation,
+checkpoints).
+
+Files under `workdir`: run.json (the run record, written at the start: the resolved agent config,
+environment spec, data and evaluation settings; see restore.py), checkpoints/ckpt_<step>/ (see
+checkpointing.py), logs/{train,eval,timing}.csv, logs/tensorboard/ (events), experiment.json (the
+final summary, written when the run completes). A resumed run is restored by
+restore.restore_agent from run.json and its newest checkpoint.
 """
 
 from __future__ import annotations
@@ -37,20 +43,24 @@ from typing import Any, Callable, Mapping, Sequence
 import jax
 import numpy as np
 
+# rbve.agents before anything that loads TensorFlow (rlax -> distrax -> tfp breaks otherwise).
+from rbve.agents import builders
+from rbve.agents.actors import EvaluatorActor
+from rbve.agents.config import agent_config, atari_config
+from rbve.agents.learning import default_updates_per_call
+from rbve import environments
+from rbve import io as rbve_io
+from rbve.datasets import loaders
 from rbve.errors import ConfigError
 from rbve.experiments import checkpointing
-from rbve import environments
+from rbve.experiments import loop
+from rbve.experiments import restore as restore_lib
 from rbve.experiments.config import ExperimentConfig
 from rbve.experiments.logging import ExperimentLogger, ProgressBar
 
 EVAL_STREAM = 1  # np.random.SeedSequence([seed, step, EVAL_STREAM]) seeds evaluation `step`
 CSV_LABELS = ("train", "eval", "timing")
 RESULT_FILE = "experiment.json"
-# Config fields a resumed run must share with the run that wrote the checkpoint.
-_RESUME_FIELDS = ("agent", "agent_overrides", "dataset", "loader", "load_kwargs", "task", "seed",
-                  "eval_every", "eval_episodes", "eval_envs", "eval_at_start", "updates_per_call",
-                  "streaming", "shuffle_buffer")
-_RESUME_DEFAULTS = {"loader": "rlds", "eval_envs": 1}  # fields added later: what a checkpoint without them meant
 STREAM_STATE = "stream"  # a checkpoint's subdirectory holding the streaming iterator's position
 
 Callback = Callable[[int, Any], None]  # (step after the call, learner state) -> None
@@ -133,39 +143,6 @@ def _resolve_dataset(config: ExperimentConfig) -> str:
   return str(path)
 
 
-def _fingerprint(config: ExperimentConfig, dataset: str, k: int) -> dict[str, Any]:
-  values = {
-      "agent": config.agent, "agent_overrides": dict(config.agent_overrides), "dataset": dataset,
-      "loader": config.loader, "load_kwargs": dict(config.load_kwargs), "task": config.task, "seed": config.seed,
-      "eval_every": config.eval_every, "eval_episodes": config.eval_episodes,
-      "eval_envs": config.eval_envs,
-      "eval_at_start": config.eval_at_start, "updates_per_call": k, "streaming": config.streaming,
-      "shuffle_buffer": config.shuffle_buffer if config.streaming else None,  # the stream's state
-  }
-  return json.loads(json.dumps(values, sort_keys=True, default=repr))
-
-
-def _check_resume(saved: Mapping[str, Any], current: Mapping[str, Any], path: Path) -> None:
-  def value(values: Mapping[str, Any], f: str) -> Any:
-    return values.get(f, _RESUME_DEFAULTS.get(f))
-
-  diffs = [f"{f}: checkpoint {value(saved, f)!r}, now {value(current, f)!r}" for f in _RESUME_FIELDS
-           if value(saved, f) != value(current, f)]
-  if diffs:
-    raise ConfigError(f"{path} was written by a run with a different configuration "
-                      f"({'; '.join(diffs)}): rerun with the same settings to resume, or use a new "
-                      f"--workdir")
-
-
-def _atomic_write_json(path: Path, data: Any) -> None:
-  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-  with open(tmp, "w") as f:
-    json.dump(data, f, indent=1, sort_keys=True, default=float)
-    f.flush()
-    os.fsync(f.fileno())
-  os.replace(tmp, path)
-
-
 _STORE_CACHE: dict[tuple, Any] = {}
 _STORE_CACHE_MAX_BYTES = 256 * 2**20
 
@@ -173,31 +150,22 @@ _STORE_CACHE_MAX_BYTES = 256 * 2**20
 def _streaming_spec(builder: Any, dataset: str, config: ExperimentConfig, env_spec: Any) -> Any:
   """The observation spec of a streamed dataset, from its features (nothing is read: the stream
   itself opens at the first update), and the environment's action count."""
-  from rbve.agents import builders
-  from rbve.datasets import loaders
-
   spec = loaders.get(config.loader).spec(dataset, **builder.load_kwargs(**config.load_kwargs))
   return builders.EnvironmentSpec(tuple(spec.shape), np.dtype(spec.dtype), env_spec.num_actions)
 
 
-def _open_stream(builder: Any, dataset: str, config: ExperimentConfig, k: int,
-                 checkpoint: Path | None = None, step: int = 0):
-  """Batches stacked [K, B, ...] from the streaming iterator, seeded by the run's seed (or by
-  load_kwargs' seed, which then picks the episode subset as it does for a store); from a
-  checkpoint's saved position when `checkpoint` holds one (a resumed run then reads exactly the
-  batches the uninterrupted run would have), else from the start of the stream."""
+def _stream_opener(builder: Any, dataset: str, config: ExperimentConfig,
+                   k: int) -> Callable[[], Any]:
+  """opens batches stacked [K, B, ...] from the streaming iterator, seeded by the run's seed (or by
+  load_kwargs' seed, which then picks the episode subset as it does for a store)."""
   kwargs = {"seed": config.seed, **dict(config.load_kwargs)}
-  stream = builder.make_dataset_iterator(dataset, streaming=True, updates_per_call=k,
+
+  def open_stream() -> Any:
+    return builder.make_dataset_iterator(dataset, streaming=True, updates_per_call=k,
                                          loader=config.loader, shuffle_buffer=config.shuffle_buffer,
                                          **kwargs)
-  if checkpoint is not None:
-    saved = checkpoint / STREAM_STATE
-    if saved.is_dir():
-      stream.restore_state(saved)
-    elif step > 0:
-      warnings.warn(f"{checkpoint} has no saved stream position: the stream restarts from its "
-                    "beginning (the resumed run will not match an uninterrupted one)", stacklevel=2)
-  return stream
+
+  return open_stream
 
 
 def _load_store(builder: Any, dataset: str, load_kwargs: Mapping[str, Any], loader: str) -> Any:
@@ -217,29 +185,39 @@ def _load_store(builder: Any, dataset: str, load_kwargs: Mapping[str, Any], load
   return store
 
 
-_PROGRAMS: "collections.OrderedDict[tuple, tuple[Any, Any]]" = collections.OrderedDict()
-_MAX_PROGRAMS = 8
+_ACTORS: "collections.OrderedDict[tuple, Any]" = collections.OrderedDict()
+_MAX_ACTORS = 8
 
 
-def _agent_program(builder: Any, spec: Any, k: int, env_key: Any,
-                   env_factory: Any) -> tuple[Any, Any]:
-  """(learner, evaluator actor) for (agent config, data spec, K, environment), reused in-process.
-
-  Learners and actors are stateless apart from their jit caches, so runs of the same agent in one
-  process (seeds of a sweep, a resumed run, tests) compile the update and the policy once.
-  """
-  key = (builder.config, tuple(spec), int(k), env_key)
-  if key in _PROGRAMS:
-    _PROGRAMS.move_to_end(key)
-    return _PROGRAMS[key]
-  networks = builder.make_networks(spec)
-  learner = builder.make_learner(networks, spec, updates_per_call=k)
-  policy = builder.make_policy(networks, evaluation=True)
+def evaluation_actor(builder: Any, policy: Any, env_key: Any, env_factory: Any) -> Any:
+  """The evaluator actor of an evaluation policy in an environment, reused in-process (the policy
+  compiles once per program)."""
+  key = (id(policy), env_key)
+  if key in _ACTORS and _ACTORS[key][0] is policy:
+    _ACTORS.move_to_end(key)
+    return _ACTORS[key][1]
   actor = builder.make_actor(policy, env_factory)
-  _PROGRAMS[key] = (learner, actor)
-  while len(_PROGRAMS) > _MAX_PROGRAMS:
-    _PROGRAMS.popitem(last=False)
-  return learner, actor
+  _ACTORS[key] = (policy, actor)
+  while len(_ACTORS) > _MAX_ACTORS:
+    _ACTORS.popitem(last=False)
+  return actor
+
+
+def task_key(task: str, task_kwargs: Mapping[str, Any]) -> tuple:
+  return (task, json.dumps(dict(task_kwargs), sort_keys=True, default=repr))
+
+
+def evaluation_row(actor: Any, policy_params: Any, step: int, *, seed: int, episodes: int,
+                   envs: int, has_values: bool = True) -> dict[str, Any]:
+  """Evaluation `step` of a run seeded `seed`: `episodes` episodes seeded by evaluation_seed(seed,
+  step), `envs` in lockstep. In-process evaluation and the separate evaluator both call this."""
+  result = actor.run_episodes(policy_params, episodes, seed=evaluation_seed(seed, step),
+                              num_envs=envs)
+  row = {"step": int(step), **result.summary()}
+  if not has_values:  # BC's policy reports logits, not action values: no value errors
+    row.update(overestimation_error=float("nan"), value_error=float("nan"),
+               squared_value_error=float("nan"))
+  return row
 
 
 def _metrics_row(step: int, metrics: Mapping[str, Any]) -> dict[str, Any]:
@@ -247,6 +225,14 @@ def _metrics_row(step: int, metrics: Mapping[str, Any]) -> dict[str, Any]:
   for k in sorted(metrics):
     row[k] = float(np.asarray(metrics[k]))
   return row
+
+
+def resolve_agent(config: ExperimentConfig) -> Any:
+  """The AgentConfig of `config`: its agent with table 5's Atari settings as the base on an
+  'atari/...' task, then its agent_overrides."""
+  atari = config.task.startswith(environments.ATARI_PREFIX)
+  make = atari_config if atari else agent_config
+  return make(config.agent, **dict(config.agent_overrides))
 
 
 def run_experiment(
@@ -264,16 +250,10 @@ def run_experiment(
     callbacks: called as callback(step, learner_state) after each compiled call's logging,
       evaluation and checkpointing (raising from one aborts the run as a kill would).
   """
-  # rbve.agents before anything that loads TensorFlow (rlax -> distrax -> tfp breaks otherwise).
-  from rbve.agents import builders
-  from rbve.agents.actors import EvaluatorActor
-  from rbve.agents.learning import default_updates_per_call
-
   t_start = time.perf_counter()
   config.validate()
-  atari = config.task.startswith(environments.ATARI_PREFIX)  # table 5's settings as the base
-  builder = builders.builder_for(config.agent, atari=atari, **dict(config.agent_overrides))
-  agent = builder.config
+  agent = resolve_agent(config)
+  builder = restore_lib.builder_of(agent)
   k = choose_updates_per_call(config, agent.updates_per_call,
                               default_updates_per_call(agent.network))
   for name in ("n_step", "discount", "frame_stack"):
@@ -282,7 +262,8 @@ def run_experiment(
                         f"agent's {name}={getattr(agent, name)!r}: set it once, as an agent "
                         f"override (agent_overrides / --set {name}=...)")
   dataset = _resolve_dataset(config)
-  env_factory = config.environment_factory or environments.environment_factory(config.task)
+  env_factory = config.environment_factory or environments.environment_factory(
+      config.task, **dict(config.task_kwargs))
   env_spec = builders.EnvironmentSpec.from_environment(env_factory(0))
   if config.streaming:
     store = None
@@ -299,41 +280,50 @@ def run_experiment(
         f"the dataset was recorded in")
   spec = spec._replace(num_actions=env_spec.num_actions)
 
-  env_key = config.task if config.environment_factory is None else ("factory", id(env_factory))
-  learner, actor = _agent_program(builder, spec, k, env_key, env_factory)
+  made = restore_lib.program(agent, spec, k)
+  learner = made.learner
+  env_key = (task_key(config.task, config.task_kwargs) if config.environment_factory is None
+             else ("factory", id(env_factory)))
+  actor = evaluation_actor(made.builder, made.policy, env_key, env_factory)
   assert isinstance(actor, EvaluatorActor)
+  source: loop.DataSource = (loop.StoreSource(store) if store is not None else
+                             loop.StreamSource(_stream_opener(made.builder, dataset, config, k)))
 
   workdir = config.workdir_path
-  ckpt_root = workdir / "checkpoints" if workdir is not None else None
-  fingerprint = _fingerprint(config, dataset, k)
-  init_key = jax.random.PRNGKey(config.seed)
+  ckpt_root = workdir / restore_lib.CHECKPOINT_SUBDIR if workdir is not None else None
+  record = restore_lib.make_record(config, agent, spec, dataset, k)
   state = None
   step = 0
   evaluations: list[dict[str, float]] = []
   resumed_from: int | None = None
-  resumed_checkpoint: Path | None = None
   wall_before = 0.0
-  if ckpt_root is not None:
+  if workdir is not None:
     found = checkpointing.latest_checkpoint(ckpt_root)
+    if restore_lib.record_path(workdir).exists() or found is not None:
+      saved = restore_lib.read_record(workdir)  # RunRecordError for a run of an older version
+      restore_lib.check_same_run(saved, record, restore_lib.record_path(workdir))
+    workdir.mkdir(parents=True, exist_ok=True)
+    restore_lib.write_record(workdir, record)
     if found is not None:
-      template = jax.eval_shape(learner.init_pure, init_key)  # structure only: nothing to compile
-      restored = checkpointing.restore(found, like={"learner": template})
-      _check_resume(restored.state.get("config", {}), fingerprint, found)
-      state = restored.tree["learner"]
-      step = int(restored.state["step"])
-      evaluations = list(restored.state.get("evaluations", []))
-      wall_before = float(restored.state.get("wall_time_s", 0.0))
+      restored = restore_lib.restore_agent(found, updates_per_call=k)
+      state = restored.state
+      step = int(restored.runner_state["step"])
+      evaluations = list(restored.runner_state.get("evaluations", []))
+      wall_before = float(restored.runner_state.get("wall_time_s", 0.0))
       resumed_from = step
-      resumed_checkpoint = found
       if step > config.num_steps:
         raise ConfigError(f"{found} is at step {step}, beyond num_steps={config.num_steps}: raise "
                           f"num_steps or use a new workdir")
       if int(np.asarray(state.step)) != step:
         raise ConfigError(f"{found}: learner state step {int(np.asarray(state.step))} != runner "
                           f"step {step}; the checkpoint is inconsistent, delete it")
+      if not source.restore_state(found / STREAM_STATE) and config.streaming and step > 0:
+        warnings.warn(f"{found} has no saved stream position: the stream restarts from its "
+                      "beginning (the resumed run will not match an uninterrupted one)",
+                      stacklevel=2)
 
   if state is None:
-    state = learner.init(init_key)
+    state = learner.init(jax.random.PRNGKey(config.seed))
 
   logger = None
   if workdir is not None:
@@ -341,20 +331,17 @@ def run_experiment(
     # Rows written after the restored checkpoint are rewritten identically by this run.
     logger.truncate(step if resumed_from is not None else -1, CSV_LABELS)
 
-  stream = None  # opened at the first update (a finished run never reads its dataset)
   bar = ProgressBar(config.num_steps, initial=step, enabled=config.progress, desc=config.agent)
   if evaluations:
     bar.update(0, eval=evaluations[-1]["mean_return"])
 
   has_values = agent.head != "bc"
+  timer = {"t": time.perf_counter(), "step": step}  # the last timing row: its time and step
 
-  def evaluate(at: int) -> None:
-    result = actor.run_episodes(learner.policy_params(state), config.eval_episodes,
-                                seed=evaluation_seed(config.seed, at), num_envs=config.eval_envs)
-    row = {"step": int(at), **result.summary()}
-    if not has_values:  # BC's policy reports logits, not action values: no value errors
-      row.update(overestimation_error=float("nan"), value_error=float("nan"),
-                 squared_value_error=float("nan"))
+  def evaluate(at: int, state: Any) -> None:
+    row = evaluation_row(actor, learner.policy_params(state), at, seed=config.seed,
+                         episodes=config.eval_episodes, envs=config.eval_envs,
+                         has_values=has_values)
     evaluations.append(row)
     if logger is not None:
       logger.write("eval", row)
@@ -367,63 +354,56 @@ def run_experiment(
       else:
         print(line, flush=True)
 
-  def save(at: int) -> None:
+  def save(at: int, state: Any) -> None:
     if ckpt_root is None:
       return
     runner_state = {
-        "step": int(at), "evaluations": evaluations, "config": fingerprint,
+        "step": int(at), "evaluations": evaluations,
         "wall_time_s": wall_before + time.perf_counter() - t_start,
         "csv_rows": ({label: logger.csv(label).num_rows for label in CSV_LABELS}
                      if logger is not None else {}),
     }
-    extra = None
-    if stream is not None:  # the stream's position, so that a resumed run reads the same batches
-      def extra(directory: Path) -> None:
-        stream.save_state(directory / STREAM_STATE)
+
+    def extra(directory: Path) -> None:  # the stream's position: a resumed run reads the same batches
+      source.save_state(directory / STREAM_STATE)
+
     checkpointing.save(ckpt_root, at, {"learner": state}, runner_state,
-                       keep=config.keep_checkpoints, extra=extra)
+                       keep=config.keep_checkpoints,
+                       extra=extra if isinstance(source, loop.StreamSource) and source.opened
+                       else None)
+
+  def log(at: int, metrics: Mapping[str, Any]) -> None:
+    if logger is not None:
+      logger.write("train", _metrics_row(at, metrics))
+      elapsed = time.perf_counter() - timer["t"]
+      logger.write("timing", {"step": at,
+                              "updates_per_s": (at - timer["step"]) / max(elapsed, 1e-9),
+                              "wall_time_s": wall_before + time.perf_counter() - t_start})
+    timer["t"], timer["step"] = time.perf_counter(), at
+
+  def count(at: int, state: Any) -> None:
+    bar.update(k)
 
   if step == 0 and config.eval_at_start and not any(e["step"] == 0 for e in evaluations):
-    evaluate(0)
-    save(0)
+    evaluate(0, state)
+    save(0, state)
 
-  t_train, steps_timed = time.perf_counter(), 0
-  stopped = False
+  cadence = loop.Cadence(num_steps=config.num_steps, updates_per_call=k,
+                         log_every=config.log_interval, eval_every=config.eval_every,
+                         checkpoint_every=config.checkpoint_interval)
+  hooks = loop.Hooks(log=log, evaluate=evaluate, checkpoint=save,
+                     after_call=(count, *callbacks))
+  timer["t"] = time.perf_counter()
   try:
-    while step < config.num_steps:
-      if stop_after is not None and step >= stop_after:
-        stopped = True
-        break
-      if store is None:
-        if stream is None:
-          stream = _open_stream(builder, dataset, config, k, resumed_checkpoint, step)
-        state, metrics = learner.update_batches(state, next(stream))
-      else:
-        state, metrics = learner.update(state, store)
-      step += k
-      steps_timed += k
-      final = step == config.num_steps
-      if step % config.log_interval == 0 or final:
-        if logger is not None:
-          logger.write("train", _metrics_row(step, metrics))
-          elapsed = time.perf_counter() - t_train
-          logger.write("timing", {"step": step, "updates_per_s": steps_timed / max(elapsed, 1e-9),
-                                  "wall_time_s": wall_before + time.perf_counter() - t_start})
-        t_train, steps_timed = time.perf_counter(), 0
-      if (config.eval_every and step % config.eval_every == 0) or final:
-        evaluate(step)
-      if step % config.checkpoint_interval == 0 or final or (
-          stop_after is not None and step >= stop_after):
-        save(step)
-      bar.update(k)
-      for callback in callbacks:
-        callback(step, state)
+    end = loop.train(learner, source, state, step=step, cadence=cadence, hooks=hooks,
+                     stop_after=stop_after)
   finally:
     bar.close()
     if logger is not None:
       logger.close()
+  state, step = end.state, end.step
 
-  completed = step >= config.num_steps and not stopped
+  completed = step >= config.num_steps and not end.paused
   result = ExperimentResult(
       config=config, final_step=step, evaluations=tuple(evaluations),
       final_score=final_score(evaluations, config.num_steps, config.score_window),
@@ -433,5 +413,6 @@ def run_experiment(
       completed=completed, resumed_from=resumed_from, dataset=dataset, state=state,
       policy_params=learner.policy_params(state))
   if workdir is not None and completed:
-    _atomic_write_json(workdir / RESULT_FILE, result.summary())
+    rbve_io.atomic_write_json(workdir / RESULT_FILE, result.summary())
   return result
+

@@ -1,7 +1,13 @@
 """The evaluator process of appendix D.1.1: it polls a learner's checkpoint directory and evaluates
 every new checkpoint exactly once, in the noise-free environment, writing its own CSV.
 
-  rbve evaluator --workdir DIR [--poll-interval S] [--timeout S] [--final-step N]
+  rbve evaluator --workdir DIR [--once] [--poll-interval S] [--timeout S] [--final-step N]
+
+The agent, its networks and the evaluation settings come from the run's record (DIR/run.json) through
+rbve.experiments.restore.restore_agent; the numbers at a step equal those of run_experiment's
+in-process evaluation at that step. --agent / --set must agree with the record (they are checked, a
+conflict is an error); --task, --seed, --eval-episodes and --eval-envs override the recorded
+evaluation settings.
 
 The learner (run_experiment with a workdir) writes atomic checkpoints `DIR/checkpoints/ckpt_<step>/`
 (rbve.experiments.checkpointing); only directories with the COMPLETE marker are listed, so a
@@ -18,16 +24,22 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import multiprocessing as mp
-import os
 import re
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
+from rbve import environments
 from rbve import errors
+from rbve import io as rbve_io
+from rbve.experiments import checkpointing
+from rbve.experiments import restore
+from rbve.experiments import run as run_lib
+from rbve.overrides import parse_overrides
 
 EVAL_CSV = "evaluator/eval.csv"
 LEARNER_DONE = "LEARNER_DONE"
@@ -40,7 +52,6 @@ EvaluateFn = Callable[[Path, int], dict[str, Any]]
 
 def default_list_fn(root: Path) -> list[Path]:
   """Complete checkpoints under root, oldest first (rbve.experiments.checkpointing)."""
-  from rbve.experiments import checkpointing
   return checkpointing.list_checkpoints(root)
 
 
@@ -65,17 +76,11 @@ class Evaluator:
     self.missed: list[int] = []
 
   def rows(self) -> list[dict[str, str]]:
-    if not self.csv_path.exists():
-      return []
-    with self.csv_path.open(newline="") as f:
-      return list(csv.DictReader(f))
+    return rbve_io.read_csv(self.csv_path)
 
   def _append(self, row: dict[str, Any]) -> None:
     self.csv_path.parent.mkdir(parents=True, exist_ok=True)
-    header: list[str] = []
-    if self.csv_path.exists():
-      with self.csv_path.open(newline="") as f:
-        header = next(csv.reader(f), [])
+    header = rbve_io.read_csv_header(self.csv_path)
     if header and set(row) <= set(header):
       with self.csv_path.open("a", newline="") as f:
         csv.DictWriter(f, header).writerow(row)
@@ -83,12 +88,11 @@ class Evaluator:
       return
     old = self.rows()
     keys = header + [k for k in row if k not in header]
-    tmp = self.csv_path.with_name(f".{self.csv_path.name}.tmp-{os.getpid()}")
-    with tmp.open("w", newline="") as f:
-      w = csv.DictWriter(f, keys, restval="")
-      w.writeheader()
-      w.writerows(old + [row])
-    os.replace(tmp, self.csv_path)
+    buffer = io.StringIO()
+    w = csv.DictWriter(buffer, keys, restval="")
+    w.writeheader()
+    w.writerows(old + [row])
+    rbve_io.atomic_write(self.csv_path, buffer.getvalue())
 
   def poll_once(self) -> list[dict[str, Any]]:
     """Evaluates the complete checkpoints not yet evaluated, oldest first; returns their rows."""
@@ -139,51 +143,67 @@ class Evaluator:
 # The real evaluation: restore a learner checkpoint, play the greedy policy without action noise.
 
 
-def config_path(workdir: Path) -> Path:
-  return Path(workdir) / "evaluator" / "config.json"
+def check_flags(record: Mapping[str, Any], run_dir: Path, *, agent: str | None = None,
+                overrides: Mapping[str, Any] | None = None) -> None:
+  """ConfigError when --agent / --set disagree with the agent the run record holds."""
+  path = restore.record_path(run_dir)
+  recorded = record["agent"]
+  names = {recorded.get("name"), record["requested"].get("agent")}
+  if agent is not None and agent not in names:
+    raise errors.ConfigError(f"--agent {agent} conflicts with {path} (agent "
+                             f"{record['requested'].get('agent')}): the agent is rebuilt from the "
+                             f"record; drop --agent")
+  for field, value in dict(overrides or {}).items():
+    if field not in recorded:
+      raise errors.ConfigError(f"--set {field}=...: {field!r} is not an AgentConfig field (fields: "
+                               f"{', '.join(sorted(recorded))})")
+    if restore.jsonable(value) != recorded[field]:
+      raise errors.ConfigError(f"--set {field}={value!r} conflicts with {path} ({field}="
+                               f"{recorded[field]!r}): the agent is rebuilt from the record; drop "
+                               f"--set {field}")
 
 
-def save_eval_config(workdir: str | Path, spec: dict[str, Any]) -> Path:
-  """Saves what the evaluator needs to rebuild the policy: agent, overrides, task, seed."""
-  p = config_path(Path(workdir))
-  p.parent.mkdir(parents=True, exist_ok=True)
-  tmp = p.with_name(f".{p.name}.tmp-{os.getpid()}")
-  tmp.write_text(json.dumps(spec, indent=1, sort_keys=True))
-  os.replace(tmp, p)
-  return p
+def checkpoint_evaluate_fn(run_dir: str | Path, *, task: str | None = None, seed: int | None = None,
+                           eval_episodes: int | None = None, eval_envs: int | None = None,
+                           agent: str | None = None, overrides: Mapping[str, Any] | None = None,
+                           environment_factory: Callable[[int], Any] | None = None) -> EvaluateFn:
+  """evaluate(path, step) for the checkpoints of run directory `run_dir`.
 
-
-def checkpoint_evaluate_fn(spec: dict[str, Any]) -> EvaluateFn:
-  """evaluate(path, step) for run_experiment's checkpoints, from a save_eval_config dict.
-
-  Rebuilds the agent's networks, policy and evaluator actor, restores the checkpoint's learner state
-  and plays `eval_episodes` episodes seeded by run.evaluation_seed(seed, step): the numbers equal
-  those run_experiment's in-process evaluation at that step gives.
+  restore.restore_agent(path) rebuilds the agent from the run record and the checkpoint; the
+  evaluation is run.evaluation_row with the recorded seed, episodes and lockstep environments (or
+  the given overrides), so the numbers equal those of run_experiment's in-process evaluation at that
+  step. The record is read at the first call (a learner started beside this evaluator writes it).
   """
-  from rbve.agents import builders
-  from rbve.experiments import checkpointing
-  from rbve import environments
-  from rbve.experiments import run as run_lib
-  import jax
+  run_dir = Path(run_dir)
+  settings: dict[str, Any] = {}
 
-  builder = builders.builder_for(spec["agent"], **dict(spec.get("agent_overrides", {})))
-  env_factory = environments.environment_factory(spec["task"])
-  env_spec = builders.EnvironmentSpec.from_environment(env_factory(0))
-  networks = builder.make_networks(env_spec)
-  learner = builder.make_learner(networks, env_spec, updates_per_call=1)
-  policy = builder.make_policy(networks, evaluation=True)
-  seed = int(spec.get("seed", 0))
-  actor = builder.make_actor(policy, env_factory, seed=seed)
-  template = {"learner": learner.init(jax.random.PRNGKey(seed))}
-  episodes = int(spec.get("eval_episodes", 10))
-  num_envs = int(spec.get("eval_envs", 1))
+  def resolve() -> dict[str, Any]:
+    if not settings:
+      record = restore.read_record(run_dir)
+      check_flags(record, run_dir, agent=agent, overrides=overrides)
+      ev = record["evaluation"]
+      factory = environment_factory
+      if factory is None and task is not None and task != ev["task"]:
+        factory = environments.environment_factory(task)
+      settings.update(
+          record=record, task=task or ev["task"],
+          factory=restore.environment_factory(record, factory),
+          seed=int(record["training"]["seed"] if seed is None else seed),
+          episodes=int(ev["episodes"] if eval_episodes is None else eval_episodes),
+          envs=int(ev.get("envs", 1) if eval_envs is None else eval_envs))
+    return settings
 
   def evaluate(path: Path, step: int) -> dict[str, Any]:
-    restored = checkpointing.restore(path, like=template)
-    state = restored.tree["learner"]
-    result = actor.run_episodes(learner.policy_params(state), episodes,
-                                seed=run_lib.evaluation_seed(seed, step), num_envs=num_envs)
-    return result.summary()
+    s = resolve()
+    restored = restore.restore_agent(path, run_dir=run_dir)
+    actor = run_lib.evaluation_actor(restored.builder, restored.policy,
+                                     run_lib.task_key(s["task"], {}) if environment_factory is None
+                                     else ("factory", id(environment_factory)), s["factory"])
+    row = run_lib.evaluation_row(actor, restored.policy_params, step, seed=s["seed"],
+                                 episodes=s["episodes"], envs=s["envs"],
+                                 has_values=restored.config.head != "bc")
+    row.pop("step")
+    return row
 
   return evaluate
 
@@ -193,7 +213,6 @@ def checkpoint_evaluate_fn(spec: dict[str, Any]) -> EvaluateFn:
 
 
 def _learner_entry(config: Any) -> None:
-  from rbve.experiments import run as run_lib
   run_lib.run_experiment(config)
   done = Path(config.workdir) / LEARNER_DONE
   done.write_text(json.dumps({"num_steps": int(config.num_steps), "finished_at": time.time()}))
@@ -202,8 +221,8 @@ def _learner_entry(config: Any) -> None:
 def _evaluator_entry(workdir: str, poll_interval: float, timeout: float | None,
                      final_step: int | None) -> None:
   workdir_p = Path(workdir)
-  spec = json.loads(config_path(workdir_p).read_text())
-  ev = Evaluator(workdir_p / CHECKPOINT_SUBDIR, checkpoint_evaluate_fn(spec), workdir_p / EVAL_CSV)
+  ev = Evaluator(workdir_p / CHECKPOINT_SUBDIR, checkpoint_evaluate_fn(workdir_p),
+                 workdir_p / EVAL_CSV)
   ev.run(done=lambda: (workdir_p / LEARNER_DONE).exists(), final_step=final_step,
          poll_interval=poll_interval, timeout=timeout)
 
@@ -222,11 +241,6 @@ def run_learner_and_evaluator(config: Any, *, poll_interval: float = 0.5,
                                   keep_checkpoints=int(config.num_steps) // every + 2)
   workdir = Path(config.workdir)
   (workdir / LEARNER_DONE).unlink(missing_ok=True)
-  save_eval_config(workdir, {"agent": config.agent, "agent_overrides": dict(config.agent_overrides),
-                             "task": config.task, "seed": int(config.seed),
-                             "eval_episodes": int(config.eval_episodes),
-                             "eval_envs": int(config.eval_envs),
-                             "num_steps": int(config.num_steps)})
   ctx = mp.get_context("spawn")
   learner = ctx.Process(target=_learner_entry, args=(learner_config,), name="learner")
   evaluator = ctx.Process(target=_evaluator_entry,
@@ -255,15 +269,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help=f"checkpoint directory (default: WORKDIR/{CHECKPOINT_SUBDIR})")
   parser.add_argument("--csv", default=None, help=f"evaluation CSV (default: WORKDIR/{EVAL_CSV})")
   parser.add_argument("--agent", default=None,
-                      help="agent name (default: from WORKDIR/evaluator/config.json)")
+                      help="agent name: checked against WORKDIR/run.json, which the agent is "
+                           "rebuilt from")
   parser.add_argument("--task", default=None,
-                      help="evaluation task (default: from the config file)")
-  parser.add_argument("--seed", type=int, default=None)
-  parser.add_argument("--eval-episodes", type=int, default=None)
+                      help="evaluation task (default: the run record's)")
+  parser.add_argument("--seed", type=int, default=None,
+                      help="evaluation seed (default: the run's)")
+  parser.add_argument("--eval-episodes", type=int, default=None,
+                      help="episodes per evaluation (default: the run record's)")
   parser.add_argument("--eval-envs", type=int, default=None,
-                      help="environments played in lockstep (default: the config file's, else 1)")
+                      help="environments played in lockstep (default: the run record's)")
   parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                      help="agent config override (as for rbve train), repeatable")
+                      help="AgentConfig field, the syntax of rbve train --set (repeatable): "
+                           "checked against the run record")
   parser.add_argument("--poll-interval", type=float, default=2.0, help="seconds between polls")
   parser.add_argument("--timeout", type=float, default=None, help="stop after this many seconds")
   parser.add_argument("--final-step", type=int, default=None,
@@ -271,37 +289,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--once", action="store_true", help="evaluate what is there now and exit")
 
 
-def _parse_set(items: Sequence[str]) -> dict[str, Any]:
-  out: dict[str, Any] = {}
-  for item in items:
-    if "=" not in item:
-      raise errors.ConfigError(f"--set {item!r}: expected FIELD=VALUE")
-    k, v = item.split("=", 1)
-    try:
-      out[k] = json.loads(v)
-    except json.JSONDecodeError:
-      out[k] = v
-  return out
-
-
 def run(args: argparse.Namespace) -> int:
   workdir = Path(args.workdir)
-  spec: dict[str, Any] = {}
-  if config_path(workdir).exists():
-    spec = json.loads(config_path(workdir).read_text())
-  for key, value in (("agent", args.agent), ("task", args.task), ("seed", args.seed),
-                     ("eval_episodes", args.eval_episodes), ("eval_envs", args.eval_envs)):
-    if value is not None:
-      spec[key] = value
-  if args.set:
-    spec["agent_overrides"] = {**spec.get("agent_overrides", {}), **_parse_set(args.set)}
-  for key in ("agent", "task"):
-    if key not in spec:
-      raise errors.ConfigError(f"rbve evaluator: no --{key} given and {config_path(workdir)} does "
-                               f"not exist; pass --agent NAME --task TASK")
+  overrides = parse_overrides(args.set)
+  if not restore.record_path(workdir).is_file():
+    restore.read_record(workdir)  # RunRecordError: which file is missing and what to do
   ckpt_dir = Path(args.checkpoints) if args.checkpoints else workdir / CHECKPOINT_SUBDIR
   csv_path = Path(args.csv) if args.csv else workdir / EVAL_CSV
-  ev = Evaluator(ckpt_dir, checkpoint_evaluate_fn(spec), csv_path)
+  evaluate = checkpoint_evaluate_fn(workdir, task=args.task, seed=args.seed,
+                                    eval_episodes=args.eval_episodes, eval_envs=args.eval_envs,
+                                    agent=args.agent, overrides=overrides)
+  ev = Evaluator(ckpt_dir, evaluate, csv_path)
   if args.once:
     rows = ev.poll_once()
   else:

@@ -15,15 +15,24 @@ import csv
 import dataclasses
 import io
 import json
-import os
 import socket
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any, Callable, Iterable, NamedTuple, Sequence
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+
 from rbve import errors
+from rbve import io as rbve_io
+from rbve.agents.builders import EnvironmentSpec
+from rbve.agents.learning import default_updates_per_call
+from rbve.experiments import loop
+from rbve.experiments import restore
+from rbve.experiments import run as run_lib
+from rbve.experiments.logging import CsvLogger
 from rbve.experiments.sweeps import RunSpec, group_by_seeds
 
 # run_fn(spec, run_dir) -> metrics (with 'score'); group_fn(specs, run_dirs) -> metrics per spec.
@@ -32,16 +41,6 @@ GroupRunFn = Callable[[Sequence[RunSpec], Sequence[Path]], list[dict[str, Any]]]
 
 LEADING_COLUMNS = ("run_id", "study", "method", "task", "epsilon", "seed", "setting",
                    "learning_rate", "coefficient", "score", "wall_time_s")
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-  path.parent.mkdir(parents=True, exist_ok=True)
-  fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-  with os.fdopen(fd, "w") as f:
-    f.write(text)
-    f.flush()
-    os.fsync(f.fileno())
-  os.replace(tmp, path)
 
 
 class ResultsStore:
@@ -59,10 +58,7 @@ class ResultsStore:
     return self.run_dir(run_id) / "result.json"
 
   def rows(self) -> list[dict[str, str]]:
-    if not self.csv_path.exists():
-      return []
-    with self.csv_path.open(newline="") as f:
-      return list(csv.DictReader(f))
+    return rbve_io.read_csv(self.csv_path)
 
   def done_ids(self) -> set[str]:
     return {r["run_id"] for r in self.rows()}
@@ -79,10 +75,7 @@ class ResultsStore:
   def append(self, row: dict[str, Any]) -> None:
     """Adds one row; rewrites the file (atomically) only when the row brings new columns."""
     self.out_dir.mkdir(parents=True, exist_ok=True)
-    header: list[str] = []
-    if self.csv_path.exists():
-      with self.csv_path.open(newline="") as f:
-        header = next(csv.reader(f), [])
+    header = rbve_io.read_csv_header(self.csv_path)
     new = [k for k in row if k not in header]
     if header and not new:
       with self.csv_path.open("a", newline="") as f:
@@ -96,7 +89,7 @@ class ResultsStore:
     lines.append([_cell(row.get(k)) for k in keys])
     buf = io.StringIO()
     csv.writer(buf).writerows(lines)
-    _atomic_write_text(self.csv_path, buf.getvalue())
+    rbve_io.atomic_write(self.csv_path, buf.getvalue())
 
   def pending(self, specs: Iterable[RunSpec]) -> list[RunSpec]:
     """Specs not yet finished; markers without a CSV row are gathered into the CSV here."""
@@ -137,7 +130,7 @@ def finish_run(out_dir: str | Path, row: dict[str, Any]) -> dict[str, Any]:
   """Writes the run's done marker (atomic) and returns the row."""
   store = ResultsStore(out_dir)
   text = json.dumps(row, sort_keys=True, default=float)
-  _atomic_write_text(store.marker(str(row["run_id"])), text)
+  rbve_io.atomic_write(store.marker(str(row["run_id"])), text)
   return row
 
 
@@ -242,15 +235,12 @@ class PaddedStore(NamedTuple):
   count: Any  # int32 [S] (a scalar per seed inside vmap)
 
   def sample(self, key: Any, batch_size: int) -> Any:
-    import jax
     index = jax.random.randint(key, (batch_size,), 0, self.count)
     return self.base.gather(index)
 
 
 def stack_stores(stores: Sequence[Any]) -> PaddedStore:
   """Pads every DeviceStore to the largest transition and frame counts and stacks them."""
-  import jax.numpy as jnp
-  import numpy as np
   first = stores[0]
   for s in stores[1:]:
     if s.observation_spec != first.observation_spec:
@@ -287,42 +277,14 @@ def _group_key(config: Any) -> tuple:
   return (json.dumps(d, sort_keys=True, default=repr), json.dumps(lk, sort_keys=True, default=repr))
 
 
-def _vmapped_update(learner: Any) -> Callable[[Any, Any], tuple[Any, dict[str, Any]]]:
-  """(states [S], stores [S]) -> (states, metrics [S]): the learner's K updates vmapped over both.
-
-  Uses Learner.update_seeds_stores when the learner has it; otherwise vmaps the learner's
-  K-update function `_update_many` (the one update_seeds vmaps with a shared store).
-  """
-  public = getattr(learner, "update_seeds_stores", None)
-  if public is not None:
-    return public
-  import jax
-  fn = jax.jit(jax.vmap(learner._update_many, in_axes=(0, 0)))  # pylint: disable=protected-access
-
-  def update(states: Any, stores: Any) -> tuple[Any, dict[str, Any]]:
-    new_states, means, first_bad = fn(states, stores)
-    # pylint: disable-next=protected-access
-    return new_states, learner._host_metrics(states, means, first_bad, seeds=True)
-
-  return update
-
-
 def run_seeds_vmapped(configs: Sequence[Any]) -> list[SeedResult]:
   """Trains configs equal up to seed / dataset / workdir as one vmapped program, evaluating each.
 
-  Every seed is initialised from PRNGKey(seed) and evaluated with run.evaluation_seed(seed, step) as
+  The loop is rbve.experiments.loop.train with a SeedStoresSource (every seed's dataset, padded and
+  stacked); every seed is initialised from PRNGKey(seed) and evaluated with run.evaluation_row as
   run_experiment does; its eval rows (and train rows) go to <workdir>/logs/{eval,train}.csv. A group
   is not checkpointed: a killed group starts again from step 0 (the sweep skips finished groups).
   """
-  import jax
-  import jax.numpy as jnp
-  import numpy as np
-  from rbve.agents import builders
-  from rbve.agents.learning import default_updates_per_call
-  from rbve import environments
-  from rbve.experiments import run as run_lib
-  from rbve.experiments.logging import CsvLogger
-
   if not configs:
     return []
   keys = {_group_key(c) for c in configs}
@@ -333,25 +295,25 @@ def run_seeds_vmapped(configs: Sequence[Any]) -> list[SeedResult]:
   c0 = configs[0]
   for c in configs:
     c.validate()
-  builder = builders.builder_for(c0.agent, **dict(c0.agent_overrides))
-  agent = builder.config
+  agent = run_lib.resolve_agent(c0)
+  builder = restore.builder_of(agent)
   k = run_lib.choose_updates_per_call(c0, agent.updates_per_call,
                                       default_updates_per_call(agent.network))
   sources = [str(c.dataset if c.dataset is not None else c.dataset_factory()) for c in configs]
   stores = [builder.make_dataset_iterator(src, loader=c.loader, **dict(c.load_kwargs))
             for src, c in zip(sources, configs)]
-  env_factory = c0.environment_factory or environments.environment_factory(c0.task)
-  spec = builders.EnvironmentSpec.from_store(stores[0])
-  env_spec = builders.EnvironmentSpec.from_environment(env_factory(0))
+  env_factory = c0.environment_factory or run_lib.environments.environment_factory(
+      c0.task, **dict(c0.task_kwargs))
+  spec = EnvironmentSpec.from_store(stores[0])
+  env_spec = EnvironmentSpec.from_environment(env_factory(0))
   spec = spec._replace(num_actions=env_spec.num_actions)
-  networks = builder.make_networks(spec)
-  learner = builder.make_learner(networks, spec, updates_per_call=k)
-  policy = builder.make_policy(networks, evaluation=True)
+  made = restore.program(agent, spec, k)
+  learner = made.learner
   # One actor (one compiled policy) for every seed: each evaluation passes its own seed.
-  actor = builder.make_actor(policy, env_factory, seed=c0.seed)
-  stacked = stack_stores(stores)
+  env_key = (run_lib.task_key(c0.task, c0.task_kwargs) if c0.environment_factory is None
+             else ("factory", id(env_factory)))
+  actor = run_lib.evaluation_actor(made.builder, made.policy, env_key, env_factory)
   states = learner.init_seeds(jnp.stack([jax.random.PRNGKey(c.seed) for c in configs]))
-  update = _vmapped_update(learner)
   loggers = []
   for c in configs:
     if c.workdir is None:
@@ -363,25 +325,26 @@ def run_seeds_vmapped(configs: Sequence[Any]) -> list[SeedResult]:
       lg.truncate(-1)
     loggers.append(pair)
   evaluations: list[list[dict[str, float]]] = [[] for _ in configs]
-  step = 0
-  while step < c0.num_steps:
-    states, metrics = update(states, stacked)
-    step += k
-    final = step == c0.num_steps
-    if step % c0.log_interval == 0 or final:
-      for i, lg in enumerate(loggers):
-        if lg is not None:
-          values = {m: float(np.asarray(v)[i]) for m, v in sorted(metrics.items())}
-          lg[0].write({"step": step, **values})
-    if (c0.eval_every and step % c0.eval_every == 0) or final:
-      for i, c in enumerate(configs):
-        state_i = jax.tree.map(lambda x, i=i: x[i], states)
-        res = actor.run_episodes(learner.policy_params(state_i), c.eval_episodes,
-                                 seed=run_lib.evaluation_seed(c.seed, step), num_envs=c.eval_envs)
-        row = {"step": int(step), **res.summary()}
-        evaluations[i].append(row)
-        if loggers[i] is not None:
-          loggers[i][1].write(row)
+
+  def log(step: int, metrics: dict[str, Any]) -> None:
+    for i, lg in enumerate(loggers):
+      if lg is not None:
+        values = {m: float(np.asarray(v)[i]) for m, v in sorted(metrics.items())}
+        lg[0].write({"step": step, **values})
+
+  def evaluate(step: int, states: Any) -> None:
+    for i, c in enumerate(configs):
+      state_i = jax.tree.map(lambda x, i=i: x[i], states)
+      row = run_lib.evaluation_row(actor, learner.policy_params(state_i), step, seed=c.seed,
+                                   episodes=c.eval_episodes, envs=c.eval_envs)
+      evaluations[i].append(row)
+      if loggers[i] is not None:
+        loggers[i][1].write(row)
+
+  cadence = loop.Cadence(num_steps=c0.num_steps, updates_per_call=k, log_every=c0.log_interval,
+                         eval_every=c0.eval_every, checkpoint_every=c0.num_steps)
+  loop.train(learner, loop.SeedStoresSource(stack_stores(stores)), states, step=0,
+             cadence=cadence, hooks=loop.Hooks(log=log, evaluate=evaluate))
   wall = time.perf_counter() - t0
   out = []
   for c, ev in zip(configs, evaluations):
@@ -406,7 +369,7 @@ def run_configs(configs: Sequence[Any], *, vmap_seeds: bool = False) -> list[Any
   """Runs ExperimentConfigs in this process, results in input order: run_experiment each
   (resumable, checkpointed), or with vmap_seeds the configs differing only in seed / dataset as one
   program."""
-  from rbve.experiments.run import run_experiment
+  run_experiment = run_lib.run_experiment
   if not vmap_seeds:
     return [run_experiment(c) for c in configs]
   results: list[Any] = [None] * len(configs)

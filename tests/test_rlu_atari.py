@@ -336,13 +336,12 @@ def test_generator_writes_the_rlu_schema(generated):
   assert len(store) == 4 * 40 and store.observation_spec.shape == (84, 84, 4)
 
 
-def test_atari_agent_trains_on_generated_data_and_its_checkpoint_plays(generated, tmp_path, monkeypatch):
+def test_atari_agent_trains_on_generated_data(generated, tmp_path, monkeypatch):
   import jax
 
   from rbve import datasets
   from rbve.agents.config import ATARI_FIELDS
   from rbve.cli import main
-  from rbve.experiments import checkpointing
 
   table5 = builders.builder_for("BRr", atari=True).config
   assert (table5.network, table5.batch_size, table5.target_update_period, table5.learning_rate,
@@ -375,21 +374,7 @@ def test_atari_agent_trains_on_generated_data_and_its_checkpoint_plays(generated
   monkeypatch.undo()
   assert int(real_get(after.step)) == int(real_get(state_k.step)) + 3
   assert len(fetched) == 1 and all(np.size(leaf) == 1 for leaf in fetched[0])
-  # a run_experiment-style checkpoint plays as the behaviour policy of a new dataset
-  run_dir = tmp_path / "run"
-  checkpointing.save(run_dir / "checkpoints", 3, {"learner": state},
-                     {"config": {"agent": "BRr", "agent_overrides": overrides}})
-  policy = gen.policy_from_checkpoint(run_dir, game="pong", num_actions=6)
-  obs = store.gather(np.arange(5)).observation
-  params = learner.policy_params(state)
-  greedy = builder.make_policy(networks, evaluation=False)
-  for o in obs:
-    assert policy(o) == int(greedy(params, jax.random.PRNGKey(0), o)[0])
+  # A trained run's checkpoint as the behaviour policy of a new dataset: tests/test_restore.py.
   out = tmp_path / "agent_data"
-  assert main(["dataset", "atari", "--game", "pong", "--episodes", "1", "--out", str(out),
-               "--max-frames", "80", "--policy", "checkpoint", str(run_dir), "--epsilon", "0.5",
-               "--quiet"]) == 0
-  meta = json.loads((gen.dataset_dir(out, "pong") / "rbve_metadata.json").read_text())
-  assert meta["policy"] == "agent" and meta["epsilon"] == 0.5 and meta["episode_lengths"] == {"0": [20]}
   assert main(["dataset", "atari", "--game", "pong", "--episodes", "1", "--out", str(out),
                "--policy", "checkpoint"]) == 2  # a path is missing: a clear error, no traceback

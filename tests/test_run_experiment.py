@@ -319,17 +319,33 @@ def test_lockstep_evaluation_is_seeded_and_differs_from_sequential_only_in_play(
   _assert_bitwise_equal(a.state, seq.state)
 
 
-def test_checkpoints_from_before_the_loader_field_resume_as_rlds(catch_dataset, tmp_path):
-  """A checkpoint fingerprint without 'loader' was written by an 'rlds' run: it resumes as one, and
-  a run with another loader is refused."""
-  from rbve.experiments import run as run_lib
-  cfg = small_config(catch_dataset)
-  current = run_lib._fingerprint(cfg, str(catch_dataset), 100)
-  old = {k: v for k, v in current.items() if k != "loader"}
-  run_lib._check_resume(old, current, tmp_path)
-  other = run_lib._fingerprint(cfg.replace(loader="rlu_atari"), str(catch_dataset), 100)
-  with pytest.raises(ConfigError, match="loader: checkpoint 'rlds', now 'rlu_atari'"):
-    run_lib._check_resume(old, other, tmp_path)
+def test_a_run_directory_of_an_older_version_is_refused_with_the_file_and_the_fix(catch_dataset,
+                                                                                tmp_path):
+  """Checkpoints without run.json (rbve before run records), or a record of another format version:
+  a RunRecordError naming the file and the fix, not a traceback; the record lists every field."""
+  from rbve.errors import RunRecordError
+  from rbve.experiments import restore
+
+  cfg = small_config(catch_dataset, tmp_path / "run", num_steps=200)
+  run_experiment(cfg)
+  record = json.loads((tmp_path / "run" / "run.json").read_text())
+  assert record["format"] == "rbve.run" and record["version"] == 1
+  assert record["agent"]["name"] == "B" and record["agent"]["target_update_period"] == 250
+  assert record["agent"]["hidden_sizes"] == [56, 56] and "ranking_margin" in record["agent"]
+  assert record["environment_spec"] == {"observation_shape": [50], "observation_dtype": "float32",
+                                        "num_actions": 3}
+  assert record["data"]["loader"] == "rlds" and record["evaluation"]["task"] == "catch"
+  assert record["training"] == {"seed": 0, "num_steps": 200, "updates_per_call": 100}
+  (tmp_path / "run" / "run.json").write_text(json.dumps(dict(record, version=0)))
+  with pytest.raises(RunRecordError, match="run.json: run record version 0.*Retrain"):
+    run_experiment(cfg)
+  with pytest.raises(RunRecordError, match="version 0"):
+    restore.restore_agent(tmp_path / "run")
+  (tmp_path / "run" / "run.json").unlink()
+  with pytest.raises(RunRecordError, match="run.json: no run record.*retrain"):
+    run_experiment(cfg)
+  with pytest.raises(RunRecordError, match="no run record"):
+    restore.restore_agent(tmp_path / "run" / "checkpoints")
 
 
 @pytest.mark.parametrize("agent", ["BR", "BRr"])

@@ -1,7 +1,10 @@
 """`rbve dataset atari`: play ALE with the RLU protocol and write an RLDS dataset of the RLU Atari schema.
 
   rbve dataset atari --game pong --episodes 20 --out DIR                      (uniform random policy)
-  rbve dataset atari --game pong --episodes 20 --out DIR --policy checkpoint CKPT --epsilon 0.01
+  rbve dataset atari --game pong --episodes 20 --out DIR --policy checkpoint RUN --epsilon 0.01
+
+RUN is a run directory (`rbve train --workdir`), its checkpoints/ or one ckpt_<step>: the agent is
+rebuilt from its run record (rbve.experiments.restore) and plays greedily, epsilon-greedy on top.
 
 The dataset lands in DIR/<variant>/<Game>_run_<run>/<version>/ and reads as a directory or as
 `rlu_atari/Pong_run_1` with data_dir=DIR.
@@ -13,6 +16,7 @@ import argparse
 import sys
 
 from rbve.errors import ConfigError
+from rbve.experiments import restore
 from rbve.datasets import atari_generation as gen
 from rbve.environments import atari_envs
 from rbve.datasets.rlds_writer import read_metadata
@@ -24,7 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--episodes", type=int, required=True, help="episodes per checkpoint id")
   parser.add_argument("--out", required=True, help="data_dir root the dataset is written under")
   parser.add_argument("--policy", nargs="+", default=["random"], metavar="random|checkpoint PATH",
-                      help="behaviour policy: 'random' or 'checkpoint PATH' (an agent checkpoint)")
+                      help="behaviour policy: 'random' or 'checkpoint RUN' (a run directory or one of its "
+                           "checkpoints)")
   parser.add_argument("--epsilon", type=float, default=0.01,
                       help="epsilon-greedy noise on a checkpoint policy (default 0.01)")
   parser.add_argument("--seed", type=int, default=0, help="ALE and policy seed")
@@ -47,7 +52,10 @@ def _policy(args: argparse.Namespace, num_actions: int):
   if kind == "random" and not rest:
     return None
   if kind == "checkpoint" and len(rest) == 1:
-    return gen.policy_from_checkpoint(rest[0], game=args.game, num_actions=num_actions, seed=args.seed)
+    protocol = atari_envs.AtariConfig()
+    return restore.checkpoint_policy(
+        rest[0], observation_shape=(protocol.screen_size, protocol.screen_size, protocol.frame_stack),
+        num_actions=num_actions, seed=args.seed)
   raise ConfigError(f"--policy: expected 'random' or 'checkpoint PATH', found {' '.join(args.policy)!r}")
 
 

@@ -1,0 +1,394 @@
+"""The run record and the one way back from a run directory to an agent.
+
+A run directory (`ExperimentConfig.workdir`) holds `run.json`, written atomically when the run starts:
+
+  {"format": "rbve.run", "version": 1, "rbve_version": "0.1.0",
+   "agent":            every AgentConfig field, resolved (AgentConfig.to_dict()),
+   "requested":        {"agent": name, "agent_overrides": {...}}   (what the command line asked for),
+   "environment_spec": the spec the networks were built from (EnvironmentSpec.to_dict()),
+   "data":             {"dataset", "loader", "load_kwargs", "streaming", "shuffle_buffer", "batches"},
+   "evaluation":       {"task", "task_kwargs", "environment", "episodes", "envs", "every", "at_start"},
+   "training":         {"seed", "num_steps", "updates_per_call"}}
+
+`restore_agent(run_dir_or_checkpoint, step=None)` rebuilds networks, learner, policy and learner state
+from it and a checkpoint (the newest, or the one at `step`), with nothing else to pass: resume in
+`run_experiment`, the separate evaluator (`rbve evaluator --workdir RUN`), the checkpoint policy of
+`rbve dataset atari --policy checkpoint RUN`, and any later user all go through it. A run directory
+without `run.json`, or with another format version, is refused with `RunRecordError` (see
+docs/reproducing.md: retrain, or use the rbve version that wrote it).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import jax
+import numpy as np
+
+import rbve
+from rbve import environments
+from rbve import errors
+from rbve import io as rbve_io
+from rbve.agents import builders
+from rbve.agents.config import AgentConfig
+from rbve.experiments import checkpointing
+
+RUN_RECORD = "run.json"
+RECORD_FORMAT = "rbve.run"
+RECORD_VERSION = 1
+CHECKPOINT_SUBDIR = "checkpoints"
+# Record entries a resumed run may change: how long it trains (num_steps) and who wrote it.
+_MUTABLE = (("training", "num_steps"), ("rbve_version",))
+
+
+def jsonable(value: Any) -> Any:
+  """The JSON form of `value` (tuples as lists, numpy scalars as numbers): what run.json holds."""
+  return json.loads(json.dumps(value, sort_keys=True, default=_json_default))
+
+
+def _json_default(value: Any) -> Any:
+  if isinstance(value, np.generic):
+    return value.item()
+  if isinstance(value, np.dtype):
+    return value.name
+  if isinstance(value, Path):
+    return str(value)
+  return repr(value)
+
+
+# ------------------------------------------------------------------------------------------------
+# Agent config and environment spec <-> JSON.
+
+
+def agent_config_to_dict(config: AgentConfig) -> dict[str, Any]:
+  """Every field of `config` (AgentConfig.to_dict() where it exists)."""
+  to_dict = getattr(config, "to_dict", None)
+  values = to_dict() if to_dict is not None else dataclasses.asdict(config)
+  return jsonable(values)
+
+
+def agent_config_from_dict(values: Mapping[str, Any]) -> AgentConfig:
+  """The AgentConfig of agent_config_to_dict (AgentConfig.from_dict where it exists)."""
+  from_dict = getattr(AgentConfig, "from_dict", None)
+  if from_dict is not None:
+    return from_dict(dict(values))
+  fields = {f.name: f for f in dataclasses.fields(AgentConfig)}
+  unknown = sorted(set(values) - set(fields))
+  if unknown:
+    raise errors.ConfigError(f"agent config has unknown fields {unknown}: written by another rbve "
+                             f"version")
+  kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+  return AgentConfig(**kwargs)
+
+
+def spec_to_dict(spec: Any) -> dict[str, Any]:
+  """EnvironmentSpec.to_dict() where it exists, else its fields (dtype by name)."""
+  to_dict = getattr(spec, "to_dict", None)
+  if to_dict is not None:
+    return jsonable(to_dict())
+  return {"observation_shape": [int(d) for d in spec.observation_shape],
+          "observation_dtype": np.dtype(spec.observation_dtype).name,
+          "num_actions": int(spec.num_actions)}
+
+
+def spec_from_dict(values: Mapping[str, Any]) -> Any:
+  """The EnvironmentSpec of spec_to_dict."""
+  from_dict = getattr(builders.EnvironmentSpec, "from_dict", None)
+  if from_dict is not None:
+    return from_dict(dict(values))
+  return builders.EnvironmentSpec(tuple(int(d) for d in values["observation_shape"]),
+                                  np.dtype(values["observation_dtype"]), int(values["num_actions"]))
+
+
+def builder_of(config: AgentConfig) -> Any:
+  """The AgentBuilder of a resolved config (builders.builder_from_config where it exists)."""
+  make = getattr(builders, "builder_from_config", None)
+  return make(config) if make is not None else builders.AgentBuilder(config)
+
+
+# ------------------------------------------------------------------------------------------------
+# The record.
+
+
+def record_path(run_dir: str | Path) -> Path:
+  return Path(run_dir) / RUN_RECORD
+
+
+def make_record(config: Any, agent: AgentConfig, spec: Any, dataset: str, updates_per_call: int, *,
+                batches: str = "transitions") -> dict[str, Any]:
+  """The run record of ExperimentConfig `config` resolved to `agent`, `spec`, `dataset` and K."""
+  return jsonable({
+      "format": RECORD_FORMAT, "version": RECORD_VERSION, "rbve_version": rbve.__version__,
+      "agent": agent_config_to_dict(agent),
+      "requested": {"agent": config.agent, "agent_overrides": dict(config.agent_overrides)},
+      "environment_spec": spec_to_dict(spec),
+      "data": {"dataset": str(dataset), "loader": config.loader,
+               "load_kwargs": dict(config.load_kwargs), "streaming": bool(config.streaming),
+               "shuffle_buffer": int(config.shuffle_buffer) if config.streaming else None,
+               "batches": batches},
+      "evaluation": {"task": config.task, "task_kwargs": dict(getattr(config, "task_kwargs", {})),
+                     "environment": "task" if config.environment_factory is None else "factory",
+                     "episodes": int(config.eval_episodes), "envs": int(config.eval_envs),
+                     "every": int(config.eval_every), "at_start": bool(config.eval_at_start)},
+      "training": {"seed": int(config.seed), "num_steps": int(config.num_steps),
+                   "updates_per_call": int(updates_per_call)},
+  })
+
+
+def write_record(run_dir: str | Path, record: Mapping[str, Any]) -> Path:
+  """Writes `record` to RUN_DIR/run.json atomically."""
+  return rbve_io.atomic_write_json(record_path(run_dir), dict(record), default=_json_default)
+
+
+def read_record(run_dir: str | Path) -> dict[str, Any]:
+  """The record of a run directory; RunRecordError (file, version, fix) when it is missing or old."""
+  path = record_path(run_dir)
+  if not path.is_file():
+    raise errors.RunRecordError(
+        f"{path}: no run record. The run directory {Path(run_dir)} was written by an rbve version "
+        f"before run records (0.1.0 without {RUN_RECORD}) or is not a run directory; retrain it "
+        f"(rbve train ... --workdir NEW_DIR), or evaluate it with the rbve version that wrote it")
+  try:
+    record = json.loads(path.read_text())
+  except (OSError, json.JSONDecodeError) as e:
+    raise errors.RunRecordError(f"{path}: unreadable run record ({e}); retrain in a new --workdir") from None
+  if not isinstance(record, dict) or record.get("format") != RECORD_FORMAT:
+    raise errors.RunRecordError(f"{path}: not an rbve run record (format {record.get('format')!r} is not "
+                        f"{RECORD_FORMAT!r}); pass the directory of an rbve run")
+  if record.get("version") != RECORD_VERSION:
+    raise errors.RunRecordError(
+        f"{path}: run record version {record.get('version')!r}, written by rbve "
+        f"{record.get('rbve_version', '?')}; this rbve {rbve.__version__} reads version "
+        f"{RECORD_VERSION}. Retrain the run, or use rbve {record.get('rbve_version', '?')} to read it")
+  return record
+
+
+def _flatten(values: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+  out: dict[str, Any] = {}
+  for k, v in values.items():
+    name = f"{prefix}{k}"
+    if isinstance(v, Mapping) and k not in ("load_kwargs", "task_kwargs", "agent_overrides"):
+      out.update(_flatten(v, name + "."))
+    else:
+      out[name] = v
+  return out
+
+
+def record_differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
+  """'field: recorded X, now Y' for each entry (but num_steps and the version) that differs."""
+  mutable = {".".join(m) for m in _MUTABLE}
+  a, b = _flatten(saved), _flatten(current)
+  return [f"{k}: recorded {a.get(k)!r}, now {b.get(k)!r}" for k in sorted(set(a) | set(b))
+          if k not in mutable and a.get(k) != b.get(k)]
+
+
+def check_same_run(saved: Mapping[str, Any], current: Mapping[str, Any], path: Path) -> None:
+  """ConfigError naming every difference when `current` is not the run `saved` records."""
+  diffs = record_differences(saved, current)
+  if diffs:
+    raise errors.ConfigError(f"{path} was written by a run with a different configuration "
+                             f"({'; '.join(diffs)}): rerun with the same settings to resume, or use "
+                             f"a new --workdir")
+
+
+# ------------------------------------------------------------------------------------------------
+# Programs: networks, learner and policy of (agent config, spec, K), built once per process.
+
+
+@dataclasses.dataclass(frozen=True)
+class Program:
+  builder: Any
+  networks: Any
+  learner: Any
+  policy: Any  # the evaluation policy (evaluation epsilon)
+
+
+_PROGRAMS: "collections.OrderedDict[tuple, Program]" = collections.OrderedDict()
+_MAX_PROGRAMS = 8
+
+
+def program(agent: AgentConfig, spec: Any, updates_per_call: int) -> Program:
+  """The Program of (agent, spec, K), reused in-process: learners and policies are stateless apart
+  from their jit caches, so runs of one agent in one process compile the update and policy once."""
+  key = (agent, tuple(spec), int(updates_per_call))
+  if key in _PROGRAMS:
+    _PROGRAMS.move_to_end(key)
+    return _PROGRAMS[key]
+  builder = builder_of(agent)
+  networks = builder.make_networks(spec)
+  learner = builder.make_learner(networks, spec, updates_per_call=int(updates_per_call))
+  policy = builder.make_policy(networks, evaluation=True)
+  made = Program(builder, networks, learner, policy)
+  _PROGRAMS[key] = made
+  while len(_PROGRAMS) > _MAX_PROGRAMS:
+    _PROGRAMS.popitem(last=False)
+  return made
+
+
+def clear_programs() -> None:
+  """Forgets the built programs (a later restore compiles afresh, as a new process would)."""
+  _PROGRAMS.clear()
+
+
+def state_template(learner: Any, seed: int) -> Any:
+  """The learner state's structure (shapes and dtypes only: nothing runs or compiles)."""
+  return jax.eval_shape(learner.init_pure, jax.random.PRNGKey(int(seed)))
+
+
+# ------------------------------------------------------------------------------------------------
+# restore_agent
+
+
+@dataclasses.dataclass(frozen=True)
+class RestoredAgent:
+  """An agent rebuilt from a run directory: its parts, its learner state at `step`, its record."""
+
+  config: AgentConfig
+  spec: Any  # EnvironmentSpec
+  builder: Any
+  networks: Any
+  learner: Any
+  state: Any = dataclasses.field(repr=False)
+  policy_params: Any = dataclasses.field(repr=False)
+  step: int
+  record: dict = dataclasses.field(repr=False)
+  run_dir: Path
+  checkpoint: Path
+  runner_state: dict = dataclasses.field(repr=False)  # the checkpoint's state.json
+  policy: Any = dataclasses.field(repr=False, default=None)  # the evaluation policy
+
+  @property
+  def seed(self) -> int:
+    return int(self.record["training"]["seed"])
+
+
+def locate(path: str | Path) -> tuple[Path, Path | None]:
+  """(run directory, checkpoint directory or None) of a run directory, its checkpoints/ root or one
+  of its ckpt_<step> directories."""
+  path = Path(path)
+  if record_path(path).is_file() or (path / CHECKPOINT_SUBDIR).is_dir():
+    return path, None
+  if path.name == CHECKPOINT_SUBDIR and record_path(path.parent).is_file():
+    return path.parent, None
+  if path.name.startswith("ckpt_") and path.parent.name == CHECKPOINT_SUBDIR:
+    return path.parent.parent, path
+  if not path.exists():
+    raise checkpointing_not_found(f"{path}: no such run directory (pass a run's --workdir, its "
+                                  f"checkpoints/ directory or one ckpt_<step> directory)")
+  return path, None
+
+
+def checkpointing_not_found(message: str) -> Exception:
+  return getattr(errors, "CheckpointNotFoundError", errors.ConfigError)(message)
+
+
+def find_checkpoint(run_dir: Path, step: int | None = None) -> Path:
+  """The newest complete checkpoint of a run, or the one at `step`."""
+  root = Path(run_dir) / CHECKPOINT_SUBDIR
+  if step is None:
+    found = checkpointing.latest_checkpoint(root)
+    if found is None:
+      raise checkpointing_not_found(f"{root}: no complete checkpoint yet; train the run first "
+                                    f"(rbve train ... --workdir {run_dir})")
+    return found
+  path = checkpointing.checkpoint_path(root, step)
+  complete = checkpointing.list_checkpoints(root)
+  if path not in complete:
+    steps = [int(p.name[len("ckpt_"):]) for p in complete]
+    raise checkpointing_not_found(f"{root}: no complete checkpoint at step {step}; found steps "
+                                  f"{steps}")
+  return path
+
+
+def restore_agent(run_dir_or_checkpoint: str | Path, step: int | None = None, *,
+                  updates_per_call: int | None = None,
+                  run_dir: str | Path | None = None) -> RestoredAgent:
+  """Rebuilds the agent of a run from its record and restores a checkpoint's learner state.
+
+  Args:
+    run_dir_or_checkpoint: a run directory, its checkpoints/ root, or a ckpt_<step> directory.
+    step: which checkpoint (default: the one named, else the newest).
+    updates_per_call: K of the rebuilt learner (default: the run's, so that in-process callers
+      share its compiled update).
+    run_dir: the run directory holding run.json, when the checkpoint lies elsewhere.
+  """
+  if run_dir is not None:
+    run_dir, checkpoint = Path(run_dir), Path(run_dir_or_checkpoint)
+    if not checkpoint.name.startswith("ckpt_"):
+      checkpoint = None if checkpoint == run_dir else checkpointing.latest_checkpoint(checkpoint)
+  else:
+    run_dir, checkpoint = locate(run_dir_or_checkpoint)
+  record = read_record(run_dir)
+  if checkpoint is None or step is not None:
+    checkpoint = find_checkpoint(run_dir, step)
+  agent = agent_config_from_dict(record["agent"])
+  spec = spec_from_dict(record["environment_spec"])
+  k = int(updates_per_call or record["training"]["updates_per_call"])
+  made = program(agent, spec, k)
+  seed = int(record["training"]["seed"])
+  try:
+    restored = checkpointing.restore(checkpoint,
+                                     like={"learner": state_template(made.learner, seed)})
+  except ValueError as e:
+    raise errors.RunRecordError(f"{checkpoint}: does not hold the learner state that {record_path(run_dir)} "
+                        f"describes ({e}); the checkpoint and the record come from different runs"
+                        ) from None
+  state = restored.tree["learner"]
+  return RestoredAgent(
+      config=agent, spec=spec, builder=made.builder, networks=made.networks, learner=made.learner,
+      state=state, policy_params=made.learner.policy_params(state), step=int(restored.step),
+      record=record, run_dir=run_dir, checkpoint=Path(restored.path),
+      runner_state=dict(restored.state), policy=made.policy)
+
+
+# ------------------------------------------------------------------------------------------------
+# What callers do with a restored agent.
+
+
+def environment_factory(record: Mapping[str, Any],
+                        override: Callable[[int], Any] | None = None) -> Callable[[int], Any]:
+  """seed -> the run's evaluation environment (its task and task options), or `override`."""
+  evaluation = record["evaluation"]
+  if override is not None:
+    return override
+  if evaluation.get("environment") == "factory":
+    raise errors.ConfigError(
+        f"the run evaluated in an environment_factory of its own (task {evaluation['task']!r}), which "
+        f"a run record cannot hold: pass the same environment_factory to evaluate it")
+  return environments.environment_factory(evaluation["task"], **dict(evaluation.get("task_kwargs") or {}))
+
+
+def greedy_action_fn(restored: RestoredAgent, seed: int = 0) -> Callable[[np.ndarray], int]:
+  """observation -> the restored agent's greedy action (epsilon 0), jitted, as a plain callable:
+  what a dataset generator plays (rbve dataset atari --policy checkpoint RUN)."""
+  policy = jax.jit(restored.builder.make_policy(restored.networks, evaluation=False))
+  params = restored.policy_params
+  key = jax.random.PRNGKey(int(seed))
+  count = [0]
+
+  def act(observation: np.ndarray) -> int:
+    count[0] += 1
+    action, _ = policy(params, jax.random.fold_in(key, count[0]), observation)
+    return int(np.asarray(action))
+
+  return act
+
+
+def checkpoint_policy(run_dir_or_checkpoint: str | Path, *, observation_shape: tuple[int, ...],
+                      num_actions: int, step: int | None = None,
+                      seed: int = 0) -> Callable[[np.ndarray], int]:
+  """The greedy policy of a run as observation -> action, checked against the environment it will
+  play (observation shape, action count): ConfigError naming both otherwise."""
+  restored = restore_agent(run_dir_or_checkpoint, step)
+  spec = restored.spec
+  if tuple(spec.observation_shape) != tuple(observation_shape) or int(spec.num_actions) != int(num_actions):
+    raise errors.ConfigError(
+        f"{restored.checkpoint}: agent {restored.config.name} was trained on observations "
+        f"{tuple(spec.observation_shape)} with {spec.num_actions} actions (task "
+        f"{restored.record['evaluation']['task']!r}); this environment gives "
+        f"{tuple(observation_shape)} with {num_actions} actions. Use a run trained on this game")
+  return greedy_action_fn(restored, seed)
