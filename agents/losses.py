@@ -11,17 +11,22 @@ loss.
 Targets are wrapped in `stop_gradient` (the paper's theta', alpha' are not differentiated).
 
 Equation numbers refer to "Regularized Behavior Value Estimation" (Gulcehre et al., 2021).
+
+The few TD primitives once taken from rlax (indexing, the SARSA / Q-learning / double-Q backups, the
+L2, Huber and quantile losses, the signed hyperbolic transform) are defined below, batched, with
+rlax's floating-point operation order, so that importing this module loads neither rlax nor
+distrax / tensorflow_probability / TensorFlow (docs/decisions/0080-own-td-primitives.md). The tests
+check them against rlax bit for bit, values and gradients.
 """
 
 from __future__ import annotations
 
 import numbers
-from typing import Optional
+from typing import Callable, Optional
 
 import chex
 import jax
 import jax.numpy as jnp
-import rlax
 
 from rbve.errors import ConfigError
 
@@ -49,11 +54,86 @@ def _check_concrete(name: str, value, low: float, high: float = float('inf'),
       raise ConfigError(f'losses: {name} must be {bound}, found {value}; fix the agent config.')
 
 
+# ------------------------------------------------------------------------------------------------
+# TD primitives (batched; rlax's operation order, see the module docstring).
+
+
+def batched_index(values: Array, indices: Array) -> Array:
+  """values[..., indices[...]]: the entry of the last axis each index names.  [..., A], [...] -> [...]."""
+  return jnp.take_along_axis(values, indices[..., None], axis=-1)[..., 0]
+
+
+def _backup(bootstrap: Callable[..., Array], stop_target_gradients: bool) -> Callable[..., Array]:
+  """One example's TD error r_t + discount_t * bootstrap(*args) - q_tm1[a_tm1], vmapped over the batch.
+
+  Each example indexes its own row (q[a]) under `jax.vmap`, as rlax does; the gradients of these
+  indexings then sum into a Q shared with other loss terms (CQL's) in rlax's order, which keeps
+  whole training runs bitwise unchanged (a batched take_along_axis does not).
+  """
+  def one(q_tm1, a_tm1, r_t, discount_t, *args):
+    target = r_t + discount_t * bootstrap(*args)
+    if stop_target_gradients:
+      target = jax.lax.stop_gradient(target)
+    return target - q_tm1[a_tm1]
+  return jax.vmap(one)
+
+
+def l2_loss(x: Array) -> Array:
+  """0.5 * x^2, elementwise."""
+  chex.assert_type(x, float)
+  return 0.5 * x**2
+
+
+def huber_loss(x: Array, delta: float = 1.0) -> Array:
+  """Huber loss L_delta(x), elementwise: 0.5 x^2 for |x| <= delta, 0.5 delta^2 + delta (|x| - delta) beyond.
+
+  Computed as 0.5 m^2 + delta (|x| - m) with m = min(|x|, delta), whose gradient is x clipped to
+  [-delta, delta] (nowhere doubled at |x| = delta).
+  """
+  chex.assert_type(x, float)
+  magnitude = jnp.abs(x)
+  inner = jnp.minimum(magnitude, delta)
+  return 0.5 * inner**2 + delta * (magnitude - inner)
+
+
+def quantile_regression_loss(dist_src: Array, tau_src: Array, dist_target: Array,
+                             huber_param: float = 0.0) -> Array:
+  """Quantile regression loss, per example: sum_i mean_j |tau_i - 1{delta_ij < 0}| * rho(delta_ij).
+
+  delta_ij = dist_target[j] - dist_src[i]; rho = huber_loss(., huber_param) for huber_param > 0,
+  else |.|. The indicator carries no gradient. Shapes: dist_src, tau_src [B, N];
+  dist_target [B, N'] -> [B].
+  """
+  chex.assert_type([dist_src, tau_src, dist_target], float)
+  delta = dist_target[:, None, :] - dist_src[:, :, None]  # [B, N, N']
+  below = jax.lax.stop_gradient((delta < 0.0).astype(jnp.float32))
+  weight = jnp.abs(tau_src[:, :, None] - below)
+  rho = huber_loss(delta, huber_param) if huber_param > 0.0 else jnp.abs(delta)
+  return jnp.sum(jnp.mean(rho * weight, axis=-1), axis=-1)
+
+
+def signed_hyperbolic(x: Array, eps: float = 1e-3) -> Array:
+  """Value rescaling h(x) = sign(x) (sqrt(|x| + 1) - 1) + eps x (Pohlen et al., 2018)."""
+  chex.assert_type(x, float)
+  return jnp.sign(x) * (jnp.sqrt(jnp.abs(x) + 1) - 1) + eps * x
+
+
+def signed_parabolic(x: Array, eps: float = 1e-3) -> Array:
+  """The inverse of `signed_hyperbolic`: h^{-1}(x) = sign(x) (z^2 - 1),
+
+  z = sqrt(1 + 4 eps (eps + 1 + |x|)) / (2 eps) - 1 / (2 eps), each division done in turn.
+  """
+  chex.assert_type(x, float)
+  root = jnp.sqrt(1 + 4 * eps * (eps + 1 + jnp.abs(x)))
+  z = root / 2 / eps - 1 / 2 / eps
+  return jnp.sign(x) * (jnp.square(z) - 1)
+
+
 def select(q: Array, a: Array) -> Array:
   """Q(s, a) for each example: q[b, a[b]].  q [B, A], a [B] int -> [B]."""
   _check_batch([q, a], [2, 1])
   chex.assert_type(a, int)
-  return rlax.batched_index(q, a)
+  return batched_index(q, a)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -68,8 +148,8 @@ def sarsa_td_error(q_tm1: Array, a_tm1: Array, r_t: Array, discount_t: Array, q_
   Shapes: q_tm1, q_t [B, A]; a_tm1, a_t [B] int; r_t, discount_t [B] -> [B].
   """
   _check_batch([q_tm1, a_tm1, r_t, discount_t, q_t, a_t], [2, 1, 1, 1, 2, 1])
-  return jax.vmap(rlax.sarsa, in_axes=(0, 0, 0, 0, 0, 0, None))(
-      q_tm1, a_tm1, r_t, discount_t, q_t, a_t, stop_target_gradients)
+  chex.assert_type([a_tm1, a_t], int)
+  return _backup(lambda q, a: q[a], stop_target_gradients)(q_tm1, a_tm1, r_t, discount_t, q_t, a_t)
 
 
 def q_learning_td_error(q_tm1: Array, a_tm1: Array, r_t: Array, discount_t: Array, q_t: Array,
@@ -79,8 +159,8 @@ def q_learning_td_error(q_tm1: Array, a_tm1: Array, r_t: Array, discount_t: Arra
   Shapes: q_tm1, q_t [B, A]; a_tm1 [B] int; r_t, discount_t [B] -> [B].
   """
   _check_batch([q_tm1, a_tm1, r_t, discount_t, q_t], [2, 1, 1, 1, 2])
-  return jax.vmap(rlax.q_learning, in_axes=(0, 0, 0, 0, 0, None))(
-      q_tm1, a_tm1, r_t, discount_t, q_t, stop_target_gradients)
+  chex.assert_type(a_tm1, int)
+  return _backup(jnp.max, stop_target_gradients)(q_tm1, a_tm1, r_t, discount_t, q_t)
 
 
 def double_q_learning_td_error(q_tm1: Array, a_tm1: Array, r_t: Array, discount_t: Array,
@@ -92,8 +172,9 @@ def double_q_learning_td_error(q_tm1: Array, a_tm1: Array, r_t: Array, discount_
   Shapes: q_tm1, q_t_target, q_t_online [B, A]; a_tm1 [B] int; r_t, discount_t [B] -> [B].
   """
   _check_batch([q_tm1, a_tm1, r_t, discount_t, q_t_target, q_t_online], [2, 1, 1, 1, 2, 2])
-  return jax.vmap(rlax.double_q_learning, in_axes=(0, 0, 0, 0, 0, 0, None))(
-      q_tm1, a_tm1, r_t, discount_t, q_t_target, q_t_online, stop_target_gradients)
+  chex.assert_type(a_tm1, int)
+  return _backup(lambda q, q_selector: q[jnp.argmax(q_selector)], stop_target_gradients)(
+      q_tm1, a_tm1, r_t, discount_t, q_t_target, q_t_online)
 
 
 def monte_carlo_error(q_tm1: Array, a_tm1: Array, return_to_go: Array) -> Array:
@@ -133,16 +214,16 @@ def reparametrized_td_error(qhat_tm1: Array, a_tm1: Array, r_t: Array, discount_
 def td_loss(td_error: Array, kind: str = 'squared', huber_delta: float = 1.0) -> Array:
   """Per-example TD loss: 'squared' 0.5 * td^2 (the paper's eqs. 2, 3, 6) or 'huber' L_delta(td).
 
-  Huber (rlax.huber_loss) equals 0.5 * td^2 for |td| <= delta and delta * (|td| - delta / 2) beyond.
+  Huber (`huber_loss`) equals 0.5 * td^2 for |td| <= delta and delta * (|td| - delta / 2) beyond.
   'squared' is the default and what the bsuite configs use; the RL Unplugged Atari DQN baselines,
   whose protocol the Atari configs follow, train with Huber (delta = 1). Shape [B] -> [B].
   """
   chex.assert_rank(td_error, 1)
   if kind == 'squared':
-    return rlax.l2_loss(td_error)
+    return l2_loss(td_error)
   if kind == 'huber':
     _check_concrete('huber_delta', huber_delta, 0.0, low_open=True)
-    return rlax.huber_loss(td_error, huber_delta)
+    return huber_loss(td_error, huber_delta)
   raise ConfigError(f"losses.td_loss: kind must be 'squared' or 'huber', found {kind!r}; fix the "
                     'agent config (td_loss field).')
 
@@ -294,8 +375,7 @@ def quantile_huber_loss(dist_tm1: Array, tau_tm1: Array, dist_target: Array,
   _check_batch([dist_tm1, tau_tm1, dist_target], [2, 2, 2])
   chex.assert_equal_shape([dist_tm1, tau_tm1])
   _check_concrete('kappa', kappa, 0.0)
-  loss = jax.vmap(rlax.quantile_regression_loss, in_axes=(0, 0, 0, None, None))(
-      dist_tm1, tau_tm1, jax.lax.stop_gradient(dist_target), float(kappa), True)
+  loss = quantile_regression_loss(dist_tm1, tau_tm1, jax.lax.stop_gradient(dist_target), float(kappa))
   return loss / kappa if kappa > 0 else loss
 
 

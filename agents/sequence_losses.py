@@ -24,7 +24,6 @@ from typing import Any
 import chex
 import jax
 import jax.numpy as jnp
-import rlax
 
 from rbve.agents import losses
 from rbve.datasets.sequences import n_step_components
@@ -37,12 +36,12 @@ SEQUENCE_BACKUPS = ("sarsa", "max", "double_q", "mc", "none")
 
 def value_rescale(x: Array, eps: float = RESCALING_EPS) -> Array:
   """h(x) = sign(x) (sqrt(|x| + 1) - 1) + eps x."""
-  return rlax.signed_hyperbolic(x, eps)
+  return losses.signed_hyperbolic(x, eps)
 
 
 def inverse_value_rescale(x: Array, eps: float = RESCALING_EPS) -> Array:
   """h^{-1}(x), so that inverse_value_rescale(value_rescale(x)) = x."""
-  return rlax.signed_parabolic(x, eps)
+  return losses.signed_parabolic(x, eps)
 
 
 def sequence_n_step_components(reward: Array, discount: Array, valid: Array, n: int, gamma: float

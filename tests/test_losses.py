@@ -1,6 +1,8 @@
 """rbve.agents.losses against numbers worked out by hand on tiny inputs (B = 2, A = 3)."""
 
 import math
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -478,3 +480,126 @@ def test_appendix_a_q_learning_diverges_and_sarsa_backup_is_identical_there():
     w = _eq8_run(backup, extra_s3_transition=True)
     _close(w[1:] / w[:-1], np.full(49, 0.68), rtol=1e-4)
 
+
+
+# ------------------------------------------------------------------------------------------------
+# The TD primitives against rlax, bit for bit (values and gradients; rlax is a test dependency only).
+
+
+@pytest.fixture(scope='module')
+def rlax():
+  return pytest.importorskip('rlax')
+
+
+def _random_batch(seed=0, b=64, a=5):
+  rng = np.random.default_rng(seed)
+  f = lambda *shape: jnp.asarray(rng.normal(size=shape).astype(F))
+  acts = lambda: jnp.asarray(rng.integers(0, a, b).astype(np.int32))
+  discount = jnp.asarray(np.where(rng.random(b) < 0.2, 0.0, 0.99).astype(F))
+  return dict(q_tm1=f(b, a), a_tm1=acts(), r_t=f(b), discount_t=discount, q_t=f(b, a), a_t=acts(),
+              q_sel=f(b, a))
+
+
+def _assert_bitwise(ours, theirs):
+  for x, y in zip(jax.tree.leaves(ours), jax.tree.leaves(theirs)):
+    x, y = np.asarray(x), np.asarray(y)
+    assert x.dtype == y.dtype and x.shape == y.shape
+    np.testing.assert_array_equal(x.view(np.uint32), y.view(np.uint32))  # -0.0 != 0.0 here
+
+
+@pytest.mark.parametrize('stop', [True, False])
+@pytest.mark.parametrize('backup', ['sarsa', 'q_learning', 'double_q_learning'])
+def test_td_backups_equal_rlax_bitwise(rlax, backup, stop):
+  d = _random_batch(seed=1)
+  ours = {'sarsa': lambda q, r, g, qt: losses.sarsa_td_error(q, d['a_tm1'], r, g, qt, d['a_t'], stop),
+          'q_learning': lambda q, r, g, qt: losses.q_learning_td_error(q, d['a_tm1'], r, g, qt, stop),
+          'double_q_learning': lambda q, r, g, qt: losses.double_q_learning_td_error(
+              q, d['a_tm1'], r, g, qt, d['q_sel'], stop)}[backup]
+  fn = getattr(rlax, backup)
+  theirs = {'sarsa': lambda q, r, g, qt: jax.vmap(fn, (0, 0, 0, 0, 0, 0, None))(
+                q, d['a_tm1'], r, g, qt, d['a_t'], stop),
+            'q_learning': lambda q, r, g, qt: jax.vmap(fn, (0, 0, 0, 0, 0, None))(
+                q, d['a_tm1'], r, g, qt, stop),
+            'double_q_learning': lambda q, r, g, qt: jax.vmap(fn, (0, 0, 0, 0, 0, 0, None))(
+                q, d['a_tm1'], r, g, qt, d['q_sel'], stop)}[backup]
+  args = (d['q_tm1'], d['r_t'], d['discount_t'], d['q_t'])
+  _assert_bitwise(ours(*args), theirs(*args))
+  _assert_bitwise(jax.jit(ours)(*args), jax.jit(theirs)(*args))
+  # Gradients of a loss that also reads q_tm1 elsewhere (as CQL does), so that the order in which the
+  # indexing's cotangents sum shows.
+  for loss_of in (lambda td, q: jnp.mean(losses.td_loss(td)),
+                  lambda td, q: jnp.mean(losses.td_loss(td, 'huber')) + jnp.mean(
+                      losses.cql_regularizer(q, d['a_tm1']))):
+    grad = lambda f: jax.jit(jax.grad(lambda *xs: loss_of(f(*xs), xs[0]), argnums=(0, 1, 2, 3)))
+    g_ours, g_theirs = grad(ours)(*args), grad(theirs)(*args)
+    if stop:  # stopped targets: rlax's select leaves signed zeros there, these are +0; both are 0
+      _assert_bitwise(g_ours[0], g_theirs[0])
+      for g in g_ours[1:] + g_theirs[1:]:
+        np.testing.assert_array_equal(g, 0.0)
+    else:
+      _assert_bitwise(g_ours, g_theirs)
+
+
+def test_select_equals_rlax_batched_index(rlax):
+  d = _random_batch(seed=2)
+  _assert_bitwise(losses.select(d['q_tm1'], d['a_tm1']), rlax.batched_index(d['q_tm1'], d['a_tm1']))
+  x = jnp.arange(24.).reshape(2, 3, 4)
+  _assert_bitwise(losses.batched_index(x, jnp.array([[0, 3, 1], [2, 2, 0]])),
+                  rlax.batched_index(x, jnp.array([[0, 3, 1], [2, 2, 0]])))
+
+
+def test_l2_and_huber_equal_rlax_bitwise(rlax):
+  x = jnp.concatenate([_random_batch(seed=3)['r_t'] * 3, jnp.array([0., -0., 1., -1., 2., -2., 1e30])])
+  _assert_bitwise(losses.l2_loss(x), rlax.l2_loss(x))
+  _assert_bitwise(jax.grad(lambda v: jnp.sum(losses.l2_loss(v)))(x),
+                  jax.grad(lambda v: jnp.sum(rlax.l2_loss(v)))(x))
+  for delta in (1.0, 0.5, 2.0):
+    _assert_bitwise(losses.huber_loss(x, delta), rlax.huber_loss(x, delta))
+    _assert_bitwise(jax.grad(lambda v: jnp.sum(losses.huber_loss(v, delta)))(x),
+                    jax.grad(lambda v: jnp.sum(rlax.huber_loss(v, delta)))(x))
+
+
+@pytest.mark.parametrize('kappa', [0.0, 1.0, 2.0])
+def test_quantile_regression_loss_equals_rlax_bitwise(rlax, kappa):
+  rng = np.random.default_rng(4)
+  dist, target = (jnp.asarray(rng.normal(size=(16, n)).astype(F)) for n in (8, 6))
+  tau = jnp.asarray(rng.random((16, 8)).astype(F))
+  ours = lambda d_, t_: losses.quantile_regression_loss(d_, tau, t_, kappa)
+  theirs = lambda d_, t_: jax.vmap(rlax.quantile_regression_loss, (0, 0, 0, None, None))(
+      d_, tau, t_, kappa, True)
+  _assert_bitwise(ours(dist, target), theirs(dist, target))
+  grad = lambda f: jax.jit(jax.grad(lambda d_, t_: jnp.mean(f(d_, t_)), argnums=(0, 1)))
+  _assert_bitwise(grad(ours)(dist, target), grad(theirs)(dist, target))
+
+
+def test_signed_hyperbolic_and_parabolic_equal_rlax_bitwise(rlax):
+  x = jnp.concatenate([_random_batch(seed=5)['r_t'] * 50, jnp.array([0., -0., 1e6, -1e6])])
+  for eps in (1e-3, 1e-2):
+    for ours, theirs in ((losses.signed_hyperbolic, rlax.signed_hyperbolic),
+                         (losses.signed_parabolic, rlax.signed_parabolic)):
+      _assert_bitwise(ours(x, eps), theirs(x, eps))
+      _assert_bitwise(jax.grad(lambda v: jnp.sum(ours(v, eps)))(x),
+                      jax.grad(lambda v: jnp.sum(theirs(v, eps)))(x))
+
+
+def test_signed_transforms_by_hand():
+  # h(3) = sqrt(4) - 1 + 3 eps = 1.003; h(-8) = -(3 - 1) - 8 eps = -2.008; h^{-1}(h(x)) = x.
+  _close(losses.signed_hyperbolic(jnp.array([3., -8., 0.])), [1.003, -2.008, 0.], rtol=1e-6)
+  x = jnp.array([-100., -1., 0., 0.5, 40.])
+  _close(losses.signed_parabolic(losses.signed_hyperbolic(x)), x, rtol=1e-4, atol=1e-4)
+
+
+# ------------------------------------------------------------------------------------------------
+# Import weight: the losses and the learner load no TensorFlow (docs/decisions/0080-own-td-primitives.md).
+
+
+def test_losses_and_learner_import_without_tensorflow():
+  code = ('import sys\n'
+          'import rbve.agents.losses, rbve.agents.learning\n'
+          "heavy = sorted(m for m in ('tensorflow', 'tensorflow_probability', 'distrax', 'rlax', "
+          "'tensorflow_datasets') if m in sys.modules)\n"
+          'print(heavy)\n'
+          'assert not heavy, heavy\n')
+  done = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, timeout=300)
+  assert done.returncode == 0, done.stdout + done.stderr
+  assert done.stdout.strip() == '[]'
