@@ -11,10 +11,15 @@ figures live only in `timing.csv` and TensorBoard, never in train.csv / eval.csv
 from __future__ import annotations
 
 import csv
+import io
 import os
 import sys
 from pathlib import Path
 from typing import Any, Mapping
+
+import numpy as np
+
+from rbve import io as rbve_io
 
 STEP = "step"
 
@@ -29,7 +34,6 @@ def _format(value: Any) -> str:
   if isinstance(value, float):
     return repr(value)
   try:  # numpy / jax scalars
-    import numpy as np
     array = np.asarray(value)
     if array.shape == ():
       item = array.item()
@@ -37,15 +41,6 @@ def _format(value: Any) -> str:
   except Exception:  # pylint: disable=broad-except
     pass
   return str(value)
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-  tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-  with open(tmp, "w", newline="") as f:
-    f.write(text)
-    f.flush()
-    os.fsync(f.fileno())
-  os.replace(tmp, path)
 
 
 class CsvLogger:
@@ -74,10 +69,7 @@ class CsvLogger:
     return self._rows
 
   def _read(self) -> tuple[list[str], list[dict[str, str]]]:
-    with open(self._path, newline="") as f:
-      reader = csv.DictReader(f)
-      rows = list(reader)
-      return list(reader.fieldnames or []), rows
+    return rbve_io.read_csv_table(self._path)
 
   def truncate(self, step: int) -> int:
     """Keeps only the rows with step <= `step` (none for step < 0); returns the rows kept."""
@@ -92,14 +84,13 @@ class CsvLogger:
     return self._rows
 
   def _rewrite(self, header: list[str], rows: list[dict[str, str]]) -> None:
-    import io
     buffer = io.StringIO()
     if header:
       writer = csv.DictWriter(buffer, fieldnames=header, restval="", lineterminator="\n")
       writer.writeheader()
       for r in rows:
         writer.writerow({k: r.get(k, "") for k in header})
-    _atomic_write_text(self._path, buffer.getvalue())
+    rbve_io.atomic_write(self._path, buffer.getvalue())
 
   def write(self, row: Mapping[str, Any]) -> None:
     if STEP not in row:

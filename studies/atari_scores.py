@@ -22,6 +22,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from rbve.errors import ConfigError
+from rbve import io as rbve_io
 from rbve.environments.atari_envs import canonical_game, snake_case
 
 BASELINES: tuple[str, ...] = ("BC", "BCQ", "DQN", "IQN", "REM")
@@ -234,9 +235,7 @@ def write_tables(
     header, rows = score_table(agent_scores, selection=sel, normalized=normalized, reps=reps, seed=seed)
     for ext, fmt in (("md", to_markdown), ("csv", to_csv)):
       p = out / f"{sel}_selection.{ext}"
-      tmp = p.with_suffix(p.suffix + ".tmp")
-      tmp.write_text(fmt(header, rows))
-      os.replace(tmp, p)
+      rbve_io.atomic_write(p, fmt(header, rows))
       paths[f"{sel}_{ext}"] = p
   return paths
 

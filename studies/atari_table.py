@@ -55,6 +55,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 from rbve import errors
+from rbve import io as rbve_io
 from rbve.launch import ray_sweep
 from rbve.environments import atari_envs
 from rbve.agents.config import atari_config
@@ -294,12 +295,7 @@ def experiment_config(spec: AtariRun, run_dir: Path, dataset: str, load_kwargs: 
 
 def _last_timing(run_dir: Path) -> float | None:
   """wall_time_s of the last logs/timing.csv row (written just before the final evaluation)."""
-  import csv
-  path = run_dir / "logs" / "timing.csv"
-  if not path.exists():
-    return None
-  with path.open(newline="") as f:
-    rows = list(csv.DictReader(f))
+  rows = rbve_io.read_csv(run_dir / "logs" / "timing.csv")
   return float(rows[-1]["wall_time_s"]) if rows else None
 
 
@@ -384,9 +380,7 @@ def write_outputs(out: Path, specs: Sequence[AtariRun], *, reps: int = 2000) -> 
   header, table = atari_scores.score_table(scores, selection=games, reps=reps)
   for ext, fmt in (("md", atari_scores.to_markdown), ("csv", atari_scores.to_csv)):
     path = out / "tables" / f"selected.{ext}"
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(fmt(header, table))
-    os.replace(tmp, path)
+    rbve_io.atomic_write(path, fmt(header, table))
     paths[f"selected_{ext}"] = path
   paths.update({f"normalized_{k}": v for k, v in atari_scores.write_tables(
       scores, out / "tables_normalized", normalized=True, reps=reps).items()})
@@ -401,9 +395,7 @@ def write_outputs(out: Path, specs: Sequence[AtariRun], *, reps: int = 2000) -> 
         "per_game_raw": {g: float(sum(v) / len(v)) for g, v in per_game.items()},
     }
   path = out / "summary.json"
-  tmp = path.with_name(f".{path.name}.tmp")
-  tmp.write_text(json.dumps(summary, indent=1, sort_keys=True))
-  os.replace(tmp, path)
+  rbve_io.atomic_write(path, json.dumps(summary, indent=1, sort_keys=True))
   paths["summary"] = path
   return paths
 

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from rbve import errors
+from rbve import io as rbve_io
 from rbve.launch import ray_sweep
 from rbve.experiments import sweeps
 from rbve.experiments.sweeps import RunSpec
@@ -135,12 +136,7 @@ def _is_number(v: Any) -> bool:
 def _train_metrics(run_dir: Path,
                    keys: Sequence[str] = ("action_gap", "mean_q", "alpha")) -> dict[str, float]:
   """The last logged training metrics of a run (logs/train.csv), for analyses."""
-  import csv
-  path = run_dir / "logs" / "train.csv"
-  if not path.exists():
-    return {}
-  with path.open(newline="") as f:
-    rows = list(csv.DictReader(f))
+  rows = rbve_io.read_csv(run_dir / "logs" / "train.csv")
   if not rows:
     return {}
   last = rows[-1]

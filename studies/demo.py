@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import csv
 import io
-import os
 import sys
 import time
 from pathlib import Path
@@ -25,6 +24,7 @@ from rbve.errors import ConfigError
 from rbve.agents.config import AGENTS, agent_config
 from rbve.agents.actors import EvaluatorActor, random_policy
 from rbve import environments
+from rbve import io as rbve_io
 from rbve.experiments.run import evaluation_seed
 from rbve.datasets import bsuite_generation
 from rbve.experiments.config import ExperimentConfig
@@ -102,9 +102,7 @@ def _write_results(workdir: Path, rows: Sequence[dict[str, Any]], table: str, no
   files = (("demo_results.csv", buffer.getvalue()),
            ("demo_results.md", table + "\n\n" + note + "\n"))
   for name, text in files:
-    tmp = workdir / f".{name}.tmp-{os.getpid()}"
-    tmp.write_text(text)
-    os.replace(tmp, workdir / name)
+    rbve_io.atomic_write(workdir / name, text)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, Iterable, Sequence
 
 from rbve import errors
+from rbve import io as rbve_io
 
 SELECT_MODES = ("cell", "task", "global")
 REQUIRED = ("method", "task", "epsilon", "seed")
@@ -38,8 +39,7 @@ def read_rows(path: str | Path) -> list[dict[str, str]]:
   path = Path(path)
   if not path.exists():
     raise errors.ConfigError(f"results CSV {path} does not exist: run the sweep first")
-  with path.open(newline="") as f:
-    return list(csv.DictReader(f))
+  return rbve_io.read_csv(path)
 
 
 def _setting(row: dict[str, Any]) -> str:
