@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 import json
 import os
+import re
 from pathlib import Path
 from typing import Any, NamedTuple, Sequence
 
@@ -129,6 +130,7 @@ def _next_batch(batch_size: int):
 
 _FIELDS = Transitions._fields
 _EMPTY_CHUNK_LIMIT = 10_000  # a repeated stream that never yields a transition is an error, not a hang
+_ERROR_KEYS = re.compile(rb"error_message|status_msg")
 _STREAM_STEPS = ("observation", "action", "reward", "discount", "is_last", "is_terminal")
 
 
@@ -280,6 +282,8 @@ class ShuffleBufferIterator:
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     tf.train.Checkpoint(iterator=self._tf_iterator).write(str(directory / "tf_data"))
+    if _holds_read_error(directory):
+      self._raise_pending_error()
     arrays = {}
     if self._buffer is not None:
       arrays.update({f"buffer/{f}": v[:self._size] for f, v in self._buffer.items()})
@@ -291,6 +295,14 @@ class ShuffleBufferIterator:
              "empty_chunks": self._empty_chunks, "capacity": self._capacity, "batch_size": self._batch,
              "rng": self._rng.bit_generator.state}
     (directory / "state.json").write_text(json.dumps(state))
+
+  def _raise_pending_error(self) -> None:
+    """Reads on until the read error that tf.data already met (and buffered ahead) is raised."""
+    for _ in range(_EMPTY_CHUNK_LIMIT):
+      if not self._pull():
+        break
+    raise DatasetError(f"{self._name}: the stream met a read error that did not surface; its position "
+                       "is not saved. Fix: check the dataset with `rbve dataset verify PATH`")
 
   def restore_state(self, directory: str | os.PathLike) -> None:
     """Continues from a `save_state` of a stream built with the same arguments."""
@@ -321,6 +333,22 @@ class ShuffleBufferIterator:
     self._exhausted = bool(state["exhausted"])
     self._empty_chunks = int(state["empty_chunks"])
     self._rng.bit_generator.state = state["rng"]
+
+
+def _holds_read_error(directory: Path) -> bool:
+  """Whether a tf.data iterator checkpoint in `directory` holds an error status.
+
+  Prefetch and parallel map read ahead; an element they buffered may be an error (a corrupt record)
+  not yet handed out. Such a checkpoint would raise that error again after the shard is fetched anew,
+  so the stream raises it now instead of saving its position. Iterator checkpoints store the message
+  of a non-OK status only, under keys ending in 'error_message' (prefetch, parallel map, interleave)
+  or 'status_msg' (map and batch).
+  """
+  for f in directory.glob("tf_data*"):
+    with open(f, "rb") as fh:
+      if _ERROR_KEYS.search(fh.read()):
+        return True
+  return False
 
 
 class StreamPart(NamedTuple):

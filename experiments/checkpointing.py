@@ -4,8 +4,10 @@ Layout of a checkpoint directory `<root>/ckpt_<step:010d>/`:
 
   arrays.npz   one entry per leaf, `leaf_<i>` (numpy, no pickle); non-numpy dtypes (bfloat16, ...)
                as raw bytes viewed as unsigned ints, typed PRNG keys as their key data
-  tree.json    per leaf: key path, kind (jax | numpy | python | key), dtype, shape, key impl
-  treedef.pkl  the pickled PyTreeDef (used when `restore` gets no `like=` template)
+  tree.json    per leaf: key path, kind (jax | numpy | python | key), dtype, shape, key impl; and the
+               tree structure as JSON (`structure`: dicts, lists, tuples, None, named tuples), so
+               `restore` without a `like=` template rebuilds the tree; nothing in a checkpoint is a
+               pickle or code (see docs/decisions/0070-checkpoint-format-json.md)
   state.json   the runner state dict (step, evaluation history, logger positions, ...)
   COMPLETE     marker, written last
 
@@ -17,27 +19,33 @@ directories are ignored and a directory without `COMPLETE` is skipped. The last 
 are kept.
 
 Round trips are exact: same tree structure, same leaf kinds and dtypes, bitwise-equal values.
+
+A write that fails (a full disk: OSError) raises CheckpointWriteError and leaves the previous
+checkpoint in place and restorable. A checkpoint of format 1 (older rbve, with a pickled
+`treedef.pkl`) is restored only with `like=` (its arrays and JSON); its pickle is never read.
 """
 
 from __future__ import annotations
 
+import collections
 import io
 import json
 import os
-import pickle
 import re
 import shutil
+import sys
 import uuid
+import zipfile
 from pathlib import Path
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable, Iterator, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rbve.errors import ConfigError
+from rbve.errors import CheckpointError, CheckpointNotFoundError, CheckpointWriteError, ConfigError
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 1: the tree structure was a pickle (treedef.pkl); 2: JSON in tree.json
 _PREFIX = "ckpt_"
 _NAME = re.compile(r"^ckpt_(\d+)$")
 _TMP = ".tmp-"
@@ -136,6 +144,67 @@ def _decode_leaf(array: np.ndarray, record: dict) -> Any:
   raise ValueError(f"unknown leaf kind {kind!r} in checkpoint")
 
 
+def _type_name(cls: type) -> str:
+  return f"{cls.__module__}:{cls.__qualname__}"
+
+
+def _encode_structure(treedef) -> Any:
+  """A PyTreeDef as JSON: "*" a leaf, null None, {"dict": keys, "children"}, {"list"|"tuple": children},
+  {"namedtuple": "module:Name", "fields", "children"}; any other node {"node": "module:Name", ...}
+  (restorable only with like=)."""
+  if treedef.num_nodes == 1 and treedef.num_leaves == 1:
+    return "*"
+  node_type, data = treedef.node_data()
+  children = [_encode_structure(c) for c in treedef.children()]
+  if node_type is type(None):
+    return None
+  if node_type is dict and all(isinstance(k, (str, int)) and not isinstance(k, bool) for k in data):
+    return {"dict": [k if isinstance(k, str) else {"int": k} for k in data], "children": children}
+  if node_type in (list, tuple):
+    return {node_type.__name__: children}
+  if issubclass(node_type, tuple) and hasattr(node_type, "_fields"):
+    return {"namedtuple": _type_name(node_type), "fields": list(node_type._fields), "children": children}
+  return {"node": _type_name(node_type), "children": children}
+
+
+def _loaded_class(name: str):
+  """The class `module:Qual.Name` if its module is already imported (nothing is imported), else None."""
+  module_name, _, qualname = name.partition(":")
+  obj = sys.modules.get(module_name)
+  for part in qualname.split("."):
+    obj = getattr(obj, part, None)
+  return obj if isinstance(obj, type) else None
+
+
+def _decode_structure(spec: Any, leaves: Iterator[Any], path: Path) -> Any:
+  """Rebuilds the tree `_encode_structure` described, taking leaves in flattening order."""
+  if spec == "*":
+    return next(leaves)
+  if spec is None:
+    return None
+  if not isinstance(spec, dict):
+    raise CheckpointError(f"{path / 'tree.json'}: unknown tree node {spec!r}")
+  if "dict" in spec:
+    keys = [k["int"] if isinstance(k, dict) else k for k in spec["dict"]]
+    return {k: _decode_structure(c, leaves, path) for k, c in zip(keys, spec["children"])}
+  if "list" in spec:
+    return [_decode_structure(c, leaves, path) for c in spec["list"]]
+  if "tuple" in spec:
+    return tuple(_decode_structure(c, leaves, path) for c in spec["tuple"])
+  if "namedtuple" in spec:
+    children = [_decode_structure(c, leaves, path) for c in spec["children"]]
+    cls = _loaded_class(spec["namedtuple"])
+    if cls is None or not issubclass(cls, tuple) or list(getattr(cls, "_fields", ())) != spec["fields"]:
+      # the class is not loaded (or changed): an equivalent named tuple of the same fields
+      cls = collections.namedtuple(spec["namedtuple"].rpartition(".")[2].rpartition(":")[2],
+                                   spec["fields"])
+    return cls(*children)
+  if "node" in spec:
+    raise CheckpointError(f"{path}: the tree holds a node of type {spec['node']}, which a checkpoint "
+                          f"rebuilds only from a template. Fix: restore(path, like=<template tree>)")
+  raise CheckpointError(f"{path / 'tree.json'}: unknown tree node {sorted(spec)}")
+
+
 def checkpoint_path(root: str | os.PathLike, step: int) -> Path:
   return Path(root) / f"{_PREFIX}{int(step):010d}"
 
@@ -211,12 +280,8 @@ def save(
     np.savez(buffer, **arrays)
     _write_bytes(tmp / "arrays.npz", buffer.getvalue())
     meta = {"format": FORMAT_VERSION, "step": int(step), "leaves": records,
-            "treedef": str(treedef)}
+            "structure": _encode_structure(treedef), "treedef": str(treedef)}
     _write_bytes(tmp / "tree.json", json.dumps(meta, indent=1).encode())
-    try:
-      _write_bytes(tmp / "treedef.pkl", pickle.dumps(treedef))
-    except Exception:  # pylint: disable=broad-except  # unpicklable node types: restore needs like=
-      pass
     state_json = json.dumps({} if state is None else state, indent=1, allow_nan=True)
     _write_bytes(tmp / "state.json", state_json.encode())
     if extra is not None:
@@ -231,15 +296,32 @@ def save(
     else:
       os.replace(tmp, final)
     _fsync_dir(root)
+  except OSError as e:
+    shutil.rmtree(tmp, ignore_errors=True)
+    raise _write_error(root, step, e) from e
   except BaseException:
     shutil.rmtree(tmp, ignore_errors=True)
     raise
-  _write_pointer(root, final.name)
+  try:
+    _write_pointer(root, final.name)
+  except OSError as e:  # the checkpoint is complete; latest_checkpoint finds it without the pointer
+    raise _write_error(root, step, e, written=final) from e
   if keep is not None:
     for old in list_checkpoints(root)[:-keep]:
       if old != final:
         shutil.rmtree(old, ignore_errors=True)
   return final
+
+
+def _write_error(root: Path, step: int, e: OSError, written: Path | None = None) -> CheckpointWriteError:
+  kept = written or latest_checkpoint(root)
+  what = (f"checkpoint {written} is complete but the '{_LATEST}' pointer could not be updated"
+          if written else "nothing of it was kept")
+  previous = (f"the newest complete checkpoint, {kept}, is intact and a rerun resumes from it" if kept
+              else "there is no earlier checkpoint, so a rerun starts from the beginning")
+  return CheckpointWriteError(
+      f"{root}: writing checkpoint {int(step)} failed ({type(e).__name__}: {e}); {what}; {previous}. "
+      f"Fix: free disk space (or check permissions) under {root}, then rerun the same command")
 
 
 def _write_pointer(root: Path, name: str) -> None:
@@ -269,22 +351,42 @@ def restore(path: str | os.PathLike, *, like: Any = None) -> Checkpoint:
     path: a `ckpt_<step>` directory, or a root holding them (its latest complete one is used).
     like: optional template pytree (arrays or jax.ShapeDtypeStruct, e.g. from jax.eval_shape); when
       given, the restored tree takes its structure (and the stored key paths and shapes are checked
-      against it), otherwise the pickled treedef is used.
+      against it), otherwise the structure stored in tree.json is used.
+
+  Raises CheckpointNotFoundError (nothing complete there) or CheckpointError (unreadable, another
+  format, or a structure that differs from `like`: the message says what differs).
   """
   path = Path(path)
   if _step_of(path) is None:
     found = latest_checkpoint(path)
     if found is None:
-      raise FileNotFoundError(f"no complete checkpoint under {path}")
+      raise CheckpointNotFoundError(f"no complete checkpoint under {path}")
     path = found
   if not (path / _COMPLETE).is_file():
-    raise FileNotFoundError(f"{path} is not a complete checkpoint (no {_COMPLETE} marker)")
-  meta = json.loads((path / "tree.json").read_text())
-  if meta.get("format") != FORMAT_VERSION:
-    raise ValueError(f"{path}: checkpoint format {meta.get('format')} is not {FORMAT_VERSION}")
-  records = meta["leaves"]
-  with np.load(path / "arrays.npz", allow_pickle=False) as data:
-    leaves = [_decode_leaf(data[f"leaf_{i}"], r) for i, r in enumerate(records)]
+    raise CheckpointNotFoundError(f"{path} is not a complete checkpoint (no {_COMPLETE} marker)")
+  try:
+    meta = json.loads((path / "tree.json").read_text())
+    records = meta["leaves"]
+  except (OSError, ValueError, KeyError, TypeError) as e:
+    _raise_if_gone(path, e)
+    raise CheckpointError(f"{path / 'tree.json'}: cannot be read ({type(e).__name__}: {e}). Fix: "
+                          f"restore an older checkpoint of the run (delete this one) or retrain") from e
+  version = meta.get("format")
+  if version == 1 and like is None:
+    raise CheckpointError(
+        f"{path}: written by an older version of rbve (checkpoint format 1, whose tree structure is a "
+        f"pickle, treedef.pkl); this version never unpickles files, since that can run code. Fix: "
+        f"restore it with like=<template tree> (as resuming a run and the evaluator do), or retrain")
+  if version not in (1, FORMAT_VERSION):
+    raise CheckpointError(f"{path}: checkpoint format {version} is not {FORMAT_VERSION} (written by "
+                          f"another version of rbve). Fix: use the rbve version that wrote it, or retrain")
+  try:
+    with np.load(path / "arrays.npz", allow_pickle=False) as data:
+      leaves = [_decode_leaf(data[f"leaf_{i}"], r) for i, r in enumerate(records)]
+  except (OSError, ValueError, KeyError, zipfile.BadZipFile) as e:
+    _raise_if_gone(path, e)
+    raise CheckpointError(f"{path / 'arrays.npz'}: cannot be read ({type(e).__name__}: {e}). Fix: "
+                          f"restore an older checkpoint of the run (delete this one) or retrain") from e
   if like is not None:
     like_with_path, treedef = jax.tree_util.tree_flatten_with_path(like)
     stored = [r["path"] for r in records]
@@ -292,21 +394,41 @@ def restore(path: str | os.PathLike, *, like: Any = None) -> Checkpoint:
     if stored != wanted:
       missing = sorted(set(wanted) - set(stored))[:5]
       extra = sorted(set(stored) - set(wanted))[:5]
-      raise ValueError(f"{path}: checkpoint tree does not match the template (missing {missing}, "
-                       f"unexpected {extra})")
+      raise CheckpointError(f"{path}: checkpoint tree does not match the template (missing {missing}, "
+                            f"unexpected {extra})")
     for record, (_, leaf) in zip(records, like_with_path):
       if record["kind"] == "key":  # stored as key data: [..., 2] for threefry
         continue
       shape = list(leaf.shape) if hasattr(leaf, "shape") else list(np.shape(leaf))
       if shape != record["shape"]:
-        raise ValueError(f"{path}: leaf {record['path']} has shape {record['shape']}, the template "
-                         f"{shape}")
+        raise CheckpointError(f"{path}: leaf {record['path']} has shape {record['shape']}, the "
+                              f"template {shape}")
+    tree = jax.tree_util.tree_unflatten(treedef, leaves)
   else:
+    if "structure" not in meta:
+      raise CheckpointError(f"{path / 'tree.json'}: has no tree structure. Fix: pass like=<template tree>")
+    remaining = iter(leaves)
     try:
-      treedef = pickle.loads((path / "treedef.pkl").read_bytes())
-    except Exception as e:  # pylint: disable=broad-except
-      raise ValueError(f"{path}: cannot rebuild the tree structure ({e}); pass like=<template>"
-                       ) from e
-  tree = jax.tree_util.tree_unflatten(treedef, leaves)
-  state = json.loads((path / "state.json").read_text())
+      tree = _decode_structure(meta["structure"], remaining, path)
+    except StopIteration:
+      raise CheckpointError(f"{path / 'tree.json'}: the structure holds more leaves than arrays.npz "
+                            f"({len(leaves)})") from None
+    if next(remaining, _END) is not _END:
+      raise CheckpointError(f"{path / 'tree.json'}: the structure holds fewer leaves than arrays.npz "
+                            f"({len(leaves)})")
+  try:
+    state = json.loads((path / "state.json").read_text())
+  except (OSError, ValueError) as e:
+    _raise_if_gone(path, e)
+    raise CheckpointError(f"{path / 'state.json'}: cannot be read ({type(e).__name__}: {e}). Fix: "
+                          f"restore an older checkpoint of the run (delete this one) or retrain") from e
   return Checkpoint(tree=tree, state=state, step=int(meta["step"]), path=path)
+
+
+_END = object()
+
+
+def _raise_if_gone(path: Path, e: Exception) -> None:
+  """A checkpoint pruned by its writer while it was read is not found, not broken."""
+  if isinstance(e, FileNotFoundError):
+    raise CheckpointNotFoundError(f"{path}: removed while it was read (pruned by the run writing it?)") from e

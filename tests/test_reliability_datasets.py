@@ -10,6 +10,7 @@ import struct
 import sys
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -206,3 +207,44 @@ def test_verify_finds_rlds_rule_breaks_and_count_mismatch(tmp_path, capsys):
   assert not report.ok and any("4" in p and "3" in p for p in report.problems), report
   assert cli.main(["dataset", "verify", str(good)]) == 1
   assert "rbve_metadata.json" in capsys.readouterr().out
+
+
+# --------------------------------------------------------------------------- a stream meeting a bad shard
+
+
+def test_stream_stops_at_a_corrupt_shard_and_resumes_exactly_once_replaced(tmp_path, capsys):
+  """rbve train --streaming: a shard corrupted after the run started stops it with one error naming the
+  shard; the checkpoints already written stay restorable; with the shard fetched again, the same command
+  finishes with the learner state of a run that never met the fault, bit for bit."""
+  from rbve.experiments import checkpointing
+
+  episodes = helpers_rlds.random_episodes(24, seed=3, min_len=3, max_len=8, obs_shape=(50,))
+  good = helpers_rlds.write_episodes(tmp_path / "good", episodes, max_examples_per_shard=4,
+                                     metadata={"num_actions": 3})
+  ds = tmp_path / "ds"
+  shutil.copytree(good, ds)
+
+  def train(data, workdir, *extra):
+    return _cli(["train", "--agent", "DDQN", "--dataset", str(data), "--streaming", "--shuffle-buffer", "32",
+                 "--set", "batch_size=16", "--steps", "48", "--eval-every", "24", "--checkpoint-every", "4",
+                 "--updates-per-call", "4", "--eval-episodes", "1", "--no-progress", "--no-tensorboard",
+                 "--workdir", str(workdir), *extra], capsys)
+
+  assert train(good, tmp_path / "reference")[0] == 0
+  assert train(ds, tmp_path / "run", "--stop-after", "8")[0] == 0
+  corrupt(ds, 3)
+  code, err = train(ds, tmp_path / "run")
+  assert code == 2 and "Traceback" not in err and SHARD.format(3) in err and "episode 13 " in err, err
+  ckpts = tmp_path / "run" / "checkpoints"
+  kept = checkpointing.restore(ckpts)  # the newest checkpoint is complete and restorable
+  assert 8 <= kept.step < 48
+  shutil.copy(good / SHARD.format(3), ds / SHARD.format(3))  # the shard fetched again
+  code, err = train(ds, tmp_path / "run")
+  assert code == 0, err
+  a = checkpointing.restore(tmp_path / "reference" / "checkpoints").tree["learner"]
+  b = checkpointing.restore(ckpts).tree["learner"]
+  assert checkpointing.restore(ckpts).step == 48
+  for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+    if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+      x, y = jax.random.key_data(x), jax.random.key_data(y)
+    assert np.asarray(x).tobytes() == np.asarray(y).tobytes()
