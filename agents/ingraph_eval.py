@@ -212,9 +212,10 @@ class InGraphEvaluator:
     self._seed = int(seed)
     self._calls = 0
 
-    def run(policy_params, key, initial_states):
-      return evaluate(policy, policy_params, key, env=self._env, discount=self._discount,
-                      initial_states=initial_states, max_steps=max_steps)
+    def run(policy_params, key_seed, initial_states):
+      # PRNGKey(seed) in-graph: the same key as on the host, without a dispatch of its own.
+      return evaluate(policy, policy_params, jax.random.PRNGKey(key_seed), env=self._env,
+                      discount=self._discount, initial_states=initial_states, max_steps=max_steps)
 
     self._run = jax.jit(run)
 
@@ -234,9 +235,9 @@ class InGraphEvaluator:
     if seed is None:
       seed = self._seed + self._calls
     self._calls += 1
-    key = jax.random.PRNGKey(actors.episode_seed(seed, 0))
+    key_seed = np.int32(actors.episode_seed(seed, 0))  # 31 bits: PRNGKey(key_seed) as the actor's
     initial = evaluator_initial_states(self._env.name, seed, num_episodes, num_envs)
-    return self._run(policy_params, key, initial)
+    return self._run(policy_params, key_seed, initial)
 
   def run_episodes(self, policy_params: Any, num_episodes: int, *, seed: Optional[int] = None,
                    num_envs: int = 1) -> actors.EvalResult:
