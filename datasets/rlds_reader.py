@@ -96,7 +96,7 @@ class Episodes:
     """Episode e in the layout `write_rlds` takes."""
     lo, hi = self.offsets[e], self.offsets[e + 1]
     out: dict[str, Any] = {k: v[e] for k, v in self.episode_fields.items()}
-    out["steps"] = {k: v[lo:hi] for k, v in self.steps.items()}
+    out["steps"] = {k: _slice_steps(v, lo, hi) for k, v in self.steps.items()}
     return out
 
   def describe(self, e: int) -> str:
@@ -110,13 +110,25 @@ class Episodes:
     if not episodes:
       raise DatasetError(f"{source}: has no episodes (expected at least one); check the split or fraction")
     keys = list(episodes[0]["steps"].keys())
-    lengths = [len(np.asarray(ep["steps"][keys[0]])) for ep in episodes] if keys else [0] * len(episodes)
+    flat = [k for k in keys if not isinstance(episodes[0]["steps"][k], Mapping)]  # dicts: observation dicts
+    lengths = [len(np.asarray(ep["steps"][flat[0]])) for ep in episodes] if flat else [0] * len(episodes)
     offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
-    steps = {k: np.concatenate([np.asarray(ep["steps"][k]) for ep in episodes]) for k in keys}
+    steps = {k: _concatenate_steps([ep["steps"][k] for ep in episodes]) for k in keys}
     ep_keys = [k for k in episodes[0] if k != "steps"]
     fields = {k: np.asarray([ep[k] for ep in episodes]) for k in ep_keys}
     return cls(source, steps, offsets, fields, None if episode_ids is None else np.asarray(episode_ids),
                dict(metadata or {}))
+
+
+def _concatenate_steps(values: Sequence[Any]) -> Any:
+  """One step field of several episodes concatenated; a dict field (an observation dict) per entry."""
+  if isinstance(values[0], Mapping):
+    return {k: _concatenate_steps([v[k] for v in values]) for k in values[0]}
+  return np.concatenate([np.asarray(v) for v in values])
+
+
+def _slice_steps(value: Any, lo: int, hi: int) -> Any:
+  return {k: _slice_steps(v, lo, hi) for k, v in value.items()} if isinstance(value, Mapping) else value[lo:hi]
 
 
 # --------------------------------------------------------------------------------------------- sources
@@ -149,7 +161,11 @@ def _looks_like_path(s: str) -> bool:
 def _find_info_dir(path: Path) -> Path:
   if (path / "dataset_info.json").exists():
     return path
-  found = sorted(p.parent for p in path.glob("**/dataset_info.json") if len(p.relative_to(path).parts) <= 4)
+  # hidden folders are skipped: write_rlds writes into `.<name>.tmp-<nonce>` and renames it when complete,
+  # so a writer killed mid-way leaves a hidden folder that is never taken for a dataset
+  found = sorted(p.parent for p in path.glob("**/dataset_info.json")
+                 if len(p.relative_to(path).parts) <= 4
+                 and not any(part.startswith(".") for part in p.relative_to(path).parts[:-1]))
   if len(found) == 1:
     return found[0]
   if not found:
@@ -261,13 +277,25 @@ def check_features(opened: OpenedSource, required: Sequence[str] = REQUIRED_STEP
           f"to the steps)")
   for field in steps.keys():
     feature = steps[field]
-    if field in STANDARD_STEP_FIELDS and hasattr(feature, "keys") and not hasattr(feature, "np_dtype"):
+    if field not in STANDARD_STEP_FIELDS or (field in ("observation", "action") and field not in required):
+      continue  # not read (e.g. `rbve dataset stats` reads neither observations nor actions)
+    if hasattr(feature, "keys"):  # a FeaturesDict (its shape and np_dtype are dicts)
+      if field == "observation":  # a dict observation: numeric entries, flattened by the store
+        for key in feature.keys():
+          if not hasattr(feature[key], "keys"):  # nested dicts are checked as data, when flattened
+            _check_observation_entry(opened.name, key, *_feature_spec(feature[key]))
+        continue
       raise DatasetError(f"{opened.name}: step field {field!r} is a dict of features "
                          f"{sorted(feature.keys())}; "
                          f"expected one tensor. Fix: store a single array (flatten the dict)")
-    if field in STANDARD_STEP_FIELDS:
-      shape, dtype = _feature_spec(feature)
-      _check_spec(opened.name, field, shape, dtype)
+    shape, dtype = _feature_spec(feature)
+    _check_spec(opened.name, field, shape, dtype)
+
+
+def _check_observation_entry(name: str, key: str, shape: tuple, dtype: np.dtype | None) -> None:
+  if isinstance(shape, dict) or isinstance(dtype, dict) or (dtype is not None and dtype.kind not in "biuf"):
+    raise DatasetError(f"{name}: observation entry {key!r} is not a numeric tensor (shape {shape}, dtype "
+                       f"{dtype}); expected numbers. Fix: store numeric observation entries")
 
 
 def _check_spec(name: str, field: str, shape: tuple, dtype: np.dtype | None,
@@ -307,6 +335,11 @@ def validate_episodes(episodes: Episodes, required: Sequence[str] = REQUIRED_STE
   for field in STANDARD_STEP_FIELDS:
     if field in episodes.steps:
       arr = episodes.steps[field]
+      if isinstance(arr, Mapping) and field == "observation":
+        for key, value in arr.items():
+          value = np.asarray(value)
+          _check_observation_entry(src, key, value.shape[1:], value.dtype)
+        continue
       _check_spec(src, field, arr.shape[1:], arr.dtype)
   lengths = episodes.lengths
   empty = np.flatnonzero(lengths == 0)
@@ -519,7 +552,7 @@ def episode_dataset(opened: OpenedSource, *, step_fields: Sequence[str] | None =
   all_steps = list(opened.step_features.keys())
   keep = all_steps if step_fields is None else [f for f in all_steps if f in step_fields]
   keep_ep = [k for k in features.keys() if k != "steps" and (episode_fields is None or k in episode_fields)]
-  skipped = {f: _skip_decoding(tfds) for f in all_steps if f not in keep}
+  skipped = {f: _skip_feature(tfds, opened.step_features[f]) for f in all_steps if f not in keep}
   read_config = tfds.ReadConfig(interleave_cycle_length=1, shuffle_seed=seed if shuffle_files else None,
                                 add_tfds_id=True)
   decoders = {"steps": _whole_steps_decoder(tfds)(skipped)}
@@ -577,6 +610,13 @@ def _skip_decoding(tfds):
       return serialized_example
 
   return SkipWholeSequence()
+
+
+def _skip_feature(tfds, feature):
+  """The skip decoder of one step feature: a dict of them for a FeaturesDict (an observation dict)."""
+  if hasattr(feature, "keys"):
+    return {k: _skip_feature(tfds, feature[k]) for k in feature.keys()}
+  return _skip_decoding(tfds)
 
 
 def _whole_steps_decoder(tfds):

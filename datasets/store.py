@@ -16,6 +16,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from rbve.datasets import transforms
+from rbve.datasets.observation_keys import flatten_observation
 from rbve.datasets.rlds_reader import REQUIRED_STEP_FIELDS, Episodes, read_episodes
 from rbve.types import Transitions
 from rbve.errors import DatasetError
@@ -118,7 +119,10 @@ class TransitionStore:
     """Builds the store from validated `Episodes` (see `transforms.build_transitions`)."""
     idx = transforms.build_transitions(episodes, discount=discount, n_step=n_step, frame_stack=frame_stack,
                                        fraction=fraction, subsample=subsample, seed=seed)
-    observation = np.asarray(episodes.steps["observation"])
+    observation = episodes.steps["observation"]
+    if isinstance(observation, dict):  # a dict observation: one vector per step (observation_keys' order)
+      observation = flatten_observation(observation, episodes.source)
+    observation = np.asarray(observation)
     obs_index, next_obs_index = idx.obs_index, idx.next_obs_index
     if subsample == "transitions" and fraction < 1.0:  # keep only the frames still referenced
       used = np.unique(np.concatenate([obs_index.ravel(), next_obs_index.ravel()]))
