@@ -16,7 +16,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from rbve.datasets import transforms
-from rbve.datasets.observation_keys import flatten_observation
+from rbve.environments.observation_keys import flatten_observation
 from rbve.datasets.rlds_reader import REQUIRED_STEP_FIELDS, Episodes, read_episodes
 from rbve.types import Transitions
 from rbve.errors import DatasetError

@@ -1,11 +1,11 @@
 """The generic RLDS reader on dict observations: `rbve dataset stats` on rlu_dmlab data, the store's
-flattening in the fixed key order (rbve.datasets.observation_keys)."""
+flattening in the fixed key order (rbve.environments.observation_keys)."""
 
 import numpy as np
 import pytest
 
 from rbve.datasets import rlu_dmlab as D
-from rbve.datasets.observation_keys import flatten_observation, observation_keys
+from rbve.environments.observation_keys import flatten_observation, observation_keys
 from rbve.datasets.rlds_writer import write_rlds
 from rbve.datasets.stats import dataset_stats
 from rbve.datasets.store import load_store

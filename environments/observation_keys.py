@@ -1,4 +1,4 @@
-"""Dict observations as one flat vector, in one fixed key order.
+"""Dict observations as one flat vector, in one fixed key order (the environments and the datasets').
 
 RL Unplugged's control-suite data (and dm-control's own observations) hold an observation dict of float
 vectors per step, e.g. cartpole {'position': [3], 'velocity': [2]}. rbve's networks take one vector, so
