@@ -4,6 +4,8 @@
                                          the paper's noise-free evaluation environment)
   'atari/<Game>' (e.g. 'atari/Pong')    the RL Unplugged evaluation protocol
                                          (rbve.environments.atari_envs)
+  'control/<domain>/<task>'              dm-control, the control-suite protocol (1000-step episodes,
+  (e.g. 'control/cartpole/swingup')      rbve.environments.control_envs; the `control` extra)
 
 `environment_factory(task)` returns a callable seed -> dm_env.Environment, which is what the
 evaluator actor takes so that every evaluation builds a freshly seeded environment.
@@ -18,6 +20,7 @@ import dm_env
 from rbve.environments import bsuite_envs
 from rbve.errors import ConfigError
 from rbve.environments import atari_envs
+from rbve.environments import control_envs
 
 ATARI_PREFIX = "atari/"
 EnvironmentFactory = Callable[[int], dm_env.Environment]
@@ -29,6 +32,9 @@ def bsuite_tasks() -> tuple[str, ...]:
 
 def environment_factory(task: str, **kwargs: Any) -> EnvironmentFactory:
   """seed -> evaluation environment of `task`; kwargs go to the environment constructor."""
+  if task.startswith(control_envs.CONTROL_PREFIX):
+    name = task[len(control_envs.CONTROL_PREFIX):]
+    return lambda seed: control_envs.make_environment(name, seed=seed, **kwargs)
   if task.startswith(ATARI_PREFIX):
     game = task[len(ATARI_PREFIX):]
     game = atari_envs.canonical_game(game)
