@@ -165,21 +165,26 @@ def evaluate(
 
 def to_eval_result(evaluation: InGraphEvaluation, discount: float) -> actors.EvalResult:
   """The `actors.EvalResult` of an in-graph evaluation (host): per-step arrays cut to each episode's
-  length and concatenated in episode order; G^pi recomputed in float64 (actors.discounted_returns)."""
+  length and concatenated in episode order; G^pi recomputed in float64 with actors.discounted_returns'
+  operations (g = r_t + gamma g from g = 0, bit for bit), all episodes at once."""
   evaluation = jax.device_get(evaluation)
   lengths = np.asarray(evaluation.episode_lengths, np.int32)
-  rewards = [np.asarray(evaluation.rewards[i, :n], np.float64) for i, n in enumerate(lengths)]
-  qs = [np.asarray(evaluation.predicted_q[i, :n], np.float64) for i, n in enumerate(lengths)]
-
-  def cat(parts, dtype):
-    return np.concatenate(parts).astype(dtype) if parts else np.zeros((0,), dtype)
-
+  t_used = int(lengths.max()) if lengths.size else 0
+  rewards = np.asarray(evaluation.rewards, np.float64)[:, :t_used]
+  mask = np.arange(t_used)[None, :] < lengths[:, None]
+  rewards = np.where(mask, rewards, 0.0)
+  returns = np.zeros_like(rewards)
+  g = np.zeros(rewards.shape[:1], np.float64)
+  for t in range(t_used - 1, -1, -1):  # past an episode's end r = 0 and g stays 0
+    g = rewards[:, t] + discount * g
+    returns[:, t] = g
+  episodes = np.broadcast_to(np.arange(lengths.shape[0], dtype=np.int32)[:, None], mask.shape)
   return actors.EvalResult(
-      episode_returns=np.asarray([np.sum(r) for r in rewards], np.float64),
+      episode_returns=np.asarray([np.sum(r[m]) for r, m in zip(rewards, mask)], np.float64),
       episode_lengths=lengths,
-      predicted_q=cat(qs, np.float64),
-      realised_returns=cat([actors.discounted_returns(r, discount) for r in rewards], np.float64),
-      step_episode=cat([np.full((n,), i, np.int32) for i, n in enumerate(lengths)], np.int32),
+      predicted_q=np.asarray(evaluation.predicted_q, np.float64)[:, :t_used][mask],
+      realised_returns=returns[mask],
+      step_episode=episodes[mask].astype(np.int32),
       discount=float(discount),
   )
 
