@@ -121,12 +121,19 @@ def _split_names(src: RLUSource) -> list[str]:
 
   tfds = tfds_module()
   text = src.source
-  if "://" in text:
-    builder = tfds.builder_from_directory(text)
-  elif Path(text).expanduser().exists():
-    builder = tfds.builder_from_directory(str(_find_info_dir(Path(text).expanduser())))
-  else:
-    builder = tfds.builder(text, data_dir=src.data_dir)
+  try:
+    if "://" in text:
+      builder = tfds.builder_from_directory(text)
+    elif Path(text).expanduser().exists():
+      builder = tfds.builder_from_directory(str(_find_info_dir(Path(text).expanduser())))
+    else:
+      builder = tfds.builder(text, data_dir=src.data_dir)
+  except DatasetError:
+    raise
+  except Exception as e:  # noqa: BLE001 - any tfds/gfile failure reading the metadata becomes one error
+    raise DatasetError(f"{text}: its dataset_info.json cannot be read ({type(e).__name__}: "
+                       f"{str(e).splitlines()[0] if str(e) else ''}). Fix: fetch the dataset's metadata "
+                       f"files again, then run `rbve dataset verify {text}`") from e
   return sorted(builder.info.splits.keys())
 
 

@@ -6,6 +6,12 @@ gathers the returned rows into the sweep's runs.csv as they finish. A rerun skip
 is in the CSV or whose done marker exists. Overall progress is a tqdm bar on the driver; each run
 prints start/done lines (and run_experiment its evaluations) that Ray forwards from the workers.
 
+A worker process that dies mid-run (killed, out of memory, its node lost) is retried up to
+`worker_retries` times (default 1); the retry resumes the run from its newest checkpoint in its run
+directory, so nothing finished is repeated. A run whose retries also die is reported in
+`SweepResult.failures` as a dead worker, the other runs go on, and rerunning the sweep runs it again
+(and only it, with the runs that failed).
+
 On a cluster, `out_dir` must be on a filesystem every node sees (the markers and run directories are
 written by the workers), and rbve must be importable on every node.
 """
@@ -54,6 +60,16 @@ def _apply(fn: Callable[[Any], Any], item: Any) -> Any:
   return fn(item)
 
 
+def _worker_died(e: Exception) -> bool:
+  """Whether a ray.get error means the worker process was lost (not an exception of the run)."""
+  import ray.exceptions  # optional heavy dependency, imported only when a sweep runs on Ray
+
+  lost = tuple(getattr(ray.exceptions, n) for n in ("WorkerCrashedError", "NodeDiedError",
+                                                    "OutOfMemoryError", "LocalRayletDiedError")
+               if hasattr(ray.exceptions, n))
+  return isinstance(e, lost)
+
+
 def add_ray_arguments(parser: Any) -> None:
   """--ray-address and --num-cpus, shared by every command that can launch on Ray."""
   parser.add_argument("--ray-address", default=None,
@@ -86,12 +102,15 @@ def map_tasks(fn: Callable[[Any], Any], items: Sequence[Any], *, num_cpus: float
 def run_sweep(specs: Sequence[RunSpec], run_fn: local.RunFn, out_dir: str | Path, *,
               address: str | None = None, num_cpus: int | None = None, cpus_per_run: float = 1.0,
               gpus_per_run: float = 0.0, progress: bool = True, shutdown: bool = True,
-              worker_env: dict[str, str] | None = None) -> local.SweepResult:
+              worker_env: dict[str, str] | None = None, worker_retries: int = 1) -> local.SweepResult:
   """Runs every unfinished spec as a Ray task; rows go to <out_dir>/runs.csv as tasks finish.
 
   Each task reserves `cpus_per_run` CPUs and `gpus_per_run` GPUs (1 on a GPU cluster, so runs never
-  share an accelerator).
+  share an accelerator). A task whose worker process dies is run again up to `worker_retries` times
+  (an exception raised by the run itself is not retried: it is reported in `failures`).
   """
+  if worker_retries < 0:
+    raise errors.ConfigError(f"worker_retries={worker_retries}: expected >= 0")
   store = local.ResultsStore(out_dir)
   pending = store.pending(specs)
   skipped = len(specs) - len(pending)
@@ -102,7 +121,9 @@ def run_sweep(specs: Sequence[RunSpec], run_fn: local.RunFn, out_dir: str | Path
   started = init_ray(address, num_cpus, worker_env=worker_env)
   import ray
   try:
-    remote = ray.remote(num_cpus=cpus_per_run, num_gpus=gpus_per_run, max_retries=0)(_ray_execute)
+    # max_retries counts system failures only (a dead worker), not exceptions of the run
+    remote = ray.remote(num_cpus=cpus_per_run, num_gpus=gpus_per_run, max_retries=worker_retries,
+                        retry_exceptions=False)(_ray_execute)
     fn_ref = ray.put(run_fn)
     refs = {remote.remote(spec, fn_ref, str(Path(out_dir).resolve())): spec for spec in pending}
     bar = local._progress(len(specs), skipped, "sweep (ray)", progress)
@@ -113,8 +134,13 @@ def run_sweep(specs: Sequence[RunSpec], run_fn: local.RunFn, out_dir: str | Path
         try:
           row = ray.get(ref)
         except Exception as e:  # noqa: BLE001 - RayTaskError wraps the run's exception
-          failures.append((spec.run_id, f"{type(e).__name__}: {e}"))
-          print(f"[ray] FAILED {spec.run_id}: {e}", file=sys.stderr, flush=True)
+          text = f"{type(e).__name__}: {e}"
+          if _worker_died(e):
+            text = (f"its worker process died ({type(e).__name__}) {worker_retries + 1} time(s): killed, "
+                    f"out of memory or its node lost; the finished runs are kept and rerunning the sweep "
+                    f"resumes this one from its newest checkpoint")
+          failures.append((spec.run_id, text))
+          print(f"[ray] FAILED {spec.run_id}: {text}", file=sys.stderr, flush=True)
         else:
           store.append(row)
           rows.append(row)
