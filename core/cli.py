@@ -27,7 +27,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("experiment", "memory-coverage"): ("rbve.studies.memory_coverage",
                                         "coverage study (fig. 8) on the partially observable memory testbed"),
     ("experiment", "atari"): ("rbve.studies.atari_table", "the RL Unplugged Atari table"),
-    ("evaluator",): ("rbve.launch.evaluator", "evaluate a learner's checkpoints as they appear"),
+    ("evaluator",): ("rbve.commands.evaluator", "evaluate a learner's checkpoints as they appear"),
 }
 
 

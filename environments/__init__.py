@@ -7,7 +7,8 @@
   tasks        task name -> seeded environment factory (re-exported here)
 """
 
-from rbve.environments.tasks import (ATARI_PREFIX, EnvironmentFactory, bsuite_tasks, environment_factory,
-                                     make_environment)
+from rbve.environments.tasks import (ATARI_PREFIX, DMLAB_PREFIX, MEMORY_PREFIX, EnvironmentFactory,
+                                     bsuite_tasks, environment_factory, make_environment, unavailable)
 
-__all__ = ["ATARI_PREFIX", "EnvironmentFactory", "bsuite_tasks", "environment_factory", "make_environment"]
+__all__ = ["ATARI_PREFIX", "DMLAB_PREFIX", "MEMORY_PREFIX", "EnvironmentFactory", "bsuite_tasks",
+           "environment_factory", "make_environment", "unavailable"]

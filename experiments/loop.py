@@ -88,6 +88,11 @@ class StreamSource:
   def opened(self) -> bool:
     return self._stream is not None
 
+  @property
+  def can_save(self) -> bool:
+    """Whether the opened stream can save its position (streams of sequences cannot yet)."""
+    return self._stream is not None and callable(getattr(self._stream, "save_state", None))
+
   def _ensure_open(self) -> Any:
     if self._stream is None:
       self._stream = self._open()
@@ -99,7 +104,7 @@ class StreamSource:
     return learner.update_batches(state, next(self._ensure_open()))
 
   def save_state(self, directory: Path) -> None:
-    if self._stream is not None:
+    if self.can_save:
       self._stream.save_state(directory)
 
   def restore_state(self, directory: Path) -> bool:

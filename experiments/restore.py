@@ -36,6 +36,7 @@ from rbve import io as rbve_io
 from rbve.agents import builders
 from rbve.agents.config import AgentConfig
 from rbve.experiments import checkpointing
+from rbve.experiments import recurrent
 
 RUN_RECORD = "run.json"
 RECORD_FORMAT = "rbve.run"
@@ -119,11 +120,13 @@ def record_path(run_dir: str | Path) -> Path:
 
 
 def make_record(config: Any, agent: AgentConfig, spec: Any, dataset: str, updates_per_call: int, *,
-                batches: str = "transitions") -> dict[str, Any]:
+                batches: str = "transitions",
+                network: Mapping[str, Any] | None = None) -> dict[str, Any]:
   """The run record of ExperimentConfig `config` resolved to `agent`, `spec`, `dataset` and K."""
   return jsonable({
       "format": RECORD_FORMAT, "version": RECORD_VERSION, "rbve_version": rbve.__version__,
       "agent": agent_config_to_dict(agent),
+      "network": None if network is None else dict(network),  # a recurrent run's Q-network
       "requested": {"agent": config.agent, "agent_overrides": dict(config.agent_overrides)},
       "environment_spec": spec_to_dict(spec),
       "data": {"dataset": str(dataset), "loader": config.loader,
@@ -211,14 +214,16 @@ _PROGRAMS: "collections.OrderedDict[tuple, Program]" = collections.OrderedDict()
 _MAX_PROGRAMS = 8
 
 
-def program(agent: AgentConfig, spec: Any, updates_per_call: int) -> Program:
-  """The Program of (agent, spec, K), reused in-process: learners and policies are stateless apart
-  from their jit caches, so runs of one agent in one process compile the update and policy once."""
-  key = (agent, tuple(spec), int(updates_per_call))
+def program(agent: AgentConfig, spec: Any, updates_per_call: int, *,
+            network: Mapping[str, Any] | None = None) -> Program:
+  """The Program of (agent, spec, K[, recurrent network]), reused in-process: learners and policies
+  are stateless apart from their jit caches, so runs of one agent in one process compile the update
+  and policy once."""
+  key = (agent, tuple(spec), int(updates_per_call), json.dumps(network, sort_keys=True))
   if key in _PROGRAMS:
     _PROGRAMS.move_to_end(key)
     return _PROGRAMS[key]
-  builder = builder_of(agent)
+  builder = builder_of(agent) if network is None else recurrent.RecurrentBuilder(agent, network)
   networks = builder.make_networks(spec)
   learner = builder.make_learner(networks, spec, updates_per_call=int(updates_per_call))
   policy = builder.make_policy(networks, evaluation=True)
@@ -328,7 +333,7 @@ def restore_agent(run_dir_or_checkpoint: str | Path, step: int | None = None, *,
   agent = agent_config_from_dict(record["agent"])
   spec = spec_from_dict(record["environment_spec"])
   k = int(updates_per_call or record["training"]["updates_per_call"])
-  made = program(agent, spec, k)
+  made = program(agent, spec, k, network=record.get("network"))
   seed = int(record["training"]["seed"])
   try:
     restored = checkpointing.restore(checkpoint,

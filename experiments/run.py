@@ -46,14 +46,17 @@ import numpy as np
 # rbve.agents before anything that loads TensorFlow (rlax -> distrax -> tfp breaks otherwise).
 from rbve.agents import builders
 from rbve.agents.actors import EvaluatorActor
-from rbve.agents.config import agent_config, atari_config
+from rbve.agents.config import AGENTS, agent_config, atari_config
 from rbve.agents.learning import default_updates_per_call
 from rbve import environments
 from rbve import io as rbve_io
 from rbve.datasets import loaders
+from rbve.datasets import rlu_dmlab
+from rbve.datasets import sequences
 from rbve.errors import ConfigError
 from rbve.experiments import checkpointing
 from rbve.experiments import loop
+from rbve.experiments import recurrent
 from rbve.experiments import restore as restore_lib
 from rbve.experiments.config import ExperimentConfig
 from rbve.experiments.logging import ExperimentLogger, ProgressBar
@@ -228,11 +231,43 @@ def _metrics_row(step: int, metrics: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def resolve_agent(config: ExperimentConfig) -> Any:
-  """The AgentConfig of `config`: its agent with table 5's Atari settings as the base on an
-  'atari/...' task, then its agent_overrides."""
+  """The AgentConfig of `config`: on sequence data (a 'sequences' loader) the recurrent agent with
+  table 6's settings; else its agent with table 5's Atari settings as the base on an 'atari/...'
+  task; then its agent_overrides."""
+  if loaders.batches_of(config.loader) == "sequences":
+    return recurrent.resolve_config(config.agent, config.agent_overrides)
+  if config.agent in recurrent.RECURRENT_AGENTS and config.agent not in AGENTS:
+    raise ConfigError(f"{config.agent} is a recurrent agent: it trains on sequences; pass a sequence "
+                      f"loader (--loader {' or '.join(k for k, v in loaders.BATCHES.items() if v == 'sequences')})")
   atari = config.task.startswith(environments.ATARI_PREFIX)
   make = atari_config if atari else agent_config
   return make(config.agent, **dict(config.agent_overrides))
+
+
+def _sequence_data(agent: Any, dataset: str, config: ExperimentConfig, k: int,
+                   env_spec: Any) -> tuple[Any, Any, Callable[[], Any] | None]:
+  """(device sequence store or None, spec, stream opener or None) of a sequence run."""
+  read = loaders.get(config.loader)
+  kwargs = {"discount": agent.discount, "n_step": agent.n_step, **dict(config.load_kwargs)}
+  if not config.streaming:
+    store = read.load(dataset, **kwargs)
+    spec = builders.EnvironmentSpec(tuple(store.observation_spec.shape),
+                                    np.dtype(store.observation_spec.dtype), int(store.num_actions))
+    return sequences.device_sequence_store(store), spec, None
+  obs = read.spec(dataset, **kwargs)
+  num_actions = (env_spec.num_actions if env_spec is not None else
+                 rlu_dmlab.NUM_ACTIONS if config.loader == "rlu_dmlab" else None)
+  if num_actions is None:
+    raise ConfigError(f"a streamed sequence dataset on task {config.task!r}: the action count comes "
+                      f"from the environment, which is not available; drop --streaming")
+  spec = builders.EnvironmentSpec(tuple(obs.shape), np.dtype(obs.dtype), int(num_actions))
+
+  def open_stream() -> Any:
+    stream = read.stream(dataset, agent.sample_batch_size,
+                         **{"seed": config.seed, "shuffle_buffer": config.shuffle_buffer, **kwargs})
+    return recurrent.stacked(stream, k)
+
+  return None, spec, open_stream
 
 
 def run_experiment(
@@ -262,15 +297,24 @@ def run_experiment(
                         f"agent's {name}={getattr(agent, name)!r}: set it once, as an agent "
                         f"override (agent_overrides / --set {name}=...)")
   dataset = _resolve_dataset(config)
-  env_factory = config.environment_factory or environments.environment_factory(
-      config.task, **dict(config.task_kwargs))
-  env_spec = builders.EnvironmentSpec.from_environment(env_factory(0))
-  if config.streaming:
+  batches = loaders.batches_of(config.loader)
+  skipped = None if config.environment_factory is not None else environments.unavailable(config.task)
+  env_factory = None
+  if skipped is None:
+    env_factory = config.environment_factory or environments.environment_factory(
+        config.task, **dict(config.task_kwargs))
+  env_spec = builders.EnvironmentSpec.from_environment(env_factory(0)) if env_factory else None
+  opener = None
+  if batches == "sequences":
+    store, spec, opener = _sequence_data(agent, dataset, config, k, env_spec)
+  elif config.streaming:
     store = None
     spec = _streaming_spec(builder, dataset, config, env_spec)
   else:
     store = _load_store(builder, dataset, config.load_kwargs, config.loader)
     spec = builders.EnvironmentSpec.from_store(store)
+  if env_spec is None:
+    env_spec = spec  # no environment here: the dataset's spec is the one recorded
   if (tuple(env_spec.observation_shape) != tuple(spec.observation_shape)
       or env_spec.num_actions < spec.num_actions):
     raise ConfigError(
@@ -280,18 +324,27 @@ def run_experiment(
         f"the dataset was recorded in")
   spec = spec._replace(num_actions=env_spec.num_actions)
 
-  made = restore_lib.program(agent, spec, k)
+  network = recurrent.default_network(spec, agent) if batches == "sequences" else None
+  made = restore_lib.program(agent, spec, k, network=network)
   learner = made.learner
   env_key = (task_key(config.task, config.task_kwargs) if config.environment_factory is None
              else ("factory", id(env_factory)))
-  actor = evaluation_actor(made.builder, made.policy, env_key, env_factory)
-  assert isinstance(actor, EvaluatorActor)
-  source: loop.DataSource = (loop.StoreSource(store) if store is not None else
-                             loop.StreamSource(_stream_opener(made.builder, dataset, config, k)))
+  actor = None
+  if env_factory is not None:
+    actor = evaluation_actor(made.builder, made.policy, env_key, env_factory)
+    assert isinstance(actor, (EvaluatorActor, recurrent.RecurrentActor))
+  else:
+    print(f"rbve: {config.agent} on {config.task}: evaluation skipped ({skipped}); the run trains, "
+          f"checkpoints and logs as usual", flush=True)
+  if store is not None:
+    source: loop.DataSource = loop.StoreSource(store)
+  else:
+    source = loop.StreamSource(opener or _stream_opener(made.builder, dataset, config, k))
 
   workdir = config.workdir_path
   ckpt_root = workdir / restore_lib.CHECKPOINT_SUBDIR if workdir is not None else None
-  record = restore_lib.make_record(config, agent, spec, dataset, k)
+  record = restore_lib.make_record(config, agent, spec, dataset, k, batches=batches,
+                                   network=network)
   state = None
   step = 0
   evaluations: list[dict[str, float]] = []
@@ -369,7 +422,7 @@ def run_experiment(
 
     checkpointing.save(ckpt_root, at, {"learner": state}, runner_state,
                        keep=config.keep_checkpoints,
-                       extra=extra if isinstance(source, loop.StreamSource) and source.opened
+                       extra=extra if isinstance(source, loop.StreamSource) and source.can_save
                        else None)
 
   def log(at: int, metrics: Mapping[str, Any]) -> None:
@@ -384,14 +437,15 @@ def run_experiment(
   def count(at: int, state: Any) -> None:
     bar.update(k)
 
-  if step == 0 and config.eval_at_start and not any(e["step"] == 0 for e in evaluations):
+  if (actor is not None and step == 0 and config.eval_at_start
+      and not any(e["step"] == 0 for e in evaluations)):
     evaluate(0, state)
     save(0, state)
 
   cadence = loop.Cadence(num_steps=config.num_steps, updates_per_call=k,
                          log_every=config.log_interval, eval_every=config.eval_every,
                          checkpoint_every=config.checkpoint_interval)
-  hooks = loop.Hooks(log=log, evaluate=evaluate, checkpoint=save,
+  hooks = loop.Hooks(log=log, evaluate=evaluate if actor is not None else None, checkpoint=save,
                      after_call=(count, *callbacks))
   timer["t"] = time.perf_counter()
   try:

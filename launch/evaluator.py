@@ -2,6 +2,7 @@
 every new checkpoint exactly once, in the noise-free environment, writing its own CSV.
 
   rbve evaluator --workdir DIR [--once] [--poll-interval S] [--timeout S] [--final-step N]
+  (the command: rbve.commands.evaluator)
 
 The agent, its networks and the evaluation settings come from the run's record (DIR/run.json) through
 rbve.experiments.restore.restore_agent; the numbers at a step equal those of run_experiment's
@@ -22,7 +23,6 @@ when `--final-step` is evaluated, or on `--timeout`.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import io
 import json
@@ -39,7 +39,6 @@ from rbve import io as rbve_io
 from rbve.experiments import checkpointing
 from rbve.experiments import restore
 from rbve.experiments import run as run_lib
-from rbve.overrides import parse_overrides
 
 EVAL_CSV = "evaluator/eval.csv"
 LEARNER_DONE = "LEARNER_DONE"
@@ -256,54 +255,3 @@ def run_learner_and_evaluator(config: Any, *, poll_interval: float = 0.5,
   if evaluator.exitcode != 0:
     raise errors.RbveError(f"evaluator process for {workdir} exited with code {evaluator.exitcode}")
   return Evaluator(workdir / CHECKPOINT_SUBDIR, lambda p, s: {}, workdir / EVAL_CSV).rows()
-
-
-# ------------------------------------------------------------------------------------------------
-# CLI
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-  parser.add_argument("--workdir", required=True,
-                      help="the learner's workdir (run_experiment's workdir)")
-  parser.add_argument("--checkpoints", default=None,
-                      help=f"checkpoint directory (default: WORKDIR/{CHECKPOINT_SUBDIR})")
-  parser.add_argument("--csv", default=None, help=f"evaluation CSV (default: WORKDIR/{EVAL_CSV})")
-  parser.add_argument("--agent", default=None,
-                      help="agent name: checked against WORKDIR/run.json, which the agent is "
-                           "rebuilt from")
-  parser.add_argument("--task", default=None,
-                      help="evaluation task (default: the run record's)")
-  parser.add_argument("--seed", type=int, default=None,
-                      help="evaluation seed (default: the run's)")
-  parser.add_argument("--eval-episodes", type=int, default=None,
-                      help="episodes per evaluation (default: the run record's)")
-  parser.add_argument("--eval-envs", type=int, default=None,
-                      help="environments played in lockstep (default: the run record's)")
-  parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                      help="AgentConfig field, the syntax of rbve train --set (repeatable): "
-                           "checked against the run record")
-  parser.add_argument("--poll-interval", type=float, default=2.0, help="seconds between polls")
-  parser.add_argument("--timeout", type=float, default=None, help="stop after this many seconds")
-  parser.add_argument("--final-step", type=int, default=None,
-                      help="stop once this step is evaluated")
-  parser.add_argument("--once", action="store_true", help="evaluate what is there now and exit")
-
-
-def run(args: argparse.Namespace) -> int:
-  workdir = Path(args.workdir)
-  overrides = parse_overrides(args.set)
-  if not restore.record_path(workdir).is_file():
-    restore.read_record(workdir)  # RunRecordError: which file is missing and what to do
-  ckpt_dir = Path(args.checkpoints) if args.checkpoints else workdir / CHECKPOINT_SUBDIR
-  csv_path = Path(args.csv) if args.csv else workdir / EVAL_CSV
-  evaluate = checkpoint_evaluate_fn(workdir, task=args.task, seed=args.seed,
-                                    eval_episodes=args.eval_episodes, eval_envs=args.eval_envs,
-                                    agent=args.agent, overrides=overrides)
-  ev = Evaluator(ckpt_dir, evaluate, csv_path)
-  if args.once:
-    rows = ev.poll_once()
-  else:
-    rows = ev.run(done=lambda: (workdir / LEARNER_DONE).exists(), final_step=args.final_step,
-                  poll_interval=args.poll_interval, timeout=args.timeout)
-  print(f"evaluated {len(rows)} checkpoints -> {csv_path}")
-  return 0

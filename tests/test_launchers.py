@@ -15,6 +15,7 @@ import pytest
 from rbve.experiments import sweeps
 from rbve.studies import tables
 from rbve.launch import evaluator as evaluator_lib
+from rbve.commands import evaluator as evaluator_command
 from rbve.launch import local
 
 _PRESET = sweeps.REDUCED.replace(num_steps=10, epsilons=(0.0, 0.5), seeds=(0, 1))
@@ -370,14 +371,14 @@ def test_evaluator_cli_evaluates_a_finished_runs_checkpoints_as_the_run_did(tmp_
   spec = _tiny_specs(("BR",))[1]
   run_dir = out / "runs" / spec.run_id
   parser = argparse.ArgumentParser()
-  evaluator_lib.add_arguments(parser)
+  evaluator_command.add_arguments(parser)
   args = parser.parse_args([
       "--workdir", str(run_dir), "--agent", "BR", "--task", "catch", "--seed", "1",
       "--eval-episodes", "2", "--csv", str(tmp_path / "eval.csv"), "--once",
       "--set", f"learning_rate={spec.learning_rate}", "--set", "ranking_coef=0.05"])
-  assert evaluator_lib.run(args) == 0
+  assert evaluator_command.run(args) == 0
   ev = tables.read_rows(tmp_path / "eval.csv")
   inproc = _eval_rows(run_dir)
   assert [int(e["step"]) for e in ev] == [50, 100]
   assert [float(e["mean_return"]) for e in ev] == [float(e["mean_return"]) for e in inproc]
-  assert evaluator_lib.run(args) == 0 and len(tables.read_rows(tmp_path / "eval.csv")) == 2
+  assert evaluator_command.run(args) == 0 and len(tables.read_rows(tmp_path / "eval.csv")) == 2

@@ -18,7 +18,7 @@ from rbve.errors import ConfigError, RunRecordError
 from rbve.experiments import restore
 from rbve.experiments import run as run_lib
 from rbve.experiments.config import ExperimentConfig
-from rbve.launch import evaluator as evaluator_lib
+from rbve.commands import evaluator as evaluator_command
 
 NUMBERS = ("mean_return", "overestimation_error", "value_error", "squared_value_error")
 
@@ -33,7 +33,7 @@ def _same_numbers(separate: list[dict], in_process: list[dict]) -> None:
 def _evaluator_args(*argv: str):
   import argparse
   parser = argparse.ArgumentParser()
-  evaluator_lib.add_arguments(parser)
+  evaluator_command.add_arguments(parser)
   return parser.parse_args(list(argv))
 
 
@@ -101,12 +101,12 @@ def test_evaluator_flags_that_conflict_with_the_record_are_clear_errors(catch_ru
   csv_path = str(tmp_path / "e.csv")
   agreeing = _evaluator_args("--workdir", config.workdir, "--once", "--csv", csv_path, "--agent", "BR",
                              "--set", "ranking_coef=0.1", "--set", "updates_per_call=50")
-  assert evaluator_lib.run(agreeing) == 0 and len(rbve_io.read_csv(csv_path)) == 2
+  assert evaluator_command.run(agreeing) == 0 and len(rbve_io.read_csv(csv_path)) == 2
   with pytest.raises(ConfigError, match="--agent BRr conflicts with .*run.json"):
-    evaluator_lib.run(_evaluator_args("--workdir", config.workdir, "--once", "--csv",
+    evaluator_command.run(_evaluator_args("--workdir", config.workdir, "--once", "--csv",
                                       str(tmp_path / "x.csv"), "--agent", "BRr"))
   with pytest.raises(ConfigError, match="--set ranking_coef=0.5 conflicts"):
-    evaluator_lib.run(_evaluator_args("--workdir", config.workdir, "--once", "--csv",
+    evaluator_command.run(_evaluator_args("--workdir", config.workdir, "--once", "--csv",
                                       str(tmp_path / "y.csv"), "--set", "ranking_coef=0.5"))
   # A directory without a record (an older version's run): one line, no traceback.
   (tmp_path / "old" / "checkpoints").mkdir(parents=True)
@@ -145,7 +145,7 @@ def test_atari_run_records_table_5_settings_and_the_separate_evaluator_matches(a
   # A fresh build (as a new process would compile it), from the record alone.
   restore.clear_programs()
   out_csv = tmp_path / "eval.csv"
-  assert evaluator_lib.run(_evaluator_args("--workdir", config.workdir, "--once", "--csv",
+  assert evaluator_command.run(_evaluator_args("--workdir", config.workdir, "--once", "--csv",
                                            str(out_csv))) == 0
   _same_numbers(rbve_io.read_csv(out_csv), list(result.evaluations))
 

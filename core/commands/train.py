@@ -3,10 +3,17 @@
   rbve train --agent BRr --dataset PATH --task catch --steps 20000 --eval-every 2000 \
       --eval-episodes 20 --seed 0 --workdir runs/x [--set ranking_coef=0.1 ...] [--n-step 3]
 
+  rbve train --agent R2D2 --loader rlu_dmlab --dataset rlu_dmlab_seekavoid_arena01/training_0 \
+      --data-dir DIR --task dmlab/seekavoid_arena_01 --max-episodes 50
+  rbve train --agent BR --task memory/10          (recurrent agents on the memory testbed)
+
 `--dataset default` (or no --dataset) uses the embedded default: the bsuite dataset of --task
-generated on first use and cached (rbve.datasets.bsuite_generation.ensure_dataset). Starting the
-same command again with the same --workdir resumes from the newest checkpoint and ends with the
-numbers an uninterrupted run gives.
+generated on first use and cached (rbve.datasets.bsuite_generation.ensure_dataset), or on a memory/<L>
+task the memory chain's dataset of its scripted policy at epsilon 0.1
+(rbve.datasets.memory_generation.ensure_dataset). Recurrent agents (R2D2, and B, BR, CQL, BC on
+sequences) train on a sequence loader: 'sequences' (the default on memory/<L> tasks) or 'rlu_dmlab'
+(the default on dmlab/<level> tasks). Starting the same command again with the same --workdir resumes
+from the newest checkpoint and ends with the numbers an uninterrupted run gives.
 """
 
 from __future__ import annotations
@@ -19,20 +26,33 @@ from rbve.overrides import parse_overrides
 from rbve.datasets import loaders, rlu_atari
 from rbve.experiments.config import ExperimentConfig
 from rbve.datasets import bsuite_generation
+from rbve.datasets import memory_generation
+from rbve import environments
 from rbve.experiments.run import RESULT_FILE, run_experiment
 
 DEFAULT_DATASET = "default"
+MEMORY_DATASET_EPSILON = 0.1  # the default memory/<L> dataset: the scripted policy, epsilon-greedy
+
+
+def default_loader(task: str) -> str:
+  """'sequences' on memory/<L>, 'rlu_dmlab' on dmlab/<level>, else 'rlds'."""
+  if task.startswith(environments.MEMORY_PREFIX):
+    return "sequences"
+  if task.startswith(environments.DMLAB_PREFIX):
+    return "rlu_dmlab"
+  return "rlds"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--agent", required=True,
                       help="agent acronym: B, BR, BRr, Q, QR, QRr, DDQN, MC, CQL, REM, BCQ, BC, "
-                           "IQN")
+                           "IQN; on sequences (recurrent): R2D2, B, BR, CQL, BC")
   parser.add_argument("--dataset", default=DEFAULT_DATASET,
                       help="RLDS dataset directory; 'default' (the default): the cached bsuite "
                            "dataset of --task, generated on first use")
   parser.add_argument("--task", default="catch",
-                      help="evaluation environment: catch, cartpole, mountain_car or atari/<Game>")
+                      help="evaluation environment: catch, cartpole, mountain_car, atari/<Game>, "
+                           "memory/<L> or dmlab/<level>")
   parser.add_argument("--steps", type=int, default=20_000, help="learner updates (default 20000)")
   parser.add_argument("--eval-every", type=int, default=2_000, help="updates between evaluations")
   parser.add_argument("--eval-episodes", type=int, default=20, help="episodes per evaluation")
@@ -59,10 +79,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--updates-per-call", type=int, default=None,
                       help="learner updates per compiled call (default: chosen to fit the "
                            "cadences)")
-  parser.add_argument("--loader", choices=loaders.LOADERS, default="rlds",
-                      help="how --dataset is read: rlds (one split of any RLDS dataset, default) or "
+  parser.add_argument("--loader", choices=loaders.LOADERS, default=None,
+                      help="how --dataset is read: rlds (one split of any RLDS dataset; the default), "
                            "rlu_atari (RL Unplugged Atari: a game's TFDS name or directory, every "
-                           "checkpoint split, --checkpoints)")
+                           "checkpoint split, --checkpoints), sequences (whole episodes for recurrent "
+                           "agents; the default on memory/<L>) or rlu_dmlab (RL Unplugged DeepMind "
+                           "Lab as sequences; the default on dmlab/<level>)")
+  parser.add_argument("--max-episodes", type=int, default=None,
+                      help="read at most this many episodes (--loader rlu_dmlab: a bound on memory)")
   parser.add_argument("--data-dir", default=None,
                       help="TFDS data_dir when --dataset is a TFDS name (e.g. "
                            "rlu_atari_checkpoints/Pong_run_1 under gs://...)")
@@ -100,7 +124,10 @@ def config_from_args(args: argparse.Namespace):
         raise ConfigError(f"--{flag.replace('_', '-')} {value} and --set "
                           f"{field}={overrides[field]} disagree; give one")
       overrides[field] = value
+  loader = args.loader or default_loader(args.task)
   load_kwargs: dict[str, Any] = {}
+  if args.max_episodes is not None:
+    load_kwargs["max_episodes"] = args.max_episodes
   if args.fraction is not None:
     load_kwargs["fraction"] = args.fraction
   if args.subsample is not None:
@@ -113,7 +140,7 @@ def config_from_args(args: argparse.Namespace):
     load_kwargs["checkpoints"] = list(args.checkpoints)
   if args.return_bin is not None:
     load_kwargs["return_bin"] = args.return_bin
-  if load_kwargs.get("subsample") == "checkpoints" and args.loader != "rlu_atari":
+  if load_kwargs.get("subsample") == "checkpoints" and loader != "rlu_atari":
     raise ConfigError("--subsample checkpoints needs --loader rlu_atari (checkpoints are RL Unplugged "
                       "Atari's 1M-step splits)")
   dataset, factory = args.dataset, None
@@ -122,12 +149,16 @@ def config_from_args(args: argparse.Namespace):
     dataset = None
 
     def factory():
+      if task.startswith(environments.MEMORY_PREFIX):
+        environments.environment_factory(task)  # ConfigError for a malformed memory/<L>
+        return memory_generation.ensure_dataset(
+            MEMORY_DATASET_EPSILON, memory_length=int(task[len(environments.MEMORY_PREFIX):]))
       return bsuite_generation.ensure_dataset(task, progress=not args.no_progress)
 
   workdir = args.workdir or f"runs/{args.agent}_{args.task.replace('/', '_')}_seed{args.seed}"
   return ExperimentConfig(
       agent=args.agent, dataset=dataset, dataset_factory=factory, task=args.task,
-      num_steps=args.steps, agent_overrides=overrides, load_kwargs=load_kwargs, loader=args.loader,
+      num_steps=args.steps, agent_overrides=overrides, load_kwargs=load_kwargs, loader=loader,
       eval_every=args.eval_every, eval_episodes=args.eval_episodes, eval_envs=args.eval_envs,
       eval_at_start=args.eval_at_start, score_window=args.score_window, seed=args.seed,
       workdir=workdir, checkpoint_every=args.checkpoint_every,
