@@ -136,3 +136,31 @@ def test_bad_arguments_are_reported():
   with pytest.raises(Exception, match="num_episodes >= 1"):
     ingraph_eval.evaluate(None, None, jax.random.PRNGKey(0), env=env, discount=GAMMA,
                           reset_key=jax.random.PRNGKey(0))
+
+
+def test_vmaps_over_runs():
+  """Several runs' parameters (seeds of one agent) evaluated by one vmapped program equal each run's
+  own evaluation: in-graph evaluation composes with the vmapped-seeds learner."""
+  builder = builders.builder_for("B")
+  spec = builders.EnvironmentSpec.from_environment(environments.make_environment("catch"))
+  networks = builder.make_networks(spec)
+  learner = builder.make_learner(networks, spec, updates_per_call=1)
+  states = learner.init_seeds(jax.random.split(jax.random.PRNGKey(0), 3))
+  params = jax.vmap(learner.policy_params)(states)
+  policy = builder.make_policy(networks, evaluation=True)
+  env = jax_bsuite.make_environment("catch")
+  initial = ingraph_eval.evaluator_initial_states("catch", 2, 16)
+
+  def one(p):
+    return ingraph_eval.evaluate(policy, p, jax.random.PRNGKey(7), env=env, discount=GAMMA,
+                                 initial_states=initial)
+
+  batched = jax.jit(jax.vmap(one))(params)
+  one = jax.jit(one)
+  returns = []
+  for i in range(3):
+    single = one(jax.tree.map(lambda x: x[i], params))
+    np.testing.assert_array_equal(batched.episode_returns[i], single.episode_returns)
+    np.testing.assert_allclose(batched.predicted_q[i], single.predicted_q, rtol=1e-5, atol=1e-6)
+    returns.append(float(jnp.mean(single.episode_returns)))
+  assert len(set(returns)) > 1  # the runs differ, so the batch did not repeat one run
