@@ -105,8 +105,10 @@ class ControlEnvironment(dm_env.Environment):
     self._t = 0
     self._needs_reset = True
     self.last_action: np.ndarray | None = None
+    self.last_dict_observation: Any = None  # the suite's observation dict of the latest timestep
 
   def _flat(self, timestep: dm_env.TimeStep) -> dm_env.TimeStep:
+    self.last_dict_observation = timestep.observation
     obs = flatten_observation(timestep.observation, f"{self.domain}/{self.task}", batched=False)
     return timestep._replace(observation=obs.astype(np.float32))
 
