@@ -22,6 +22,8 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("dataset", "bsuite"): ("rbve.commands.dataset_bsuite", "generate one bsuite dataset (appendix C.1)"),
     ("dataset", "bsuite-grid"): ("rbve.commands.dataset_bsuite_grid", "generate the whole bsuite grid, resumable"),
     ("dataset", "atari"): ("rbve.commands.dataset_atari", "play ALE and write an RLDS dataset of the RLU schema"),
+    ("dataset", "control"): ("rbve.commands.dataset_control",
+                           "play dm-control and write a dataset of the rlu_control_suite schema"),
     ("experiment", "bsuite"): ("rbve.studies.bsuite_study", "the paper's bsuite study (appendix D.1)"),
     ("experiment", "analysis"): ("rbve.studies.analyses", "the paper's analyses (appendix A, figs 6, 8, 11, 12)"),
     ("experiment", "memory-coverage"): ("rbve.studies.memory_coverage",
