@@ -6,6 +6,8 @@
                (`rlu_atari.load_rlu_atari` / `rlu_atari.stream_rlu_atari`)
   'sequences'  any RLDS dataset as whole-episode sequences for recurrent agents (`sequences.load_sequences`
                / `sequences.sequence_iterator`; e.g. the memory testbed's datasets)
+  'rlu_control' RL Unplugged control suite (`rlu_control_suite/<domain>_<task>`) and datasets of its schema
+               (`rbve dataset control`): float actions (`rlu_control.load_rlu_control` / `.stream_rlu_control`)
   'rlu_dmlab'  RL Unplugged DeepMind Lab (`rlu_dmlab_<level>/<dataset>`) as sequences
                (`rlu_dmlab.load_rlu_dmlab` / `rlu_dmlab.rlu_dmlab_iterator`)
 
@@ -34,9 +36,11 @@ _KWARGS: dict[str, tuple[str, ...]] = {
     "rlu_atari": COMMON_KWARGS + ("run", "variant", "checkpoints", "return_bin"),
     "sequences": SEQUENCE_KWARGS + ("fraction", "seed", "pad_to"),
     "rlu_dmlab": SEQUENCE_KWARGS + ("previous_inputs", "max_episodes", "seed"),
+    "rlu_control": COMMON_KWARGS,
 }
 LOADERS: tuple[str, ...] = tuple(_KWARGS)
-BATCHES: dict[str, str] = {"rlds": "transitions", "rlu_atari": "transitions", "sequences": "sequences",
+BATCHES: dict[str, str] = {"rlds": "transitions", "rlu_atari": "transitions", "rlu_control": "transitions",
+                           "sequences": "sequences",
                            "rlu_dmlab": "sequences"}
 
 
@@ -102,8 +106,15 @@ def _rlu_dmlab() -> Loader:
   return Loader(rlu_dmlab.load_rlu_dmlab, stream, spec)
 
 
+def _rlu_control() -> Loader:
+  from rbve.datasets import rlu_control
+
+  return Loader(rlu_control.load_rlu_control, rlu_control.stream_rlu_control, rlu_control.observation_spec)
+
+
 _FACTORIES: dict[str, Callable[[], Loader]] = {"rlds": _rlds, "rlu_atari": _rlu_atari,
-                                               "sequences": _sequences, "rlu_dmlab": _rlu_dmlab}
+                                               "sequences": _sequences, "rlu_dmlab": _rlu_dmlab,
+                                               "rlu_control": _rlu_control}
 
 
 def kwargs_of(name: str) -> tuple[str, ...]:

@@ -167,3 +167,13 @@ def test_rbve_dataset_control_writes_what_the_loader_and_stats_read(prepared, tm
       assert np.float32(ts.reward) == t.reward[i]
     np.testing.assert_array_equal(ts.observation, t.next_observation[rows[-1]])
   assert np.abs(t.action).max() <= 1.0 and len(np.unique(t.action)) > 70
+
+
+def test_registered_as_loader_rlu_control(prepared):
+  from rbve.datasets import loaders
+
+  _, builder = prepared
+  read = loaders.get("rlu_control")
+  assert loaders.batches_of("rlu_control") == "transitions" and "subsample" in loaders.kwargs_of("rlu_control")
+  assert len(read.load(builder.data_dir, n_step=2)) == sum(LENGTHS) - len(LENGTHS)
+  assert read.spec(builder.data_dir) == ((5,), np.dtype(np.float32))
