@@ -12,7 +12,11 @@
 
 The bsuite analyses run like the bsuite study (same runs, launchers and resume:
 DIR/<analysis>/runs.csv holds one row per run) and aggregate over seeds into
-DIR/<analysis>/<analysis>.csv (mean and standard error per point) with the figure beside it.
+DIR/<analysis>/<analysis>.csv (mean and standard error per point) with the figure beside it, and
+into DIR/<analysis>/<analysis>_aggregates.{md,csv}, _improvement.csv, _profile.{csv,png}: IQM,
+median, mean, optimality gap of the bsuite-normalised scores per method (and fraction or
+coefficient) with stratified bootstrap intervals over runs, P(X > Y) for pairs, performance
+profiles (docs/statistics.md).
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from rbve.launch import ray_sweep
 from rbve.experiments import sweeps
 from rbve.experiments.sweeps import RunSpec
 from rbve.studies import figures
+from rbve.studies import statistics
 from rbve.studies import tables
 from rbve.agents import appendix_a
 from rbve.agents.networks import AgentNetworks, NetworkOutput
@@ -147,6 +152,16 @@ def _series(points: Sequence[dict[str, Any]], x: str, metric: str, by: str = "me
   return out
 
 
+def write_aggregates(rows: Sequence[dict[str, Any]], out_dir: Path, analysis: str,
+                     group_keys: Sequence[str] = (), pairs: Sequence[tuple[str, str]] = ()
+                     ) -> dict[str, Path]:
+  """<analysis>_aggregates.* of the bsuite-normalised scores, a group per method and `group_keys`
+  value (labels 'QRr load_fraction=0.1'); P(X > Y) for `pairs` of group labels."""
+  groups = statistics.grouped_bsuite_scores(rows, group_keys)
+  return statistics.write_report(out_dir, groups, gamma=1.0, pairs=pairs,
+                                 prefix=f"{analysis}_aggregates", score_label="bsuite-normalised score")
+
+
 def summarise_fraction(rows: Sequence[dict[str, Any]], out_dir: Path) -> tuple[Path, Path]:
   points = tables.aggregate(rows, ("method", "load_fraction"), ("overestimation_error", "score"))
   csv_path = tables.write_csv(out_dir / "fraction.csv", points)
@@ -156,6 +171,10 @@ def summarise_fraction(rows: Sequence[dict[str, Any]], out_dir: Path) -> tuple[P
        ("score (episode return)", _series(points, "load_fraction", "score"))],
       xlabel="share of the dataset's episodes", logx=True,
       title="Over-estimation and score against dataset size (cf. figure 6)")
+  fractions = sorted({float(r["load_fraction"]) for r in rows})
+  write_aggregates(rows, out_dir, "fraction", ("load_fraction",),
+                   [(f"{m} load_fraction={f:g}", f"DDQN load_fraction={f:g}")
+                    for f in fractions for m in ("QRr", "B", "QR")])
   return csv_path, fig
 
 
@@ -170,6 +189,9 @@ def summarise_ranking(rows: Sequence[dict[str, Any]], out_dir: Path) -> tuple[Pa
        ("score (episode return)", _series(points, "coefficient", "score"))],
       xlabel="ranking coefficient", symlogx=0.005,
       title="Effect of the ranking regulariser (cf. figures 11 and 12)")
+  grid = sorted({(str(r["method"]), float(r["coefficient"])) for r in rows})
+  write_aggregates(rows, out_dir, "ranking", ("coefficient",),
+                   [(f"{m} coefficient={c:g}", f"{m} coefficient=0") for m, c in grid if c != 0])
   return csv_path, fig
 
 
@@ -177,7 +199,9 @@ def summarise_coverage(rows: Sequence[dict[str, Any]], out_dir: Path) -> tuple[P
   points = tables.aggregate(rows, ("method", "task", "epsilon"), ("score", "overestimation_error"))
   csv_path = tables.write_csv(out_dir / "coverage.csv", points)
   figs = figures.score_vs_epsilon(rows, out_dir, method_order=COVERAGE_METHODS, prefix="coverage")
-  return csv_path, figs
+  report = write_aggregates(rows, out_dir, "coverage", (), [("BR", "BC"), ("B", "BC"), ("BR", "DDQN"),
+                                                            ("B", "DDQN")])
+  return csv_path, figs + ([report["profile_png"]] if report else [])
 
 
 # ------------------------------------------------------------------------------------------------
@@ -355,6 +379,8 @@ def run(args: argparse.Namespace) -> int:
   csv_path, fig = summarise(rows, out)
   figs = ", ".join(str(f) for f in (fig if isinstance(fig, list) else [fig]))
   print(Path(csv_path).read_text())
+  if (out / f"{args.analysis}_aggregates.md").exists():
+    print((out / f"{args.analysis}_aggregates.md").read_text())
   print(f"{res.ran} runs ran, {res.skipped} already finished, {len(res.failures)} failed; "
         f"{res.wall_time_s:.0f} s. CSV {csv_path}, figure(s) {figs}")
   for rid, err in res.failures:

@@ -33,7 +33,13 @@ Outputs under OUT:
   tables/selected.{md,csv}       the same table over the games run
   tables_normalized/...          the offline / online tables with normalised per-game scores
   summary.json                   per agent: median normalised score over the games run, its [25, 75]
-                                 bootstrap interval (games and runs resampled), per-game means
+                                 bootstrap interval (games and runs resampled), per-game means, and
+                                 `aggregates` (below)
+  tables/aggregates.{md,csv}     per agent IQM, median, mean and optimality gap (gamma 100) of the
+                                 normalised scores with stratified bootstrap 95% intervals over runs
+                                 (runs resampled within each game), aggregates_improvement.csv
+                                 (P(X > Y), statistics.DEFAULT_PAIRS), aggregates_profile.{csv,png}
+                                 (performance profile); see docs/statistics.md
 A rerun with the same settings skips finished runs (row in runs.csv or result.json marker) and resumes
 an interrupted one from its newest checkpoint (run_experiment restores it). The run id digests every
 setting that changes a result, so other settings never reuse a run directory.
@@ -63,6 +69,7 @@ from rbve.datasets import rlu_atari
 from rbve import environments
 from rbve.experiments.config import ExperimentConfig
 from rbve.studies import atari_scores
+from rbve.studies import statistics
 from rbve.experiments import run as run_lib
 from rbve.launch import local
 from rbve.overrides import parse_overrides
@@ -384,15 +391,20 @@ def write_outputs(out: Path, specs: Sequence[AtariRun], *, reps: int = 2000) -> 
     paths[f"selected_{ext}"] = path
   paths.update({f"normalized_{k}": v for k, v in atari_scores.write_tables(
       scores, out / "tables_normalized", normalized=True, reps=reps).items()})
+  normalized_by_agent = {a: atari_scores.normalized_scores(per_game) for a, per_game in scores.items()}
+  paths.update(statistics.write_report(out / "tables", normalized_by_agent, gamma=100.0, reps=reps,
+                                       score_label="normalised score"))
   summary: dict[str, Any] = {}
   for agent, per_game in scores.items():
-    normalized = atari_scores.normalized_scores(per_game)
+    normalized = normalized_by_agent[agent]
     med, lo, hi = atari_scores.median_with_interval(normalized, reps=reps)
     summary[agent] = {
         "games": len(per_game), "runs": sum(len(v) for v in per_game.values()),
         "median_normalized": med, "interval_25_75": [lo, hi],
         "per_game_normalized": {g: float(v.mean()) for g, v in normalized.items()},
         "per_game_raw": {g: float(sum(v) / len(v)) for g, v in per_game.items()},
+        "aggregates": {k: dataclasses.asdict(e) for k, e in statistics.aggregate_intervals(
+            normalized, gamma=100.0, reps=reps).items()},
     }
   path = out / "summary.json"
   rbve_io.atomic_write(path, json.dumps(summary, indent=1, sort_keys=True))
@@ -563,6 +575,8 @@ def run(args: argparse.Namespace) -> int:
       lo, hi = s["interval_25_75"]
       print(f"{agent}: median normalised score {s['median_normalized']:.1f} [{lo:.1f}, {hi:.1f}] "
             f"over {s['games']} games ({s['runs']} runs)")
+  if "aggregates_md" in res.outputs:
+    print("\n" + res.outputs["aggregates_md"].read_text())
   print(f"{res.ran} runs ran, {res.skipped} already finished, {len(res.failures)} failed; "
         f"{res.wall_time_s:.0f} s. CSV {res.csv_path}")
   for rid, err in res.failures:

@@ -11,8 +11,12 @@
    `score_window` share of training;
 3. outputs under DIR: runs.csv (one row per run: config, seed, score, wall time, metrics), table.md
    (method x (task, epsilon), mean ± standard error over seeds of the best setting per method),
-   figures/score_vs_epsilon_<task>.png, sweep.json (the preset and arguments). A rerun skips the
-   runs already finished.
+   figures/score_vs_epsilon_<task>.png, sweep.json (the preset and arguments), and beside the table
+   aggregates.{md,csv} (IQM, median, mean, optimality gap of the bsuite-normalised scores with
+   stratified bootstrap 95% intervals over seeds x (task, epsilon) runs, per method),
+   aggregates_improvement.csv (P(X > Y) for rbve.studies.statistics.DEFAULT_PAIRS),
+   aggregates_profile.csv and figures/aggregates_profile.png (docs/statistics.md). A rerun skips
+   the runs already finished.
 """
 
 from __future__ import annotations
@@ -38,6 +42,7 @@ from rbve.launch import evaluator
 from rbve.experiments.run import run_experiment
 from rbve.launch import local
 from rbve.studies import figures
+from rbve.studies import statistics
 from rbve.studies import tables
 
 LAUNCHERS = ("local", "ray", "processes")
@@ -227,6 +232,10 @@ def write_outputs(out: Path, *, select: str = "cell", method_order: Sequence[str
   tables.write_table(csv_path, table_path, select=select, method_order=method_order)
   figs = figures.score_vs_epsilon(rows, out / "figures", select=select, method_order=method_order,
                                   prefix=prefix)
+  report = statistics.write_report(
+      out, statistics.bsuite_scores(rows, select=select, method_order=method_order), gamma=1.0,
+      score_label="bsuite-normalised score", figure_dir=out / "figures")
+  figs += [report["profile_png"]] if report else []
   return table_path, figs
 
 
@@ -338,6 +347,8 @@ def run(args: argparse.Namespace) -> int:
                   select=args.select, run_progress=args.run_progress, vmap_seeds=args.vmap_seeds)
   if res.table_path is not None:
     print(res.table_path.read_text())
+    if (out / "aggregates.md").exists():
+      print((out / "aggregates.md").read_text())
   print(f"{res.ran} runs ran, {res.skipped} already finished, {len(res.failures)} failed; "
         f"{res.wall_time_s:.0f} s. CSV {res.csv_path}, table {res.table_path}, "
         f"figures {', '.join(str(p) for p in res.figures)}")

@@ -215,3 +215,79 @@ def test_grouped_bsuite_scores_label_groups():
   assert sorted(out) == ["BRr learning_rate=0.0001", "BRr learning_rate=0.0003",
                          "DDQN learning_rate=0.0001", "DDQN learning_rate=0.0003"]
   np.testing.assert_allclose(out["BRr learning_rate=0.0003"]["catch eps=0"], [0.0, 0.0])
+
+
+# ------------------------------------------------------------------------------------------------
+# The studies' reports (tiny synthetic runs.csv files).
+
+
+def _write_csv(path, rows):
+  import csv
+  header = list(dict.fromkeys(k for r in rows for k in r))
+  with open(path, "w", newline="") as f:
+    w = csv.DictWriter(f, header)
+    w.writeheader()
+    w.writerows(rows)
+
+
+def test_bsuite_study_writes_aggregates_beside_the_table(tmp_path):
+  from rbve.studies import bsuite_study
+  _write_csv(tmp_path / "runs.csv", _bsuite_rows())
+  table, figs = bsuite_study.write_outputs(tmp_path)
+  assert table.exists() and tmp_path / "figures" / "aggregates_profile.png" in figs
+  rows = {r["method"]: r for r in _csv_rows(tmp_path / "aggregates.csv")}
+  # BRr's normalised runs 0.5, 0.75 (catch) and 0.5, 0.7 (cartpole): IQM mean(0.5, 0.7) = 0.6,
+  # mean of task means (0.625 + 0.6) / 2, optimality gap 1 - 0.6125.
+  assert float(rows["BRr"]["IQM"]) == pytest.approx(0.6)
+  assert float(rows["BRr"]["mean"]) == pytest.approx(0.6125)
+  assert float(rows["BRr"]["optimality_gap"]) == pytest.approx(0.3875)
+  assert (rows["BRr"]["tasks"], rows["BRr"]["runs"]) == ("2", "4")
+  # P(BRr > DDQN): catch 0.5, 0.75 vs 0, 0.5 -> 3.5 / 4; cartpole 0.5, 0.7 vs 0.4, 0.4 -> 1.
+  (pair,) = _csv_rows(tmp_path / "aggregates_improvement.csv")
+  assert (pair["X"], pair["Y"], float(pair["P(X>Y)"])) == ("BRr", "DDQN", 0.9375)
+  assert "| BRr | DDQN | 2 |" in (tmp_path / "aggregates.md").read_text()
+
+
+def _csv_rows(path):
+  import csv
+  with open(path, newline="") as f:
+    return list(csv.DictReader(f))
+
+
+def test_atari_table_reports_aggregates_of_normalised_scores(tmp_path):
+  import json
+  from rbve.studies import atari_scores, atari_table
+  raw = {("BRr", "Pong"): (10., 15.), ("BRr", "Breakout"): (50., 80.), ("DDQN", "Pong"): (-5., 0.),
+         ("DDQN", "Breakout"): (30., 20.)}
+  specs, rows = [], []
+  for (agent, game), scores in raw.items():
+    for run, score in enumerate(scores, start=1):
+      spec = atari_table.AtariRun(game=game, agent=agent, run=run, num_steps=4, eval_episodes=1,
+                                  max_eval_frames=100)
+      specs.append(spec)
+      rows.append({"run_id": spec.run_id, "agent": agent, "game": game, "run": run,
+                   "raw_score": score})
+  _write_csv(tmp_path / "runs.csv", rows)
+  paths = atari_table.write_outputs(tmp_path, specs, reps=200)
+  assert paths["aggregates_md"] == tmp_path / "tables" / "aggregates.md"
+  assert paths["profile_png"].stat().st_size > 1000
+  normalized = {g: atari_scores.normalized_score(g, np.array(raw[("BRr", g)])) for g in ("Pong", "Breakout")}
+  summary = json.loads((tmp_path / "summary.json").read_text())
+  iqm = summary["BRr"]["aggregates"]["IQM"]
+  assert iqm["value"] == pytest.approx(st.iqm(normalized))
+  assert iqm["low"] <= iqm["value"] <= iqm["high"]
+  assert summary["BRr"]["aggregates"]["optimality_gap"]["value"] == pytest.approx(
+      st.optimality_gap(normalized, gamma=100.))
+  (pair,) = _csv_rows(tmp_path / "tables" / "aggregates_improvement.csv")
+  assert (pair["X"], pair["Y"], float(pair["P(X>Y)"])) == ("BRr", "DDQN", 1.0)
+
+
+def test_coverage_analysis_reports_aggregates_and_pairs(tmp_path):
+  from rbve.studies import analyses
+  rows = [dict(r, method={"BRr": "BR", "DDQN": "BC"}[r["method"]]) for r in _bsuite_rows()
+          if r["learning_rate"] == "0.0001"]
+  _, figs = analyses.summarise_coverage(rows, tmp_path)
+  assert tmp_path / "coverage_aggregates_profile.png" in figs
+  (pair,) = _csv_rows(tmp_path / "coverage_aggregates_improvement.csv")
+  # BR's runs 0.5, 0.75 | 0.5, 0.7 against BC's 0, 0.5 | 0.2, 0.3: 3.5 / 4 and 1.
+  assert (pair["X"], pair["Y"], float(pair["P(X>Y)"])) == ("BR", "BC", 0.9375)
