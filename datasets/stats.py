@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from rbve.datasets.action_bins import dataset_binning
 from rbve.datasets.rlds_reader import read_episodes
 from rbve.datasets.transforms import episode_returns
 
@@ -47,6 +48,7 @@ def dataset_stats(source: str | os.PathLike, *, data_dir: str | os.PathLike | No
       "terminal_episodes": terminal,
       "truncated_episodes": int(episodes.num_episodes - terminal),
       "return": distribution,
+      "action_binning": dataset_binning(source, data_dir=data_dir, split=split),  # float actions only
       "metadata": episodes.metadata,
   }
 
@@ -65,6 +67,12 @@ def format_stats(stats: dict[str, Any]) -> str:
       f"std {r['std']:.4g}",
       f"return quantiles: {quantiles}",
   ]
+  binning = stats.get("action_binning")
+  if binning:
+    lines.append(f"float actions [{binning['action_size']}], bounds from {binning['bounds_from']}; binning error "
+                 f"|a - nearest bin| per K bins per dimension:")
+    for k, e in binning["bins"].items():
+      lines.append(f"  K={k}: mean {e['mean_abs']:.4g}  rms {e['rms']:.4g}  max {e['max_abs']:.4g}")
   if stats["metadata"]:
     lines.append("metadata:")
     for key in sorted(stats["metadata"]):

@@ -47,8 +47,5 @@ def test_store_flattens_a_vector_dict_observation(tmp_path):
   # position (scalar) first, then velocity's two entries: [100 + t, 2t, 2t + 1]
   np.testing.assert_array_equal(t.observation, [[100, 0, 1], [101, 2, 3], [102, 4, 5]])
   np.testing.assert_array_equal(t.next_observation[-1], [103, 6, 7])
-  assert stats_transitions(path) == 3
-
-
-def stats_transitions(path):
-  return dataset_stats(str(path))["transitions"]
+  stats = dataset_stats(str(path))
+  assert stats["transitions"] == 3 and stats["action_binning"] is None  # discrete actions: no binning

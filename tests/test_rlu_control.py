@@ -177,3 +177,21 @@ def test_registered_as_loader_rlu_control(prepared):
   assert loaders.batches_of("rlu_control") == "transitions" and "subsample" in loaders.kwargs_of("rlu_control")
   assert len(read.load(builder.data_dir, n_step=2)) == sum(LENGTHS) - len(LENGTHS)
   assert read.spec(builder.data_dir) == ((5,), np.dtype(np.float32))
+
+
+def test_stats_reports_the_binning_error_of_float_actions(prepared):
+  from rbve.datasets.stats import dataset_stats, format_stats
+
+  _, builder = prepared
+  stats = dataset_stats(builder.data_dir)
+  binning = stats["action_binning"]
+  actions = np.concatenate([ep["steps"]["action"][:-1] for ep in EPISODES])[:, 0].astype(np.float64)
+  assert binning["action_size"] == 1 and stats["transitions"] == len(actions)
+  if binning["bounds_from"] != "the actions' own range":  # cartpole_swingup's spec: [-1, 1]
+    assert binning["minimum"] == [-1.0] and binning["maximum"] == [1.0]
+  lo, hi = binning["minimum"][0], binning["maximum"][0]
+  grid = np.linspace(lo, hi, 5)
+  err = np.abs(actions[:, None] - grid[None]).min(axis=1)
+  assert binning["bins"]["5"]["max_abs"] == pytest.approx(err.max(), abs=1e-6)
+  assert binning["bins"]["5"]["mean_abs"] == pytest.approx(err.mean(), abs=1e-6)
+  assert "K=5: mean" in format_stats(stats)
