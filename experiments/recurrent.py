@@ -42,6 +42,22 @@ def default_network(spec: Any, config: AgentConfig) -> dict[str, Any]:
   return {"kind": kind, "kwargs": kwargs, "value_rescaling": True, "burn_in": 0}
 
 
+def configure(config: AgentConfig, spec: Any,
+              overrides: Mapping[str, Any]) -> tuple[AgentConfig, dict[str, Any] | None]:
+  """(agent config, the record's "network" entry) of a sequence run on observations `spec`.
+
+  Where AgentConfig names recurrent cores itself (its `recurrent` property), the core follows the
+  observations unless `overrides` set `network` ('r2d2' on images, 'mlp_lstm' on vectors) and the
+  agent is built from the config alone (entry None); otherwise default_network gives the entry.
+  """
+  if hasattr(config, "recurrent"):
+    kind = "r2d2" if len(tuple(spec.observation_shape)) == 3 else "mlp_lstm"
+    if "network" not in overrides and config.network != kind:
+      config = config.replace(network=kind)
+    return config, None
+  return config, default_network(spec, config)
+
+
 class RecurrentPolicy(NamedTuple):
   """The acting side of a recurrent agent: its networks and exploration epsilon."""
 

@@ -214,8 +214,8 @@ def evaluation_row(actor: Any, policy_params: Any, step: int, *, seed: int, epis
                    envs: int, has_values: bool = True) -> dict[str, Any]:
   """Evaluation `step` of a run seeded `seed`: `episodes` episodes seeded by evaluation_seed(seed,
   step), `envs` in lockstep. In-process evaluation and the separate evaluator both call this."""
-  result = actor.run_episodes(policy_params, episodes, seed=evaluation_seed(seed, step),
-                              num_envs=envs)
+  lockstep = {} if int(envs) == 1 else {"num_envs": int(envs)}  # actors without lockstep play 1
+  result = actor.run_episodes(policy_params, episodes, seed=evaluation_seed(seed, step), **lockstep)
   row = {"step": int(step), **result.summary()}
   if not has_values:  # BC's policy reports logits, not action values: no value errors
     row.update(overestimation_error=float("nan"), value_error=float("nan"),
@@ -324,7 +324,9 @@ def run_experiment(
         f"the dataset was recorded in")
   spec = spec._replace(num_actions=env_spec.num_actions)
 
-  network = recurrent.default_network(spec, agent) if batches == "sequences" else None
+  network = None
+  if batches == "sequences":
+    agent, network = recurrent.configure(agent, spec, config.agent_overrides)
   made = restore_lib.program(agent, spec, k, network=network)
   learner = made.learner
   env_key = (task_key(config.task, config.task_kwargs) if config.environment_factory is None
