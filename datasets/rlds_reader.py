@@ -367,7 +367,9 @@ def validate_episodes(episodes: Episodes, required: Sequence[str] = REQUIRED_STE
                          f"its final step; expected is_terminal only on the is_last step. Fix: split the "
                          f"episode there")
   mid = np.ones(len(is_last), bool)
-  mid[last] = False  # the final step's reward/discount are padding
+  mid[last] = False  # the final step's action/reward/discount are padding
+  _check_observations(episodes, starts)
+  _check_actions(episodes, mid, starts)
   for field, lo, hi in (("reward", None, None), ("discount", 0.0, 1.0)):
     if field not in episodes.steps:
       continue
@@ -382,6 +384,39 @@ def validate_episodes(episodes: Episodes, required: Sequence[str] = REQUIRED_STE
       expected = "a finite value" if lo is None else f"a value in [{lo}, {hi}]"
       raise DatasetError(f"{episodes.describe(e)}: {field} at step {i - starts[e]} is {values[i]}; expected "
                          f"{expected} ({idx.size} bad step(s) in all). Fix: clean or drop those episodes")
+
+
+def _check_observations(episodes: Episodes, starts: np.ndarray) -> None:
+  """Float observations must be finite on every step (the final observation included)."""
+  obs = episodes.steps.get("observation")
+  if obs is None or not isinstance(obs, np.ndarray) or obs.dtype.kind != "f":
+    return
+  bad = ~np.isfinite(obs.reshape(len(obs), -1)).all(axis=1)
+  if bad.any():
+    i = int(np.flatnonzero(bad)[0])
+    e = int(np.searchsorted(episodes.offsets, i, side="right") - 1)
+    raise DatasetError(f"{episodes.describe(e)}: observation at step {i - starts[e]} holds "
+                       f"{'NaN' if np.isnan(obs[i]).any() else 'inf'}; expected finite values "
+                       f"({int(bad.sum())} bad step(s) in all). Fix: clean or drop those episodes")
+
+
+def _check_actions(episodes: Episodes, mid: np.ndarray, starts: np.ndarray) -> None:
+  """Actions taken (final-step padding aside) must index the action set: 0 <= a < num_actions, the
+  upper bound when the dataset's metadata gives num_actions."""
+  action = episodes.steps.get("action")
+  if action is None or not isinstance(action, np.ndarray) or action.dtype.kind not in "iu":
+    return
+  n = episodes.metadata.get("num_actions")
+  bad = mid & (action < 0)
+  if n is not None:
+    bad |= mid & (action >= int(n))
+  if bad.any():
+    i = int(np.flatnonzero(bad)[0])
+    e = int(np.searchsorted(episodes.offsets, i, side="right") - 1)
+    allowed = f"0..{int(n) - 1} (num_actions={int(n)} in the dataset's metadata)" if n is not None else ">= 0"
+    raise DatasetError(f"{episodes.describe(e)}: action at step {i - starts[e]} is {int(action[i])}; "
+                       f"expected an action in {allowed} ({int(bad.sum())} bad step(s) in all). Fix: "
+                       f"clean or drop those episodes, or correct num_actions in the metadata")
 
 
 def _more(bad: np.ndarray) -> str:

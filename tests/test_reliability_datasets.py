@@ -248,3 +248,30 @@ def test_stream_stops_at_a_corrupt_shard_and_resumes_exactly_once_replaced(tmp_p
     if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
       x, y = jax.random.key_data(x), jax.random.key_data(y)
     assert np.asarray(x).tobytes() == np.asarray(y).tobytes()
+
+
+# ------------------------------------------------------------------------------- bad values in a record
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_non_finite_observation_names_episode_and_step(tmp_path, bad):
+  episodes = helpers_rlds.random_episodes(4, seed=5, min_len=4, max_len=6)
+  episodes[2]["steps"]["observation"][3, 1] = bad
+  ds = helpers_rlds.write_episodes(tmp_path / "ds", episodes)
+  with pytest.raises(DatasetError, match=r"episode 2 \(\d+ steps\): observation at step 3 holds "
+                     + ("NaN" if np.isnan(bad) else "inf")):
+    read_episodes(ds)
+  with pytest.raises(DatasetError, match="observation at step 3"):
+    next(streaming_iterator(ds, 4, shuffle_buffer=8, repeat=False))
+  assert "observation at step 3" in verify_dataset(ds).bad_shards[0].problem
+
+
+@pytest.mark.parametrize("action, metadata, allowed", [(-1, {}, ">= 0"),
+                                                       (3, {"num_actions": 3}, r"0\.\.2 \(num_actions=3")])
+def test_action_outside_the_action_set_names_episode_and_step(tmp_path, action, metadata, allowed):
+  episodes = helpers_rlds.random_episodes(4, seed=6, min_len=4, max_len=6)
+  episodes[1]["steps"]["action"][2] = action
+  ds = helpers_rlds.write_episodes(tmp_path / "ds", episodes, metadata=metadata)
+  with pytest.raises(DatasetError, match=rf"episode 1 \(\d+ steps\): action at step 2 is {action}; expected "
+                     rf"an action in {allowed}"):
+    read_episodes(ds)
