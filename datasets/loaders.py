@@ -10,6 +10,8 @@
                (`rbve dataset control`): float actions (`rlu_control.load_rlu_control` / `.stream_rlu_control`)
   'rlu_dmlab'  RL Unplugged DeepMind Lab (`rlu_dmlab_<level>/<dataset>`) as sequences
                (`rlu_dmlab.load_rlu_dmlab` / `rlu_dmlab.rlu_dmlab_iterator`)
+  'minari'     Minari datasets (an id in the local Minari store or a path), discrete actions, in memory
+               (`minari_loader.load_minari`)
 
 `BATCHES[name]` says what a loader's store holds: 'transitions' (TransitionStore) or 'sequences'
 (SequenceStore, for the recurrent agents).
@@ -37,9 +39,11 @@ _KWARGS: dict[str, tuple[str, ...]] = {
     "sequences": SEQUENCE_KWARGS + ("fraction", "seed", "pad_to"),
     "rlu_dmlab": SEQUENCE_KWARGS + ("previous_inputs", "max_episodes", "seed"),
     "rlu_control": COMMON_KWARGS,
+    "minari": COMMON_KWARGS,
 }
 LOADERS: tuple[str, ...] = tuple(_KWARGS)
 BATCHES: dict[str, str] = {"rlds": "transitions", "rlu_atari": "transitions", "rlu_control": "transitions",
+                           "minari": "transitions",
                            "sequences": "sequences",
                            "rlu_dmlab": "sequences"}
 
@@ -112,9 +116,15 @@ def _rlu_control() -> Loader:
   return Loader(rlu_control.load_rlu_control, rlu_control.stream_rlu_control, rlu_control.observation_spec)
 
 
+def _minari() -> Loader:
+  from rbve.datasets import minari_loader
+
+  return Loader(minari_loader.load_minari, minari_loader.stream_minari, minari_loader.observation_spec)
+
+
 _FACTORIES: dict[str, Callable[[], Loader]] = {"rlds": _rlds, "rlu_atari": _rlu_atari,
                                                "sequences": _sequences, "rlu_dmlab": _rlu_dmlab,
-                                               "rlu_control": _rlu_control}
+                                               "rlu_control": _rlu_control, "minari": _minari}
 
 
 def kwargs_of(name: str) -> tuple[str, ...]:

@@ -1,0 +1,108 @@
+"""The 'minari' loader on datasets written here by Minari's own DataCollector (gymnasium CartPole-v1)."""
+
+import json
+
+import numpy as np
+import pytest
+
+minari = pytest.importorskip("minari")
+gym = pytest.importorskip("gymnasium")
+
+from rbve.datasets import loaders, minari_loader  # noqa: E402
+from rbve.errors import DatasetError  # noqa: E402
+
+DATASET_ID = "cartpole/random-v0"
+MAX_STEPS = 20  # random CartPole episodes often last longer: those end by truncation
+
+
+@pytest.fixture(scope="module")
+def store_root(tmp_path_factory):
+  root = tmp_path_factory.mktemp("minari")
+  with pytest.MonkeyPatch.context() as mp:
+    mp.setenv("MINARI_DATASETS_PATH", str(root))  # before the collector is made
+    env = minari.DataCollector(gym.make("CartPole-v1", max_episode_steps=MAX_STEPS))
+    env.action_space.seed(0)
+    for episode in range(8):
+      env.reset(seed=episode)
+      done = False
+      while not done:
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        done = terminated or truncated
+    env.create_dataset(dataset_id=DATASET_ID, algorithm_name="random", eval_env="CartPole-v1")
+    env.close()
+    pendulum = minari.DataCollector(gym.make("Pendulum-v1", max_episode_steps=5))
+    pendulum.reset(seed=0)
+    for _ in range(5):
+      pendulum.step(pendulum.action_space.sample())
+    pendulum.create_dataset(dataset_id="pendulum/random-v0", algorithm_name="random")
+  return root
+
+
+@pytest.fixture()
+def in_store(store_root, monkeypatch):
+  monkeypatch.setenv("MINARI_DATASETS_PATH", str(store_root))
+  return store_root
+
+
+def _episodes(root):
+  dataset = minari.MinariDataset(str(root / DATASET_ID / "data"))
+  return list(dataset.iterate_episodes())
+
+
+def test_transitions_follow_minari_episodes_with_terminal_and_truncated_ends(in_store):
+  store = minari_loader.load_minari(DATASET_ID, discount=0.9)
+  eps = _episodes(in_store)
+  ends = {bool(e.terminations[-1]) for e in eps}
+  assert ends == {True, False}  # both kinds of episode end are present
+  assert len(store) == sum(len(e.actions) for e in eps) and store.num_actions == 2
+  t = store.materialize()
+  start = 0
+  for i, e in enumerate(eps):
+    n = len(e.actions)
+    sl = slice(start, start + n)
+    np.testing.assert_array_equal(t.observation[sl], e.observations[:-1])
+    np.testing.assert_array_equal(t.next_observation[sl], e.observations[1:])
+    np.testing.assert_array_equal(t.action[sl], e.actions)
+    np.testing.assert_array_equal(t.reward[sl], e.rewards.astype(np.float32))
+    np.testing.assert_allclose(t.episode_return[sl], e.rewards.sum())
+    # gamma = 0.9 inside, 0 into a terminal state; a truncated end keeps 0.9 and has no next action.
+    expected = np.full(n, 0.9, np.float32)
+    if e.terminations[-1]:
+      expected[-1] = 0.0
+    np.testing.assert_array_equal(t.discount[sl], expected)
+    np.testing.assert_array_equal(t.next_action[sl][:-1], e.actions[1:])
+    assert bool(t.next_action_valid[start + n - 1]) == (not e.truncations[-1] or bool(e.terminations[-1]))
+    # Return-to-go: r_t + 0.9 G_{t+1}, ending at the last reward.
+    g = np.zeros(n + 1)
+    for k in reversed(range(n)):
+      g[k] = e.rewards[k] + 0.9 * g[k + 1]
+    np.testing.assert_allclose(t.return_to_go[sl], g[:-1], rtol=1e-5)
+    start += n
+  spec = json.loads(store.metadata["eval_env_spec"])
+  assert spec["id"] == "CartPole-v1" and minari_loader.eval_env_spec(store)["id"] == "CartPole-v1"
+  assert store.metadata["minari_dataset_id"] == DATASET_ID
+
+
+def test_a_path_reads_the_same_data_and_the_registered_loader_works(in_store):
+  by_id = minari_loader.load_minari(DATASET_ID).materialize()
+  for path in (in_store / DATASET_ID, in_store / DATASET_ID / "data"):
+    by_path = minari_loader.load_minari(path).materialize()
+    np.testing.assert_array_equal(by_path.observation, by_id.observation)
+    np.testing.assert_array_equal(by_path.action, by_id.action)
+  loader = loaders.get("minari")
+  assert loaders.batches_of("minari") == "transitions"
+  store = loader.load(DATASET_ID, n_step=3, frame_stack=2)
+  assert store.observation_spec == loader.spec(DATASET_ID, frame_stack=2)
+  assert store.observation_spec.shape == (8,)
+  half = loader.load(DATASET_ID, fraction=0.5, seed=1)
+  assert len(set(half.episode_ids.tolist())) == 4
+  assert half.episode_ids.tolist() == loader.load(DATASET_ID, fraction=0.5, seed=1).episode_ids.tolist()
+
+
+def test_bad_input_gets_clear_errors(in_store, tmp_path):
+  with pytest.raises(DatasetError, match="no such path and no dataset with this id.*cartpole/random-v0"):
+    minari_loader.load_minari("cartpole/missing-v0")
+  with pytest.raises(DatasetError, match="not a Minari dataset"):
+    minari_loader.load_minari(tmp_path)
+  with pytest.raises(DatasetError, match="not discrete"):
+    minari_loader.load_minari("pendulum/random-v0")
