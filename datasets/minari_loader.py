@@ -185,3 +185,26 @@ def eval_env_spec(store: TransitionStore) -> dict[str, Any] | None:
   """The gymnasium EnvSpec (as a dict) Minari recorded for evaluation, else its env_spec, else None."""
   text = store.metadata.get("eval_env_spec") or store.metadata.get("env_spec")
   return json.loads(text) if isinstance(text, str) else None
+
+
+def evaluation_task(source: str | os.PathLike, data_dir: str | os.PathLike | None = None) -> str:
+  """'gym/<id>': the evaluation task of a Minari dataset, from the eval_env_spec (else env_spec) it
+  records (rbve.environments.gymnasium_env plays it)."""
+  if data_dir is not None:
+    os.environ["MINARI_DATASETS_PATH"] = str(data_dir)
+  meta = dict(open_dataset(source).storage.metadata)
+  for key in ("eval_env_spec", "env_spec"):
+    text = meta.get(key)
+    if isinstance(text, str):
+      env_id = json.loads(text).get("id")
+      if env_id:
+        return f"gym/{env_id}"
+  raise DatasetError(f"{source}: the dataset records no environment (eval_env_spec / env_spec); expected "
+                     f"one to evaluate in. Fix: pass --task gym/<id> (or another task) explicitly")
+
+
+def dataset_path(source: str | os.PathLike, data_dir: str | os.PathLike | None = None) -> str:
+  """The data/ directory of a Minari dataset given by id (looked up in the local store) or by path."""
+  if data_dir is not None:
+    os.environ["MINARI_DATASETS_PATH"] = str(data_dir)
+  return str(open_dataset(source).spec.data_path)

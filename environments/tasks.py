@@ -10,6 +10,8 @@
                                          (rbve.environments.memory_envs; option num_bits)
   'dmlab/<level>'                        DeepMind Lab through rbve.environments.dmlab_env (needs
                                          deepmind_lab: `unavailable(task)` says so when it is missing)
+  'gym/<id>' (e.g. 'gym/CartPole-v1')    a gymnasium environment with discrete actions
+                                         (rbve.environments.gymnasium_env; kwargs to gymnasium.make)
 
 `environment_factory(task)` returns a callable seed -> dm_env.Environment, which is what the
 evaluator actor takes so that every evaluation builds a freshly seeded environment.
@@ -28,6 +30,7 @@ from rbve.errors import ConfigError
 from rbve.environments import atari_envs
 from rbve.environments import control_envs
 from rbve.environments import dmlab_env
+from rbve.environments import gymnasium_env
 from rbve.environments import memory_envs
 
 ATARI_PREFIX = "atari/"
@@ -62,6 +65,9 @@ def environment_factory(task: str, **kwargs: Any) -> EnvironmentFactory:
   if task.startswith(DMLAB_PREFIX):
     level = task[len(DMLAB_PREFIX):]
     return lambda seed: dmlab_env.DMLabEnvironment(level, seed=seed, **kwargs)
+  if task.startswith(gymnasium_env.GYM_PREFIX):
+    env_id = task[len(gymnasium_env.GYM_PREFIX):]
+    return lambda seed: gymnasium_env.make_environment(env_id, seed=seed, **kwargs)
   tasks = bsuite_tasks()
   if task not in tasks:
     raise ConfigError(f"unknown task {task!r}: expected a bsuite task ({', '.join(tasks)}), "

@@ -106,3 +106,44 @@ def test_bad_input_gets_clear_errors(in_store, tmp_path):
     minari_loader.load_minari(tmp_path)
   with pytest.raises(DatasetError, match="not discrete"):
     minari_loader.load_minari("pendulum/random-v0")
+
+
+def test_gym_task_is_a_dm_env_with_terminal_and_time_limit_ends():
+  from rbve import environments
+
+  env = environments.make_environment("gym/CartPole-v1", seed=3, max_episode_steps=5)
+  first = env.reset()
+  assert first.first() and first.observation.dtype == np.float32
+  assert env.action_spec().num_values == 2 and env.observation_spec().shape == (4,)
+  steps = [env.step(1) for _ in range(5)]
+  # Five steps pushing right keep the pole up; the time limit then ends the episode: a truncation.
+  assert [s.last() for s in steps] == [False] * 4 + [True] and steps[-1].discount == 1.0
+  assert env.step(0).first()  # the step after a last one resets
+  again = environments.make_environment("gym/CartPole-v1", seed=3, max_episode_steps=5)
+  np.testing.assert_array_equal(again.reset().observation, first.observation)  # seeded
+  long = environments.make_environment("gym/CartPole-v1", seed=0)
+  long.reset()
+  ts = long.step(0)
+  while not ts.last():
+    ts = long.step(0)
+  assert ts.discount == 0.0  # always left: the pole falls, a terminal end
+
+
+def test_train_command_evaluates_in_the_environment_the_dataset_records(in_store, tmp_path):
+  import argparse
+  from rbve import cli
+  from rbve.commands import train as train_cli
+
+  parser = argparse.ArgumentParser()
+  train_cli.add_arguments(parser)
+  config = train_cli.config_from_args(parser.parse_args(
+      ["--agent", "DDQN", "--loader", "minari", "--dataset", DATASET_ID, "--task", "dataset"]))
+  assert config.task == "gym/CartPole-v1" and config.loader == "minari"
+  assert config.dataset == str(in_store / DATASET_ID / "data")  # the id resolved in the local store
+  assert minari_loader.evaluation_task(in_store / DATASET_ID) == "gym/CartPole-v1"
+  workdir = tmp_path / "run"
+  assert cli.main(["train", "--agent", "DDQN", "--loader", "minari", "--dataset", DATASET_ID,
+                   "--task", "dataset", "--steps", "8", "--eval-every", "8", "--eval-episodes", "1",
+                   "--workdir", str(workdir), "--no-progress", "--no-tensorboard"]) == 0
+  summary = json.loads((workdir / "experiment.json").read_text())
+  assert summary["task"] == "gym/CartPole-v1" and summary["final_score"] >= 1.0

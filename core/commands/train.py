@@ -23,7 +23,7 @@ from typing import Any
 
 from rbve.errors import ConfigError
 from rbve.overrides import parse_overrides
-from rbve.datasets import loaders, rlu_atari
+from rbve.datasets import loaders, minari_loader, rlu_atari
 from rbve.experiments.config import ExperimentConfig
 from rbve.datasets import bsuite_generation
 from rbve.datasets import memory_generation
@@ -52,7 +52,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                            "dataset of --task, generated on first use")
   parser.add_argument("--task", default="catch",
                       help="evaluation environment: catch, cartpole, mountain_car, atari/<Game>, "
-                           "memory/<L> or dmlab/<level>")
+                           "memory/<L>, dmlab/<level>, gym/<id>, or 'dataset' (--loader minari: the "
+                           "environment the Minari dataset records)")
   parser.add_argument("--steps", type=int, default=20_000, help="learner updates (default 20000)")
   parser.add_argument("--eval-every", type=int, default=2_000, help="updates between evaluations")
   parser.add_argument("--eval-episodes", type=int, default=20, help="episodes per evaluation")
@@ -125,6 +126,13 @@ def config_from_args(args: argparse.Namespace):
                           f"{field}={overrides[field]} disagree; give one")
       overrides[field] = value
   loader = args.loader or default_loader(args.task)
+  if args.task == "dataset":
+    if loader != "minari":
+      raise ConfigError("--task dataset takes the evaluation environment from a Minari dataset's "
+                        "metadata: use it with --loader minari, or name the task")
+    args.task = minari_loader.evaluation_task(args.dataset, args.data_dir)
+  if loader == "minari" and args.dataset not in (None, "", DEFAULT_DATASET):
+    args.dataset = minari_loader.dataset_path(args.dataset, args.data_dir)  # an id becomes its path
   load_kwargs: dict[str, Any] = {}
   if args.max_episodes is not None:
     load_kwargs["max_episodes"] = args.max_episodes
