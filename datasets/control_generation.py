@@ -26,7 +26,7 @@ from __future__ import annotations
 import os
 import time
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -122,7 +122,9 @@ def generate_control_dataset(domain: str, task: str, episodes: int, out: str | o
                              policy: str | Policy = "random", policy_name: str | None = None,
                              epsilon: float = 0.0, gaussian_std: float = 0.0, seed: int = 0,
                              episode_steps: int = control_envs.EPISODE_STEPS, overwrite: bool = False,
-                             progress: bool = False) -> Path:
+                             progress: bool = False, policies: Callable[[int], Policy] | None = None,
+                             keep: Sequence[int] | None = None,
+                             extra_metadata: Mapping[str, Any] | None = None) -> Path:
   """Plays `episodes` episodes of `domain`/`task` and writes them at `out` (rlu_control_suite schema).
 
   Args:
@@ -131,13 +133,22 @@ def generate_control_dataset(domain: str, task: str, episodes: int, out: str | o
     epsilon, gaussian_std: the action noise of the module docstring.
     seed: of the environment (control_envs), the random policy and the noise (independent streams).
     episode_steps: the episode length (the protocol's 1000 unless a test shortens it).
+    policies: episode index -> the policy of that episode (e.g. a checkpoint per block of episodes),
+      in place of `policy`.
+    keep: the indices of the episodes written (all when None); the others are played all the same, so
+      the environment and noise streams are those of the whole run. Written episodes keep their index
+      as episode_id.
+    extra_metadata: more JSON fields for rbve_metadata.json.
   """
   if int(episodes) != episodes or episodes < 1:
     raise ConfigError(f"--episodes must be an integer >= 1; found {episodes}")
   epsilon, gaussian_std = check_noise(epsilon, gaussian_std)
   env = control_envs.ControlEnvironment(domain, task, seed=seed, episode_steps=episode_steps)
   spec = env.action_spec()
-  if isinstance(policy, str):
+  if policies is not None:
+    name = policy_name or "per episode"
+    act = None
+  elif isinstance(policy, str):
     if policy != "random":
       raise ConfigError(f"--policy {policy!r}: expected 'random' or a callable observation -> action")
     name = "random"
@@ -147,16 +158,20 @@ def generate_control_dataset(domain: str, task: str, episodes: int, out: str | o
     act = policy
   noise = ActionNoise(spec.minimum, spec.maximum, epsilon=epsilon, gaussian_std=gaussian_std, seed=seed)
   returns: list[float] = []
+  kept = None if keep is None else {int(i) for i in keep}
+  if kept is not None and (not kept or min(kept) < 0 or max(kept) >= episodes):
+    raise ConfigError(f"keep: expected episode indices in [0, {episodes}), at least one; found {sorted(kept)[:5]}")
   started = time.perf_counter()
 
   def episode_stream() -> Iterator[dict[str, Any]]:
     bar = _progress(episodes, progress)
     for e in range(int(episodes)):
-      ep = play_episode(env, act, noise, e, e * episode_steps)
+      ep = play_episode(env, act if policies is None else policies(e), noise, e, e * episode_steps)
       returns.append(float(np.sum(ep["steps"]["reward"][:-1], dtype=np.float64)))
       if bar is not None:
         bar.update(1)
-      yield ep
+      if kept is None or e in kept:
+        yield ep
     if bar is not None:
       bar.close()
 
@@ -172,8 +187,12 @@ def generate_control_dataset(domain: str, task: str, episodes: int, out: str | o
   path = write_rlds(out, episode_stream(), metadata=metadata, name=TFDS_NAME, overwrite=overwrite,
                     **rlu_control_features(sizes, spec.shape[0]))
   meta = read_metadata(path)  # the returns are known once every episode is written
-  meta.update(episode_returns=returns, mean_return=float(np.mean(returns)),
+  meta.update(extra_metadata or {})
+  meta.update(episodes_played=int(episodes), episode_returns=returns, mean_return=float(np.mean(returns)),
               wall_seconds=round(time.perf_counter() - started, 3))
+  if kept is not None:
+    ids = sorted(kept)
+    meta.update(kept_episode_ids=ids, mean_return_kept=float(np.mean([returns[i] for i in ids])))
   atomic_write_json(Path(path) / METADATA_FILE, meta, indent=2, sort_keys=True)
   return Path(path)
 
