@@ -90,23 +90,35 @@ class _Reseedable(dm_env.Environment):
     return self._env.action_spec()
 
 
-class RecurrentActor:
-  """run_episodes(params, num_episodes, *, seed, num_envs=1) -> EvalResult, as EvaluatorActor: the
-  environment of evaluation seed `seed` is factory(seed), the policy's keys derive from `seed`."""
+class ReseedingActor:
+  """run_episodes(params, num_episodes, *, seed, num_envs=1) -> EvalResult, as EvaluatorActor does:
+  the recurrent evaluator `make_actor(environment)` plays environment factory(seed) for evaluation
+  seed `seed` (a fresh environment per evaluation, so a resumed run evaluates as an uninterrupted
+  one), its policy compiled once."""
 
-  def __init__(self, policy: RecurrentPolicy, environment_factory: Callable[[int], Any], *,
-               discount: float):
+  def __init__(self, make_actor: Callable[[dm_env.Environment], Any],
+               environment_factory: Callable[[int], Any]):
     self._environment = _Reseedable(environment_factory)
-    self._evaluator = recurrent_agents.RecurrentEvaluator(
-        policy.networks, self._environment, epsilon=policy.epsilon, discount=discount,
-        value_rescaling=policy.value_rescaling)
+    self._actor = make_actor(self._environment)
 
   def run_episodes(self, params: Any, num_episodes: int, *, seed: int = 0, num_envs: int = 1) -> Any:
     if int(num_envs) != 1:
       raise ConfigError(f"recurrent agents evaluate one environment at a time; found eval_envs="
                         f"{num_envs} (use 1)")
     self._environment.reseed(seed)
-    return self._evaluator.run_episodes(params, num_episodes, seed=seed)
+    return self._actor.run_episodes(params, num_episodes, seed=seed)
+
+
+def is_recurrent(builder: Any) -> bool:
+  """Whether `builder` builds a recurrent agent (this module's builder, or rbve.agents' for a config
+  with a recurrent core)."""
+  return isinstance(builder, RecurrentBuilder) or bool(getattr(builder.config, "recurrent", False))
+
+
+def evaluation_actor(builder: Any, policy: Any, environment_factory: Callable[[int], Any]) -> Any:
+  """The ReseedingActor of a recurrent agent's evaluation policy."""
+  return ReseedingActor(lambda environment: builder.make_actor(policy, environment),
+                        environment_factory)
 
 
 class RecurrentBuilder:
@@ -149,12 +161,13 @@ class RecurrentBuilder:
                 (self._config.evaluation_epsilon if evaluation else 0.0))
     return RecurrentPolicy(networks, eps, bool(self._network["value_rescaling"]))
 
-  def make_actor(self, policy: RecurrentPolicy, environment: Any, *, discount: float | None = None,
-                 seed: int = 0) -> RecurrentActor:
-    del seed  # each evaluation passes its own
-    factory = environment if callable(environment) else (lambda s: environment)
-    return RecurrentActor(policy, factory,
-                          discount=self._config.discount if discount is None else discount)
+  def make_actor(self, policy: RecurrentPolicy, environment: dm_env.Environment, *,
+                 discount: float | None = None, seed: int = 0) -> Any:
+    """A RecurrentEvaluator playing `policy` in `environment` (see ReseedingActor for fresh
+    environments per evaluation)."""
+    return recurrent_agents.RecurrentEvaluator(
+        policy.networks, environment, epsilon=policy.epsilon, value_rescaling=policy.value_rescaling,
+        discount=self._config.discount if discount is None else discount, seed=seed)
 
 
 class _Stacked:

@@ -45,7 +45,6 @@ import numpy as np
 
 # rbve.agents before anything that loads TensorFlow (rlax -> distrax -> tfp breaks otherwise).
 from rbve.agents import builders
-from rbve.agents.actors import EvaluatorActor
 from rbve.agents.config import AGENTS, agent_config, atari_config
 from rbve.agents.learning import default_updates_per_call
 from rbve import environments
@@ -199,7 +198,10 @@ def evaluation_actor(builder: Any, policy: Any, env_key: Any, env_factory: Any) 
   if key in _ACTORS and _ACTORS[key][0] is policy:
     _ACTORS.move_to_end(key)
     return _ACTORS[key][1]
-  actor = builder.make_actor(policy, env_factory)
+  if recurrent.is_recurrent(builder):
+    actor = recurrent.evaluation_actor(builder, policy, env_factory)
+  else:
+    actor = builder.make_actor(policy, env_factory)
   _ACTORS[key] = (policy, actor)
   while len(_ACTORS) > _MAX_ACTORS:
     _ACTORS.popitem(last=False)
@@ -334,7 +336,6 @@ def run_experiment(
   actor = None
   if env_factory is not None:
     actor = evaluation_actor(made.builder, made.policy, env_key, env_factory)
-    assert isinstance(actor, (EvaluatorActor, recurrent.RecurrentActor))
   else:
     print(f"rbve: {config.agent} on {config.task}: evaluation skipped ({skipped}); the run trains, "
           f"checkpoints and logs as usual", flush=True)
