@@ -195,3 +195,18 @@ def test_stats_reports_the_binning_error_of_float_actions(prepared):
   assert binning["bins"]["5"]["max_abs"] == pytest.approx(err.max(), abs=1e-6)
   assert binning["bins"]["5"]["mean_abs"] == pytest.approx(err.mean(), abs=1e-6)
   assert "K=5: mean" in format_stats(stats)
+
+
+def test_stream_resumes_where_it_stopped(prepared, tmp_path):
+  _, builder = prepared
+  make = lambda: RC.stream_rlu_control(builder.data_dir, 3, shuffle_buffer=6, seed=4)
+  stream = make()
+  for _ in range(3):
+    next(stream)
+  stream.save_state(tmp_path / "s")
+  after = [next(stream) for _ in range(4)]
+  resumed = make()
+  resumed.restore_state(tmp_path / "s")
+  for a, b in zip(after, (next(resumed) for _ in range(4))):
+    np.testing.assert_array_equal(_bits(a.action), _bits(b.action))
+    np.testing.assert_array_equal(a.observation, b.observation)
