@@ -522,7 +522,7 @@ def read_failure(sources: Sequence[OpenedSource], error: Exception, *, after: in
     order = shards[start:] + shards[:start]
   else:
     order = shards
-  for shard in order:
+  for shard in _probe_order(order):
     count, problem = probe_shard(shard)
     if problem is None:
       continue
@@ -549,6 +549,20 @@ def read_failure(sources: Sequence[OpenedSource], error: Exception, *, after: in
       f"{opened.name}: reading failed with {found}; every shard reads back whole now, so the fault was "
       f"transient (a remote or network read) or in decoding a record. Fix: retry; if it recurs, "
       f"{verify_hint(opened)}")
+
+
+def _probe_order(shards: list[Shard]) -> list[Shard]:
+  """`shards` with the missing ones first (a cheap look at every file before any is read whole)."""
+  tf = tf_module()
+
+  def missing(shard: Shard) -> bool:
+    try:
+      return not tf.io.gfile.exists(shard.path)
+    except (tf.errors.OpError, OSError):
+      return True
+
+  gone = [s for s in shards if missing(s)]
+  return gone + [s for s in shards if s not in gone]
 
 
 def _message_line(e: Exception) -> str:
