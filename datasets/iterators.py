@@ -11,6 +11,7 @@ import functools
 import json
 import os
 import re
+import zipfile
 from pathlib import Path
 from typing import Any, NamedTuple, Sequence
 
@@ -21,7 +22,7 @@ from rbve.datasets.rlds_reader import (Episodes, check_features, episode_dataset
                                        read_failure, select_episodes, tf_module, validate_episodes)
 from rbve.datasets.store import ObservationSpec, TransitionStore, canonical_dtype, stack_frames, stacked_shape
 from rbve.types import Transitions, transition_dtypes
-from rbve.errors import ConfigError, DatasetError, RbveError
+from rbve.errors import CheckpointError, ConfigError, DatasetError, RbveError
 
 
 class DeviceStore(NamedTuple):
@@ -317,9 +318,15 @@ class ShuffleBufferIterator:
       raise ConfigError(f"{directory}: saved with shuffle buffer {state['capacity']} and batch "
                         f"{state['batch_size']}, this stream has {self._capacity} and {self._batch}: "
                         "resume with the same settings")
-    tf.train.Checkpoint(iterator=self._tf_iterator).read(str(directory / "tf_data")).assert_consumed()
-    with np.load(directory / "buffer.npz", allow_pickle=False) as data:
-      saved = {k: data[k] for k in data.files}
+    try:
+      tf.train.Checkpoint(iterator=self._tf_iterator).read(str(directory / "tf_data")).assert_consumed()
+      with np.load(directory / "buffer.npz", allow_pickle=False) as data:
+        saved = {k: data[k] for k in data.files}
+    except (tf.errors.OpError, OSError, ValueError, AssertionError, zipfile.BadZipFile) as e:
+      raise CheckpointError(f"{directory}: the stream's saved position cannot be read "
+                            f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}). Fix: "
+                            "delete this checkpoint (the run resumes from the one before) or start the "
+                            "run in a new workdir") from e
     buffer = {k.split("/", 1)[1]: v for k, v in saved.items() if k.startswith("buffer/")}
     pending = {k.split("/", 1)[1]: v for k, v in saved.items() if k.startswith("pending/")}
     self._buffer = None
@@ -471,6 +478,9 @@ def stream_parts(parts: Sequence[StreamPart], batch_size: int, *, shuffle_buffer
                          selection=part.selection, shuffle_files=files_shuffled, seed=seed + i, parallel=2)
     if part.id_offset:
       ds = ds.map(lambda ep, o=int(part.id_offset): dict(ep, _index=ep["_index"] + o))
+    if hasattr(part.opened.step_features["observation"], "keys"):  # one vector, as the store flattens it
+      ds = ds.map(functools.partial(_flat_observation, keys=sorted(part.opened.step_features["observation"]
+                                                                   .keys()), dtype=dtype))
     streams.append(ds)
     weights.append(size / sum(sizes))
   ds = streams[0] if len(streams) == 1 else tf.data.Dataset.sample_from_datasets(
@@ -492,4 +502,24 @@ def stream_spec(opened, frame_stack: int) -> ObservationSpec:
 
 def _observation_feature(opened) -> tuple[tuple[int, ...], np.dtype]:
   feature = opened.step_features["observation"]
+  if hasattr(feature, "keys"):  # a dict of scalars and vectors: their concatenation in sorted key order
+    size, dtypes = 0, []
+    for key in sorted(feature.keys()):
+      shape = getattr(feature[key], "shape", None)
+      if hasattr(feature[key], "keys") or len(shape) > 1:
+        raise DatasetError(f"{opened.name}: observation entry {key!r} is not a scalar or a vector (shape "
+                           f"{shape}); a dict observation streams as one vector only then. Fix: read image "
+                           f"dicts with the rlu_dmlab or sequences loader")
+      size += int(np.prod(shape))
+      dtypes.append(np.dtype(feature[key].np_dtype))
+    return (size,), np.result_type(*dtypes)
   return tuple(feature.shape), np.dtype(feature.np_dtype)
+
+
+def _flat_observation(ep, *, keys, dtype):
+  """An episode's observation dict as one [L, D] tensor (rbve.environments.observation_keys' order)."""
+  tf = tf_module()
+  steps = dict(ep["steps"])
+  obs, length = steps["observation"], tf.shape(steps["reward"])[0]
+  steps["observation"] = tf.concat([tf.reshape(tf.cast(obs[k], dtype), [length, -1]) for k in keys], axis=1)
+  return dict(ep, steps=steps)

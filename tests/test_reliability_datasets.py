@@ -275,3 +275,17 @@ def test_action_outside_the_action_set_names_episode_and_step(tmp_path, action, 
   with pytest.raises(DatasetError, match=rf"episode 1 \(\d+ steps\): action at step 2 is {action}; expected "
                      rf"an action in {allowed}"):
     read_episodes(ds)
+
+
+def test_damaged_stream_position_is_a_checkpoint_error(sound, tmp_path):
+  from rbve.errors import CheckpointError
+
+  stream = streaming_iterator(sound, 4, shuffle_buffer=8, seed=0)
+  next(stream)
+  stream.save_state(tmp_path / "pos")
+  for name in ("buffer.npz", "tf_data.index"):
+    saved = tmp_path / f"pos_{name}"
+    shutil.copytree(tmp_path / "pos", saved)
+    (saved / name).write_bytes(b"\x00 not what was written")
+    with pytest.raises(CheckpointError, match="the stream's saved position cannot be read"):
+      streaming_iterator(sound, 4, shuffle_buffer=8, seed=0).restore_state(saved)
