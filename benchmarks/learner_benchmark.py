@@ -39,7 +39,8 @@ def synthetic_store(size: int, obs_dim: int, num_actions: int, seed: int = 0) ->
       discount=np.where(rng.random(size) < 0.05, 0.0, 0.99).astype(f32),
       next_action=rng.integers(0, num_actions, size).astype(np.int32),
       return_to_go=(5 * rng.normal(size=size)).astype(f32),
-      episode_return=rng.normal(size=size).astype(f32))
+      episode_return=rng.normal(size=size).astype(f32),
+      next_action_valid=np.ones(size, bool))
   return jax.device_put(store)
 
 
@@ -145,6 +146,8 @@ def main() -> None:
     print(f'{name:6s} {k:5d} {ups["one"]:10.0f} {ups["many"]:10.0f} '
           f'{ups["many"] / ups["one"]:7.2f} '
           f'{ups["seq"]:10.0f} {ups["vmap"]:10.0f} {ups["vmap"] / ups["seq"]:9.2f}', flush=True)
+    # One machine-readable line per agent (benchmarks/compare_revisions.py reads these).
+    print('result ' + ' '.join(f'{name}/{key}={value:.1f}' for key, value in ups.items()), flush=True)
   k_ratio = [u['many'] / u['one'] for _, u in rows]
   v_ratio = [u['vmap'] / u['seq'] for _, u in rows]
   print(f'min K/one = {min(k_ratio):.2f} (aim >= 1.8); min vmap/seq = {min(v_ratio):.2f} '
