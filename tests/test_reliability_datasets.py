@@ -71,7 +71,12 @@ def unreadable(ds: Path, shard: int) -> None:
     pytest.skip("running as a user who reads any file (root): permission faults cannot be made")
 
 
+def bad_info(ds: Path, shard: int) -> None:
+  (ds / "dataset_info.json").write_text("{not json")
+
+
 FAULTS = {"truncated": truncate, "corrupt": corrupt, "missing": remove, "permission": unreadable}
+CLI_FAULTS = dict(FAULTS, info=bad_info)
 # the record of the shard that is the first that cannot be read (the message names its episode)
 FIRST_BAD = {"truncated": 2, "corrupt": 1, "missing": None, "permission": None}
 
@@ -79,8 +84,13 @@ FIRST_BAD = {"truncated": 2, "corrupt": 1, "missing": None, "permission": None}
 def damaged(sound: Path, tmp_path: Path, fault: str, shard: int = 1) -> Path:
   ds = tmp_path / f"ds_{fault}"
   shutil.copytree(sound, ds)
-  FAULTS[fault](ds, shard)
+  CLI_FAULTS[fault](ds, shard)
   return ds
+
+
+def named_file(fault: str, shard: int) -> str:
+  """What the one-line error must name: the shard, or the metadata file."""
+  return "dataset_info.json" if fault == "info" else SHARD.format(shard)
 
 
 def assert_names_shard(error: DatasetError, ds: Path, shard: int, fault: str) -> None:
@@ -161,21 +171,23 @@ def _cli(argv, capsys) -> tuple[int, str]:
   return code, "\n".join(lines) + ("" if "Traceback" not in err else "\nTraceback")
 
 
-@pytest.mark.parametrize("fault", ["truncated", "corrupt", "missing"])
+@pytest.mark.parametrize("fault", ["truncated", "corrupt", "missing", "info"])
 def test_cli_dataset_stats_prints_one_line(sound, tmp_path, capsys, fault):
   ds = damaged(sound, tmp_path, fault)
   code, err = _cli(["dataset", "stats", str(ds)], capsys)
-  assert code == 2 and err.count("\n") == 0 and err.startswith("rbve: error: ") and SHARD.format(1) in err
+  assert code == 2 and err.count("\n") == 0 and err.startswith("rbve: error: ") and named_file(fault, 1) in err
 
 
-@pytest.mark.parametrize("streaming", [False, True])
-def test_cli_train_prints_one_line(sound, tmp_path, capsys, streaming):
-  ds = damaged(sound, tmp_path, "corrupt", shard=2)
+@pytest.mark.parametrize("streaming, fault", [(False, "corrupt"), (True, "corrupt"), (False, "truncated"),
+                                              (True, "truncated"), (False, "missing"), (True, "missing"),
+                                              (False, "info"), (True, "info")])
+def test_cli_train_prints_one_line(sound, tmp_path, capsys, streaming, fault):
+  ds = damaged(sound, tmp_path, fault, shard=2)
   argv = ["train", "--agent", "DDQN", "--dataset", str(ds), "--steps", "20", "--eval-every", "10",
           "--eval-episodes", "1", "--workdir", str(tmp_path / "run")] + (["--streaming"] if streaming else [])
   code, err = _cli(argv, capsys)
   lines = [line for line in err.splitlines() if line.startswith("rbve: error")]
-  assert code == 2 and "Traceback" not in err and len(lines) == 1 and SHARD.format(2) in lines[0], err
+  assert code == 2 and "Traceback" not in err and len(lines) == 1 and named_file(fault, 2) in lines[0], err
 
 
 # --------------------------------------------------------------------------------------------- verify
@@ -289,3 +301,33 @@ def test_damaged_stream_position_is_a_checkpoint_error(sound, tmp_path):
     (saved / name).write_bytes(b"\x00 not what was written")
     with pytest.raises(CheckpointError, match="the stream's saved position cannot be read"):
       streaming_iterator(sound, 4, shuffle_buffer=8, seed=0).restore_state(saved)
+
+
+class _ReadRun:
+  """A sweep run that reads a dataset (as every run of the experiment commands does first)."""
+
+  def __init__(self, path: str):
+    self.path = path
+
+  def __call__(self, spec, run_dir):
+    return {"score": float(read_episodes(self.path).num_episodes), "final_return": 0.0}
+
+
+def test_experiment_sweeps_report_the_shard_per_run_and_go_on(sound, tmp_path):
+  """The launcher of the experiment commands (`rbve experiment ...`): a run that meets a bad shard is one
+  failure line naming the shard (the command then exits 1); the other runs finish."""
+  from rbve.experiments import sweeps
+  from rbve.launch import local
+
+  ds = damaged(sound, tmp_path, "corrupt", shard=0)
+  preset = sweeps.REDUCED.replace(num_steps=10, epsilons=(0.0,), seeds=(0,))
+  specs = sweeps.make_runs(preset, tasks=["catch"], methods=("DDQN", "BR"))
+
+  class Mixed:
+    def __call__(self, spec, run_dir):
+      return _ReadRun(str(ds if spec.method == "BR" else sound))(spec, run_dir)
+
+  res = local.run_sweep(specs, Mixed(), tmp_path / "out", progress=False)
+  assert [r["method"] for r in res.rows] == ["DDQN"]
+  (rid, text), = res.failures
+  assert "BR" in rid and text.startswith("DatasetError: ") and SHARD.format(0) in text and "\n" not in text
