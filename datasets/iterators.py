@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import json
+import mmap
 import os
 import re
 import zipfile
@@ -352,8 +353,10 @@ def _holds_read_error(directory: Path) -> bool:
   or 'status_msg' (map and batch).
   """
   for f in directory.glob("tf_data*"):
-    with open(f, "rb") as fh:
-      if _ERROR_KEYS.search(fh.read()):
+    if f.stat().st_size == 0:
+      continue
+    with open(f, "rb") as fh, mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as data:
+      if _ERROR_KEYS.search(data):
         return True
   return False
 
@@ -480,7 +483,7 @@ def stream_parts(parts: Sequence[StreamPart], batch_size: int, *, shuffle_buffer
       ds = ds.map(lambda ep, o=int(part.id_offset): dict(ep, _index=ep["_index"] + o))
     if hasattr(part.opened.step_features["observation"], "keys"):  # one vector, as the store flattens it
       ds = ds.map(functools.partial(_flat_observation, keys=sorted(part.opened.step_features["observation"]
-                                                                   .keys()), dtype=dtype))
+                                                                   .keys()), size=shape[0], dtype=dtype))
     streams.append(ds)
     weights.append(size / sum(sizes))
   ds = streams[0] if len(streams) == 1 else tf.data.Dataset.sample_from_datasets(
@@ -516,10 +519,11 @@ def _observation_feature(opened) -> tuple[tuple[int, ...], np.dtype]:
   return tuple(feature.shape), np.dtype(feature.np_dtype)
 
 
-def _flat_observation(ep, *, keys, dtype):
+def _flat_observation(ep, *, keys, size, dtype):
   """An episode's observation dict as one [L, D] tensor (rbve.environments.observation_keys' order)."""
   tf = tf_module()
   steps = dict(ep["steps"])
   obs, length = steps["observation"], tf.shape(steps["reward"])[0]
-  steps["observation"] = tf.concat([tf.reshape(tf.cast(obs[k], dtype), [length, -1]) for k in keys], axis=1)
+  flat = tf.concat([tf.reshape(tf.cast(obs[k], dtype), [length, -1]) for k in keys], axis=1)
+  steps["observation"] = tf.reshape(flat, [length, size])  # a static width: ragged_batch keeps it dense
   return dict(ep, steps=steps)

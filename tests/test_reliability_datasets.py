@@ -331,3 +331,18 @@ def test_experiment_sweeps_report_the_shard_per_run_and_go_on(sound, tmp_path):
   assert [r["method"] for r in res.rows] == ["DDQN"]
   (rid, text), = res.failures
   assert "BR" in rid and text.startswith("DatasetError: ") and SHARD.format(0) in text and "\n" not in text
+
+
+def test_a_stream_does_not_save_a_position_past_a_buffered_read_error(sound, tmp_path):
+  """tf.data reads ahead: once its buffers hold the corrupt record's error, save_state raises the shard's
+  DatasetError instead of writing a position that would replay the error after the shard is replaced."""
+  import time
+
+  ds = damaged(sound, tmp_path, "corrupt", shard=2)
+  stream = streaming_iterator(ds, 4, shuffle_buffer=4, repeat=False, episodes_per_chunk=1)
+  next(stream)  # episodes of shard 0 in the buffer; read-ahead goes on in the background
+  with pytest.raises(DatasetError) as info:
+    for attempt in range(100):  # until the read-ahead has met the corrupt record (it holds 4+ chunks)
+      stream.save_state(tmp_path / f"pos{attempt}")
+      time.sleep(0.05)
+  assert_names_shard(info.value, ds, 2, "corrupt")
