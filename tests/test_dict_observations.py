@@ -49,3 +49,10 @@ def test_store_flattens_a_vector_dict_observation(tmp_path):
   np.testing.assert_array_equal(t.next_observation[-1], [103, 6, 7])
   stats = dataset_stats(str(path))
   assert stats["transitions"] == 3 and stats["action_binning"] is None  # discrete actions: no binning
+  from rbve.datasets.iterators import stream_spec, streaming_iterator
+  from rbve.datasets.rlds_reader import open_source
+
+  assert stream_spec(open_source(str(path)), 2) == ((6,), np.dtype(np.float32))
+  batches = list(streaming_iterator(str(path), 2, repeat=False, drop_remainder=False, shuffle_buffer=4))
+  streamed = np.concatenate([b.observation for b in batches])
+  np.testing.assert_array_equal(streamed[np.argsort(streamed[:, 0])], t.observation)
