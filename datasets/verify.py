@@ -149,8 +149,6 @@ def _check_records(opened, shard: Shard, required) -> None:
   tf = rlds_reader.tf_module()
   tfds = rlds_reader.tfds_module()
   features = opened.builder.info.features
-  nested = {f for f in opened.step_features.keys() if hasattr(opened.step_features[f], "keys")
-            and not hasattr(opened.step_features[f], "np_dtype")}
   decoders = {"steps": rlds_reader._whole_steps_decoder(tfds)({})}
   ds = tf.data.TFRecordDataset(shard.path).map(
       lambda record: features.deserialize_example(record, decoders=decoders)["steps"])
@@ -166,7 +164,7 @@ def _check_records(opened, shard: Shard, required) -> None:
     except (tf.errors.OpError, OSError) as e:
       raise DatasetError(f"episode {position + len(chunk)} cannot be decoded "
                          f"({rlds_reader._first_line(e)})") from e
-    chunk.append({"steps": {k: v for k, v in steps.items() if k not in nested}})
+    chunk.append({"steps": steps})  # a dict observation stays a dict (validate_episodes checks its entries)
     if len(chunk) == _CHUNK:
       _validate(name, chunk, position, required)
       position += len(chunk)
