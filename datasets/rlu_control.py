@@ -30,6 +30,7 @@ limit (truncated, discount 1), so the final transition bootstraps.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from pathlib import Path
 from typing import Any, Mapping, NamedTuple
@@ -189,8 +190,7 @@ def read_control_episodes(opened, schema: Schema, selection: np.ndarray | None =
 
 
 def _with_float_actions(store: TransitionStore, actions: np.ndarray) -> TransitionStore:
-  import dataclasses
-
+  """The store with actions[position] in place of each step position (docs/decisions/0098)."""
   return dataclasses.replace(store, action=actions[store.action], next_action=actions[store.next_action])
 
 
