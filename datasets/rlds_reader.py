@@ -482,6 +482,8 @@ def probe_shard(shard: Shard) -> tuple[int, str | None]:
 
 def _tf_reason(e: Exception) -> str:
   name = type(e).__name__
+  if name == "DataLossError" and "truncated" in str(e):
+    return "the file is truncated (its last record is cut short)"
   return {"DataLossError": "a record is corrupt", "PermissionDeniedError": "permission denied",
           "NotFoundError": "the file is missing", "OutOfRangeError": "the file ends early (truncated)",
           "UnavailableError": "the storage became unavailable",

@@ -97,6 +97,8 @@ def assert_names_shard(error: DatasetError, ds: Path, shard: int, fault: str) ->
   text = str(error)
   assert str(ds) in text and SHARD.format(shard) in text, text
   assert "fetch that shard again" in text and f"rbve dataset verify {ds}" in text, text
+  if fault == "truncated":
+    assert "the file is truncated" in text, text
   if FIRST_BAD[fault] is not None:
     assert f"episode {4 * shard + FIRST_BAD[fault]} (record {FIRST_BAD[fault]} of the shard)" in text, text
   assert isinstance(error.__cause__, tf_module().errors.OpError), repr(error.__cause__)
