@@ -277,18 +277,14 @@ def locate(path: str | Path) -> tuple[Path, Path | None]:
   path = Path(path)
   if record_path(path).is_file() or (path / CHECKPOINT_SUBDIR).is_dir():
     return path, None
-  if path.name == CHECKPOINT_SUBDIR and record_path(path.parent).is_file():
+  if path.name == CHECKPOINT_SUBDIR:
     return path.parent, None
   if path.name.startswith("ckpt_") and path.parent.name == CHECKPOINT_SUBDIR:
     return path.parent.parent, path
   if not path.exists():
-    raise checkpointing_not_found(f"{path}: no such run directory (pass a run's --workdir, its "
+    raise errors.CheckpointNotFoundError(f"{path}: no such run directory (pass a run's --workdir, its "
                                   f"checkpoints/ directory or one ckpt_<step> directory)")
   return path, None
-
-
-def checkpointing_not_found(message: str) -> Exception:
-  return getattr(errors, "CheckpointNotFoundError", errors.ConfigError)(message)
 
 
 def find_checkpoint(run_dir: Path, step: int | None = None) -> Path:
@@ -297,14 +293,14 @@ def find_checkpoint(run_dir: Path, step: int | None = None) -> Path:
   if step is None:
     found = checkpointing.latest_checkpoint(root)
     if found is None:
-      raise checkpointing_not_found(f"{root}: no complete checkpoint yet; train the run first "
+      raise errors.CheckpointNotFoundError(f"{root}: no complete checkpoint yet; train the run first "
                                     f"(rbve train ... --workdir {run_dir})")
     return found
   path = checkpointing.checkpoint_path(root, step)
   complete = checkpointing.list_checkpoints(root)
   if path not in complete:
     steps = [int(p.name[len("ckpt_"):]) for p in complete]
-    raise checkpointing_not_found(f"{root}: no complete checkpoint at step {step}; found steps "
+    raise errors.CheckpointNotFoundError(f"{root}: no complete checkpoint at step {step}; found steps "
                                   f"{steps}")
   return path
 
