@@ -10,7 +10,7 @@
                (`rbve dataset control`): float actions (`rlu_control.load_rlu_control` / `.stream_rlu_control`)
   'rlu_dmlab'  RL Unplugged DeepMind Lab (`rlu_dmlab_<level>/<dataset>`) as sequences
                (`rlu_dmlab.load_rlu_dmlab` / `rlu_dmlab.rlu_dmlab_iterator`)
-  'minari'     Minari datasets (an id in the local Minari store or a path), discrete actions, in memory
+  'minari'     Minari datasets (an id in the local Minari store or a path), discrete or float actions, in memory
                (`minari_loader.load_minari`)
 
 `BATCHES[name]` says what a loader's store holds: 'transitions' (TransitionStore) or 'sequences'

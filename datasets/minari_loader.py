@@ -12,13 +12,17 @@ becomes the RLDS layout the transforms read (rbve.datasets.rlds_reader.Episodes)
   action 0, reward 0, the last discount repeated, is_last, and is_terminal = terminations[T-1].
 
 An episode that ends by truncation (or neither flag, when collection stopped) is a time-limit end:
-discount 1, not terminal. Actions must be discrete (gymnasium Discrete(n), start 0): num_actions = n.
+discount 1, not terminal. Discrete actions (gymnasium Discrete(n), start 0) give num_actions = n;
+continuous ones (a 1-D Box) are kept bit for bit as float32 [T, A] (action, next_action) with
+num_actions 0, as the 'rlu_control' loader keeps them (the transforms run on step positions, which
+index the float actions afterwards); options hold action_size, action_minimum, action_maximum.
 The store's metadata keeps Minari's dataset id, its env_spec and eval_env_spec (gymnasium JSON) for
 the evaluation environment. Bad input raises DatasetError naming the dataset, episode and fix.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -66,21 +70,24 @@ def open_dataset(source: str | os.PathLike):
   return minari.load_dataset(str(source))
 
 
-def _num_actions(dataset, name: str) -> int:
+def _action_space(dataset, name: str) -> tuple[int, int]:
+  """(num_actions, 0) for Discrete(n), (0, action_size) for a 1-D float Box."""
   space = dataset.action_space
-  n = getattr(space, "n", None)
-  if n is None or type(space).__name__ != "Discrete":
-    raise DatasetError(f"{name}: action space {space} is not discrete; expected gymnasium Discrete(n). "
-                       f"Fix: use a dataset with discrete actions (continuous actions are read by the "
-                       f"continuous-control loaders)")
-  if int(getattr(space, "start", 0)) != 0:
-    raise DatasetError(f"{name}: action space {space} starts at {space.start}; expected Discrete(n) "
-                       f"starting at 0. Fix: shift the actions when collecting")
-  return int(n)
+  kind = type(space).__name__
+  if kind == "Discrete":
+    if int(getattr(space, "start", 0)) != 0:
+      raise DatasetError(f"{name}: action space {space} starts at {space.start}; expected Discrete(n) "
+                         f"starting at 0. Fix: shift the actions when collecting")
+    return int(space.n), 0
+  if kind == "Box" and len(space.shape) == 1 and np.dtype(space.dtype).kind == "f":
+    return 0, int(space.shape[0])
+  raise DatasetError(f"{name}: action space {space}; expected gymnasium Discrete(n) or a 1-D float Box. "
+                     f"Fix: use a dataset with such actions")
 
 
-def _episode(name: str, ep) -> dict[str, Any]:
-  """One Minari EpisodeData in the RLDS layout (see the module docstring)."""
+def _episode(name: str, ep, action_size: int = 0) -> dict[str, Any]:
+  """One Minari EpisodeData in the RLDS layout (see the module docstring); action_size > 0: float
+  actions [T + 1, A] (the final step's padding a row of zeros)."""
   where = f"{name}: episode {int(ep.id)}"
   obs, actions = ep.observations, np.asarray(ep.actions)
   if isinstance(obs, dict):
@@ -99,16 +106,23 @@ def _episode(name: str, ep) -> dict[str, Any]:
   if early.size:
     raise DatasetError(f"{where}: ends (terminated or truncated) at step {int(early[0])} of {t}; expected "
                        f"an end on the last step only. Fix: split the episode there")
-  if actions.ndim != 1 or actions.dtype.kind not in "iu":
+  if action_size:
+    if actions.shape[1:] != (action_size,):
+      raise DatasetError(f"{where}: actions of shape {actions.shape}; expected ({t}, {action_size}). Fix: "
+                         f"recreate the dataset with minari.DataCollector")
+    padded = np.concatenate([actions.astype(np.float32), np.zeros((1, action_size), np.float32)])
+  elif actions.ndim != 1 or actions.dtype.kind not in "iu":
     raise DatasetError(f"{where}: actions of shape {actions.shape}, dtype {actions.dtype}; expected one "
                        f"integer action per step. Fix: use a dataset with discrete actions")
+  else:
+    padded = np.concatenate([actions.astype(np.int64), [0]])
   terminal = bool(term[-1]) if t else False
   discount = np.where(term, 0.0, 1.0).astype(np.float32)
   last = np.arange(t + 1) == t
   return {
       "steps": {
           "observation": obs,
-          "action": np.concatenate([actions.astype(np.int64), [0]]),
+          "action": padded,
           "reward": np.concatenate([rewards.astype(np.float32), [0.0]]).astype(np.float32),
           "discount": np.concatenate([discount, [discount[-1] if t else 1.0]]).astype(np.float32),
           "is_first": np.arange(t + 1) == 0,
@@ -120,25 +134,39 @@ def _episode(name: str, ep) -> dict[str, Any]:
   }
 
 
-def read_minari_episodes(source: str | os.PathLike, *, fraction: float = 1.0, seed: int = 0) -> Episodes:
-  """The (seeded fraction of the) episodes of a Minari dataset as validated `Episodes`."""
+def read_minari_episodes(source: str | os.PathLike, *, fraction: float = 1.0, seed: int = 0
+                         ) -> tuple[Episodes, np.ndarray | None]:
+  """(validated `Episodes` of the (seeded fraction of the) episodes, None) for discrete actions; for
+  continuous ones (Episodes whose action is the step position, the float32 actions [N, A])."""
   dataset = open_dataset(source)
   name = str(getattr(dataset.spec, "dataset_id", None) or source)
-  num_actions = _num_actions(dataset, name)
+  num_actions, action_size = _action_space(dataset, name)
   indices = np.asarray(dataset.episode_indices, np.int64)
   if indices.size == 0:
     raise DatasetError(f"{name}: has no episodes; expected at least one. Fix: collect some episodes")
   selection = select_episodes(len(indices), fraction, seed)
   chosen = indices if selection is None else indices[selection]
-  episodes = [_episode(name, ep) for ep in dataset.iterate_episodes(episode_indices=chosen.tolist())]
-  metadata = {"num_actions": num_actions, "minari_dataset_id": name, "format": "minari"}
+  episodes = [_episode(name, ep, action_size)
+              for ep in dataset.iterate_episodes(episode_indices=chosen.tolist())]
+  metadata: dict[str, Any] = {"minari_dataset_id": name, "format": "minari"}
+  if action_size:
+    space = dataset.action_space
+    metadata.update(action_size=action_size, action_minimum=np.asarray(space.low, np.float64).tolist(),
+                    action_maximum=np.asarray(space.high, np.float64).tolist())
+  else:
+    metadata["num_actions"] = num_actions
   storage_meta = dict(dataset.storage.metadata)
   for key in ("env_spec", "eval_env_spec", "algorithm_name", "minari_version"):
     if storage_meta.get(key) is not None:
       metadata[key] = storage_meta[key]
   out = Episodes.concatenate(name, episodes, episode_ids=chosen.tolist(), metadata=metadata)
+  float_actions = None
+  if action_size:
+    float_actions = out.steps["action"]
+    steps = dict(out.steps, action=np.arange(len(float_actions), dtype=np.int64))
+    out = Episodes(out.source, steps, out.offsets, out.episode_fields, out.episode_ids, out.metadata)
   validate_episodes(out)
-  return out
+  return out, float_actions
 
 
 def load_minari(source: str | os.PathLike, *, discount: float = 0.99, n_step: int = 1, frame_stack: int = 1,
@@ -154,12 +182,20 @@ def load_minari(source: str | os.PathLike, *, discount: float = 0.99, n_step: in
     raise ConfigError(f"loader 'minari': split={split!r}; a Minari dataset has one split, 'train'")
   if data_dir is not None:
     os.environ["MINARI_DATASETS_PATH"] = str(data_dir)
-  episodes = read_minari_episodes(source, fraction=fraction if subsample == "episodes" else 1.0, seed=seed)
-  store = TransitionStore.from_episodes(episodes, discount=discount, n_step=n_step, frame_stack=frame_stack,
-                                        fraction=fraction, subsample=subsample, seed=seed)
+  episodes, float_actions = read_minari_episodes(
+      source, fraction=fraction if subsample == "episodes" else 1.0, seed=seed)
+  store = TransitionStore.from_episodes(
+      episodes, discount=discount, n_step=n_step, frame_stack=frame_stack, fraction=fraction,
+      subsample=subsample, seed=seed, num_actions=0 if float_actions is not None else None)
   if len(store) == 0:
     raise DatasetError(f"{episodes.source}: has no transitions (episodes of one step, or fraction={fraction} "
                        f"kept none); expected at least one. Fix: use a larger dataset or fraction")
+  if float_actions is not None:
+    store = dataclasses.replace(store, action=float_actions[store.action],
+                                next_action=float_actions[store.next_action])
+    store.options.update(action_size=episodes.metadata["action_size"],
+                         action_minimum=episodes.metadata["action_minimum"],
+                         action_maximum=episodes.metadata["action_maximum"])
   return store
 
 

@@ -104,8 +104,24 @@ def test_bad_input_gets_clear_errors(in_store, tmp_path):
     minari_loader.load_minari("cartpole/missing-v0")
   with pytest.raises(DatasetError, match="not a Minari dataset"):
     minari_loader.load_minari(tmp_path)
-  with pytest.raises(DatasetError, match="not discrete"):
-    minari_loader.load_minari("pendulum/random-v0")
+  from types import SimpleNamespace
+  for space in (gym.spaces.MultiDiscrete([2, 3]), gym.spaces.Box(-1, 1, (2, 2)), gym.spaces.Discrete(3, start=1)):
+    with pytest.raises(DatasetError, match="action space"):
+      minari_loader._action_space(SimpleNamespace(action_space=space), "d")
+
+
+def test_continuous_actions_are_kept_bit_for_bit(in_store):
+  store = minari_loader.load_minari("pendulum/random-v0", discount=0.5)
+  (episode,) = list(minari.load_dataset("pendulum/random-v0").iterate_episodes())
+  assert store.num_actions == 0 and store.options["action_size"] == 1
+  assert store.options["action_minimum"] == [-2.0] and store.options["action_maximum"] == [2.0]
+  t = store.materialize()
+  np.testing.assert_array_equal(t.action, episode.actions.astype(np.float32))
+  np.testing.assert_array_equal(t.next_action[:-1], episode.actions[1:].astype(np.float32))
+  np.testing.assert_array_equal(t.observation, episode.observations[:-1])
+  # Five steps, then the time limit: a truncated end keeps its discount and has no next action.
+  np.testing.assert_array_equal(t.discount, np.full(5, 0.5, np.float32))
+  assert t.next_action_valid.tolist() == [True] * 4 + [False]
 
 
 def test_gym_task_is_a_dm_env_with_terminal_and_time_limit_ends():
