@@ -163,3 +163,41 @@ def test_train_command_evaluates_in_the_environment_the_dataset_records(in_store
                    "--workdir", str(workdir), "--no-progress", "--no-tensorboard"]) == 0
   summary = json.loads((workdir / "experiment.json").read_text())
   assert summary["task"] == "gym/CartPole-v1" and summary["final_score"] >= 1.0
+
+
+def _corrupted_copy(root, tmp_path, edit):
+  import shutil
+
+  import h5py
+
+  copy = tmp_path / "copy"
+  shutil.copytree(root / DATASET_ID, copy)
+  with h5py.File(copy / "data" / "main_data.hdf5", "r+") as f:
+    edit(f["episode_1"])
+  return copy
+
+
+def test_bad_data_gets_the_readers_errors(in_store, tmp_path):
+  def nan_observation(group):
+    obs = group["observations"][...]
+    obs[2, 0] = np.nan
+    group["observations"][...] = obs
+
+  with pytest.raises(DatasetError, match=r"episode 1 \(\d+ steps\): observation at step 2 holds NaN"):
+    minari_loader.load_minari(_corrupted_copy(in_store, tmp_path / "a", nan_observation))
+
+  def early_end(group):
+    term = group["terminations"][...]
+    term[1] = True
+    group["terminations"][...] = term
+
+  with pytest.raises(DatasetError, match="episode 1: ends .* at step 1 of"):
+    minari_loader.load_minari(_corrupted_copy(in_store, tmp_path / "b", early_end))
+
+  def bad_action(group):
+    actions = group["actions"][...]
+    actions[0] = 5
+    group["actions"][...] = actions
+
+  with pytest.raises(DatasetError, match="action at step 0 is 5; expected an action in 0..1"):
+    minari_loader.load_minari(_corrupted_copy(in_store, tmp_path / "c", bad_action))
