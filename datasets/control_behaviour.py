@@ -127,11 +127,16 @@ def dataset_name(domain: str, task: str, epsilon: float, seed: int) -> str:
   return f"{control_envs.rlu_config(domain, task)}_eps{epsilon:g}_seed{int(seed)}"
 
 
-def generate_behaviour_datasets(domain: str, task: str, out_dir: str | os.PathLike, *, seed: int = 0,
+def generate_behaviour_datasets(domain: str, task: str, out_dir: str | os.PathLike | None, *, seed: int = 0,
                                 epsilons: Sequence[float] = EPSILONS, settings: BehaviourSettings = REDUCED,
-                                overwrite: bool = False) -> list[Path]:
+                                overwrite: bool = False, outs: Sequence[str | os.PathLike] | None = None
+                                ) -> list[Path]:
   """Trains the behaviour policy once and writes one dataset per epsilon under `out_dir`
-  (`dataset_name(...)` each); returns their paths."""
+  (`dataset_name(...)` each), or at `outs` (one path per epsilon); returns their paths."""
+  if outs is not None and len(outs) != len(epsilons):
+    raise ConfigError(f"outs: expected one path per epsilon ({len(epsilons)}), found {len(outs)}")
+  if outs is None and out_dir is None:
+    raise ConfigError("generate_behaviour_datasets: expected out_dir or outs")
   started = time.perf_counter()
   trained = train_behaviour(domain, task, seed=seed, settings=settings)
   train_seconds = time.perf_counter() - started
@@ -141,7 +146,8 @@ def generate_behaviour_datasets(domain: str, task: str, out_dir: str | os.PathLi
   policies = [trained.policy(c) for c in range(len(trained.checkpoints))]
   d, t = control_envs.split_task(f"{domain}/{task}")
   paths = []
-  for epsilon in epsilons:
+  for i, epsilon in enumerate(epsilons):
+    out = Path(outs[i]) if outs is not None else Path(out_dir) / dataset_name(d, t, epsilon, seed)
     meta = {"behaviour": "online DQN on joint action bins, checkpoints played greedily with noise",
             "bins_per_dimension": settings.bins, "joint_actions": trained.bins.num_actions,
             "training_episodes": settings.training_episodes, "checkpoint_episodes": trained.checkpoint_episodes,
@@ -149,7 +155,7 @@ def generate_behaviour_datasets(domain: str, task: str, out_dir: str | os.PathLi
             "fraction": settings.fraction, "episode_checkpoints": [int(i) // per for i in keep],
             "training_seconds": round(train_seconds, 2), "dqn": online_dqn.config_to_dict(settings.dqn)}
     paths.append(generate_control_dataset(
-        d, t, total, Path(out_dir) / dataset_name(d, t, epsilon, seed), policies=lambda e: policies[e // per],
+        d, t, total, out, policies=lambda e: policies[e // per],
         policy_name="online DQN checkpoints", epsilon=epsilon, seed=seed, episode_steps=settings.episode_steps,
         keep=keep, extra_metadata=meta, overwrite=overwrite))
   return paths

@@ -42,3 +42,17 @@ def test_checkpoints_played_with_noise_and_a_fraction_kept(tmp_path):
   assert set(np.unique(greedy.action).tolist()) <= {-1.0, 0.0, 1.0}
   off_grid = ~np.isin(noisy.action, [-1.0, 0.0, 1.0])
   assert 0.2 < off_grid.mean() < 0.8
+
+
+def test_rbve_dataset_control_policy_dqn(tmp_path, capsys):
+  from rbve import cli
+
+  out = tmp_path / "dqn"
+  assert cli.main(["dataset", "control", "--domain", "cartpole", "--task", "swingup", "--policy", "dqn",
+                   "--episodes", "6", "--checkpoints", "2", "--training-episodes", "2", "--fraction", "0.5",
+                   "--episode-steps", "20", "--epsilon", "0.25", "--seed", "1", "--out", str(out),
+                   "--no-progress"]) == 0
+  meta = read_metadata(out)
+  assert meta["episodes"] == 3 and meta["episodes_played"] == 6 and meta["epsilon"] == 0.25
+  assert meta["policy"] == "online DQN checkpoints" and meta["checkpoint_episodes"] == [1, 2]
+  assert len(load_rlu_control(out)) == 3 * 20
