@@ -21,16 +21,18 @@ and the signed value error mean_t (Q - G) of appendix B.5 (negative: under-estim
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Union
+from typing import Any, Callable, Optional, Union
 
 import dm_env
 import jax
+import jax.numpy as jnp
 import numpy as np
+
+from rbve.agents import sequence_losses
+from rbve.agents.constants import EVALUATION_EPSILON  # noqa: F401 (the one definition)
 
 Policy = Callable[[Any, jax.Array, Any], tuple[Any, Any]]
 EnvironmentFactory = Callable[[int], dm_env.Environment]
-
-EVALUATION_EPSILON = 0.4**8  # Table 4: evaluation epsilon of the greedy policy.
 
 
 @dataclasses.dataclass(frozen=True)
@@ -318,3 +320,86 @@ def random_policy(num_actions: int) -> Policy:
     return action, jax.numpy.float32(np.nan)
 
   return policy
+
+
+# ------------------------------------------------------------------------------------------------
+# Acting and evaluation.
+
+
+def make_recurrent_policy(networks: Any, epsilon: float, value_rescaling: bool = True
+                          ) -> Callable[..., tuple[jax.Array, jax.Array, Any]]:
+  """policy(params, key, observation, prev_action, prev_reward, is_first, state)
+      -> (action int32[], Q(s, action) in return units float32[], next state).
+
+  Greedy w.r.t. the network's outputs with probability 1 - epsilon, uniform otherwise; Q is
+  h^{-1}(output) when the agent was trained with value rescaling (the logit for BC).
+  `policy.initial_state(batch_size)` is the networks' zero state (what RecurrentEvaluator starts
+  every episode from).
+  """
+  num_actions = networks.num_actions
+
+  def policy(params, key, observation, prev_action, prev_reward, is_first, state):
+    q, state = networks.step(params, jnp.asarray(observation)[None], jnp.asarray(prev_action)[None],
+                             jnp.asarray(prev_reward, jnp.float32)[None], jnp.asarray(is_first)[None], state)
+    q = q[0]
+    k_explore, k_action = jax.random.split(key)
+    greedy = jnp.argmax(q).astype(jnp.int32)
+    random_action = jax.random.randint(k_action, (), 0, num_actions, dtype=jnp.int32)
+    action = jnp.where(jax.random.uniform(k_explore) < epsilon, random_action, greedy)
+    value = sequence_losses.inverse_value_rescale(q[action]) if value_rescaling else q[action]
+    return action, value, state
+
+  policy.initial_state = networks.initial_state
+  return policy
+
+
+class RecurrentEvaluator:
+  """Plays a recurrent policy in a dm_env environment (state, previous action and reward carried)."""
+
+  def __init__(self, networks: Any, environment, *, epsilon: float = EVALUATION_EPSILON,
+               discount: float = 0.997, value_rescaling: bool = True, seed: int = 0,
+               policy: Optional[Callable[..., Any]] = None):
+    self._environment = environment
+    self._discount = float(discount)
+    self._seed = int(seed)
+    policy = policy or make_recurrent_policy(networks, epsilon, value_rescaling)
+    self._initial_state = policy.initial_state
+    self._act = jax.jit(policy)
+
+  @classmethod
+  def from_policy(cls, policy: Callable[..., Any], environment, *, discount: float = 0.997,
+                  seed: int = 0) -> 'RecurrentEvaluator':
+    """The evaluator of a policy from make_recurrent_policy (AgentBuilder.make_actor)."""
+    return cls(None, environment, discount=discount, seed=seed, policy=policy)
+
+  def run_episodes(self, params: Any, num_episodes: int, *, seed: Optional[int] = None) -> EvalResult:
+    """Whole episodes with `params` (or PolicyParams); returns rbve.agents.actors.EvalResult."""
+    params = getattr(params, "params", params)  # PolicyParams or bare network params
+    seed = self._seed if seed is None else int(seed)
+    key = jax.random.PRNGKey(episode_seed(seed, 0))
+    returns, lengths, qs, gs, owners = [], [], [], [], []
+    for episode in range(num_episodes):
+      ts = self._environment.reset()
+      state = self._initial_state(1)
+      prev_action, prev_reward, first = 0, 0.0, True
+      rewards, values, t = [], [], 0
+      while not ts.last():
+        k = jax.random.fold_in(jax.random.fold_in(key, episode), t)
+        action, value, state = self._act(params, k, ts.observation, prev_action, prev_reward, first, state)
+        action = int(action)
+        ts = self._environment.step(action)
+        reward = 0.0 if ts.reward is None else float(ts.reward)
+        rewards.append(reward)
+        values.append(float(value))
+        prev_action, prev_reward, first, t = action, reward, False, t + 1
+      r = np.asarray(rewards, np.float64)
+      returns.append(float(r.sum()))
+      lengths.append(t)
+      qs.append(np.asarray(values, np.float64))
+      gs.append(discounted_returns(r, self._discount))
+      owners.append(np.full((t,), episode, np.int32))
+    cat = lambda parts, dtype: np.concatenate(parts).astype(dtype) if parts else np.zeros((0,), dtype)  # noqa: E731
+    return EvalResult(episode_returns=np.asarray(returns, np.float64),
+                      episode_lengths=np.asarray(lengths, np.int32), predicted_q=cat(qs, np.float64),
+                      realised_returns=cat(gs, np.float64), step_episode=cat(owners, np.int32),
+                      discount=self._discount)

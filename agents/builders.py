@@ -20,9 +20,16 @@ Final public API (stable; rbve.experiments builds on it):
            [K, sample_batch_size, ...] for Learner.update_batches
     .load_kwargs(**load_kwargs) -> dict   (discount, n_step, frame_stack from the config, then yours)
   stacked_batches(iterator, k) -> iterator of k consecutive batches stacked on a new leading axis
-  builder_for(name: str, *, atari: bool = False, **overrides) -> AgentBuilder
+  builder_for(name: str, *, atari: bool = False, recurrent: bool = False, **overrides)
+      -> AgentBuilder (recurrent=True: rbve.agents.recurrent_agents.recurrent_config, table 6)
+  builder_from_config(config: AgentConfig) -> AgentBuilder (any agent, recurrent ones included)
+  EnvironmentSpec.to_dict() / EnvironmentSpec.from_dict(d)
 
-The policy is greedy w.r.t. the agent's action values with probability 1 - epsilon (evaluation:
+The builder asks the config's head (rbve.agents.heads.from_config) for networks, loss, policy and
+actor, so one builder serves every agent. For a recurrent core the policy carries the LSTM state
+(rbve.agents.actors.make_recurrent_policy) and the actor is a RecurrentEvaluator.
+
+The feed-forward policy is greedy w.r.t. the agent's action values with probability 1 - epsilon (evaluation:
 config.evaluation_epsilon = 0.4**8; evaluation=False: epsilon 0, purely greedy), uniform otherwise:
   plain / BCQ-Q heads: Q;  tanh head: alpha * Qhat (alpha = exp(log_alpha) from PolicyParams);
   REM: mean over heads;  IQN: mean over iqn_num_policy sampled quantiles;  BC: logits;
@@ -35,13 +42,13 @@ from __future__ import annotations
 from typing import Any, Callable, Iterator, NamedTuple, Optional
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from rbve.agents import losses
+from rbve.agents import heads as heads_lib
 from rbve.agents.config import AgentConfig, agent_config, atari_config
-from rbve.agents.learning import Learner, PolicyParams
-from rbve.agents.networks import AgentNetworks, make_networks
+from rbve.agents.learning import Learner, PolicyParams, default_updates_per_call
+from rbve.agents.modules import AgentNetworks
+from rbve.agents.recurrent_agents import recurrent_config
 from rbve.errors import ConfigError
 
 Policy = Callable[[PolicyParams, jax.Array, Any], tuple[jax.Array, jax.Array]]
@@ -87,6 +94,30 @@ class EnvironmentSpec(NamedTuple):
                             np.max(np.asarray(store.next_action)))) + 1
     return cls(tuple(int(d) for d in shape), dtype, int(num_actions))
 
+  def to_dict(self) -> dict[str, Any]:
+    """JSON-able: observation_shape as a list, observation_dtype by name."""
+    return {'observation_shape': [int(d) for d in self.observation_shape],
+            'observation_dtype': np.dtype(self.observation_dtype).name,
+            'num_actions': int(self.num_actions)}
+
+  @classmethod
+  def from_dict(cls, d) -> 'EnvironmentSpec':
+    """The spec a to_dict() record describes (ConfigError names missing and unknown fields)."""
+    fields = list(cls._fields)
+    if not hasattr(d, 'keys'):
+      raise ConfigError(f'EnvironmentSpec.from_dict needs a mapping, found {type(d).__name__}')
+    missing = [f for f in fields if f not in d]
+    unknown = sorted(set(d) - set(fields))
+    if missing or unknown:
+      raise ConfigError(f'EnvironmentSpec record: missing field(s) {missing}, unknown field(s) '
+                        f'{unknown}; expected exactly {fields} (write it with spec.to_dict())')
+    try:
+      dtype = np.dtype(d['observation_dtype'])
+    except TypeError as e:
+      raise ConfigError(f'EnvironmentSpec record: observation_dtype {d["observation_dtype"]!r} is '
+                        f'not a numpy dtype name') from e
+    return cls(tuple(int(x) for x in d['observation_shape']), dtype, int(d['num_actions']))
+
 
 class AgentBuilder:
   """Builds everything one agent needs from its AgentConfig."""
@@ -96,17 +127,20 @@ class AgentBuilder:
       raise ConfigError(f'AgentBuilder needs an AgentConfig (rbve.agents.config.agent_config('
                         f'name)), found {type(config).__name__}')
     self._config = config
+    self._head = heads_lib.from_config(config)
 
   @property
   def config(self) -> AgentConfig:
     return self._config
 
+  @property
+  def head(self) -> heads_lib.Head:
+    """The head object (rbve.agents.heads) that builds the networks, loss and policy."""
+    return self._head
+
   def make_networks(self, spec: EnvironmentSpec) -> AgentNetworks:
-    cfg = self._config
-    return make_networks(
-        cfg.network_head, spec.num_actions, spec.observation_shape, spec.observation_dtype,
-        network=cfg.network, hidden_sizes=cfg.hidden_sizes, refine_gates=cfg.refine_gates,
-        num_heads=cfg.rem_heads if cfg.head == 'rem' else 1, num_cosines=cfg.iqn_num_cosines)
+    """AgentNetworks (feed-forward heads) or RecurrentNetworks (recurrent cores) for `spec`."""
+    return self._head.make_networks(self._config, spec)
 
   def make_learner(self, networks: AgentNetworks, spec: Optional[EnvironmentSpec] = None, *,
                    updates_per_call: Optional[int] = None) -> Learner:
@@ -118,56 +152,25 @@ class AgentBuilder:
     if spec is not None and spec.num_actions != networks.num_actions:
       raise ConfigError(f'make_learner: spec has {spec.num_actions} actions, the networks '
                         f'{networks.num_actions}; build the networks from the same spec')
-    return Learner(networks, self._config, updates_per_call=updates_per_call)
+    return Learner(networks, self._config, loss=self._head.make_loss(self._config),
+                   updates_per_call=updates_per_call)
 
   def make_policy(self, networks: AgentNetworks, evaluation: bool = True,
                   epsilon: Optional[float] = None) -> Policy:
-    """policy(policy_params, key, observation) -> (action, q_of_action); see the module doc."""
+    """policy(policy_params, key, observation) -> (action, q_of_action); see the module doc
+    (recurrent cores: the recurrent policy, which also takes and returns the LSTM state)."""
     cfg = self._config
     eps = float(epsilon if epsilon is not None else
                 (cfg.evaluation_epsilon if evaluation else 0.0))
-    head = networks.head
-    num_actions = networks.num_actions
-
-    def action_values(policy_params: PolicyParams, key, observation):
-      obs = jnp.asarray(observation)[None]
-      taus = None
-      if head == 'iqn':
-        taus = jax.random.uniform(key, (1, cfg.iqn_num_policy))
-      head_weights = None
-      if head == 'rem':  # the mean over heads, mixed in parameter space
-        head_weights = jnp.full((networks.num_heads,), 1.0 / networks.num_heads, jnp.float32)
-      out = networks.apply(policy_params.params, obs, taus, head_weights)
-      if head == 'tanh':
-        return jnp.exp(policy_params.log_alpha) * out.values, None
-      if head == 'iqn':
-        return jnp.mean(out.values, axis=1), None
-      if head == 'bc':
-        return out.logits, None
-      if head == 'bcq':
-        return out.values, losses.bcq_greedy_actions(out.values, out.logits, cfg.bcq_threshold)
-      return out.values, None
-
-    def policy(policy_params: PolicyParams, key, observation):
-      k_values, k_explore, k_action = jax.random.split(key, 3)
-      q, greedy = action_values(policy_params, k_values, observation)
-      q = q[0]
-      greedy = jnp.argmax(q).astype(jnp.int32) if greedy is None else greedy[0]
-      explore = jax.random.uniform(k_explore) < eps
-      random_action = jax.random.randint(k_action, (), 0, num_actions, dtype=jnp.int32)
-      action = jnp.where(explore, random_action, greedy)
-      return action, q[action]
-
-    return policy
+    return self._head.make_policy(networks, cfg, eps)
 
   def make_actor(self, policy: Policy, environment, *, discount: Optional[float] = None,
                  seed: int = 0):
-    """An EvaluatorActor playing `policy` in `environment` (a dm_env or a seed -> env factory)."""
-    from rbve.agents.actors import EvaluatorActor  # written on top of this module: import lazily
-
-    return EvaluatorActor(policy, environment,
-                          discount=self._config.discount if discount is None else discount,
-                          seed=seed)
+    """An actor with run_episodes(policy_params, num_episodes, seed=...) playing `policy` in
+    `environment` (a dm_env or a seed -> env factory): EvaluatorActor, or RecurrentEvaluator."""
+    return self._head.make_actor(policy, environment,
+                                 discount=self._config.discount if discount is None else discount,
+                                 seed=seed)
 
   def load_kwargs(self, **load_kwargs: Any) -> dict[str, Any]:
     """load_store keyword arguments: discount, n_step, frame_stack from the config, then yours."""
@@ -190,7 +193,6 @@ class AgentBuilder:
       return datasets.device_store(read.load(source, **kwargs))
     k = updates_per_call or self._config.updates_per_call
     if k is None:
-      from rbve.agents.learning import default_updates_per_call
       k = default_updates_per_call(self._config.network)
     stream = read.stream(source, self._config.sample_batch_size, **kwargs)
     return stacked_batches(stream, int(k))
@@ -224,7 +226,17 @@ def stacked_batches(iterator: Iterator, k: int) -> StackedBatches:
   return StackedBatches(iterator, k)
 
 
-def builder_for(name: str, *, atari: bool = False, **overrides: Any) -> AgentBuilder:
-  """AgentBuilder(agent_config(name, **overrides)); atari=True starts from table 5."""
-  make = atari_config if atari else agent_config
+def builder_for(name: str, *, atari: bool = False, recurrent: bool = False,
+                **overrides: Any) -> AgentBuilder:
+  """AgentBuilder(agent_config(name, **overrides)); atari=True starts from table 5, recurrent=True
+  from table 6's recurrent agents (R2D2, B, BR, CQL, BC; recurrent_config)."""
+  if atari and recurrent:
+    raise ConfigError('builder_for: choose atari=True (table 5) or recurrent=True (table 6), not '
+                      'both')
+  make = recurrent_config if recurrent else atari_config if atari else agent_config
   return AgentBuilder(make(name, **overrides))
+
+
+def builder_from_config(config: AgentConfig) -> AgentBuilder:
+  """The builder of a resolved AgentConfig (e.g. AgentConfig.from_dict of a run record)."""
+  return AgentBuilder(config)

@@ -16,17 +16,26 @@ from __future__ import annotations
 
 import dataclasses
 import re
-from typing import Any, Optional
+from typing import Any, Mapping, Optional
 
+from rbve.agents import heads as heads_lib
+from rbve.agents import terms as terms_lib
+from rbve.agents.backups import BACKUP_NAMES as BACKUPS
+from rbve.agents.constants import EVALUATION_EPSILON
 from rbve.errors import ConfigError
 
-BACKUPS = ('sarsa', 'max', 'double_q', 'mc', 'none')
-HEADS = ('q', 'rem', 'iqn', 'bcq', 'bc')  # 'q' becomes the tanh head when reparametrized
+
+def config_heads() -> tuple[str, ...]:
+  """The values of AgentConfig.head: the registered heads a config names ('tanh' is chosen by
+  reparametrized=True instead)."""
+  return tuple(n for n, cls in heads_lib.HEADS.items() if cls.config_selectable)
+
+
+HEADS = config_heads()
 TD_LOSSES = ('squared', 'huber')
-NETWORKS = ('mlp', 'nature_dqn')
+NETWORKS = heads_lib.NETWORKS  # feed-forward torsos, then recurrent cores
 ALPHA_FACTOR_MODES = ('step_size', 'gradient')
 FAMILY_PATTERN = re.compile(r'^[BQ]R?r?$')
-EVALUATION_EPSILON = 0.4**8  # Tables 4-5.
 
 PAPER_RANKING_COEF = 0.05  # Appendix D: best ranking coefficient of the Atari grid.
 PAPER_CQL_COEF = 0.01  # Appendix D: tuned CQL alpha on Atari.
@@ -64,9 +73,15 @@ class AgentConfig:
     batch_size: B1 (table 4: 128, table 5: 256).
     target_update_period: theta' <- theta, alpha' <- alpha every this many updates (2500).
     td_loss, huber_delta: 'squared' 0.5 td^2 (the paper's equations) or 'huber'.
-    network, hidden_sizes: 'mlp' (bsuite, (56, 56)) or 'nature_dqn'.
+    network, hidden_sizes: 'mlp' (bsuite, (56, 56)) or 'nature_dqn'; a recurrent core 'r2d2',
+      'r2d2_impala' or 'mlp_lstm' (on hidden_sizes) makes a sequence agent (rbve.agents.heads).
     updates_per_call: K updates per compiled call; None chooses by network and backend.
     evaluation_epsilon: epsilon of the evaluation policy (0.4**8).
+    lstm_size: the recurrent core's LSTM width (None: the core's default, 512 for R2D2).
+    value_rescaling: R2D2's h on sequence targets (recurrent agents).
+    burn_in: steps unrolled before the trained ones with the state's gradient stopped (recurrent).
+    extra_terms: ((term key, coefficient), ...) for loss terms registered outside AgentConfig's
+      fields (rbve.agents.terms.register; see docs/extending.md).
   """
 
   name: str = 'B'
@@ -104,16 +119,60 @@ class AgentConfig:
   hidden_sizes: tuple[int, ...] = (56, 56)
   updates_per_call: Optional[int] = None
   evaluation_epsilon: float = EVALUATION_EPSILON
+  lstm_size: Optional[int] = None
+  value_rescaling: bool = True
+  burn_in: int = 0
+  extra_terms: tuple[tuple[str, float], ...] = ()
 
   def __post_init__(self):
     self.validate()
+
+  # -- records ----------------------------------------------------------------------------------
+
+  def to_dict(self) -> dict[str, Any]:
+    """Every field, JSON-able (tuples as lists); from_dict(to_dict()) == self."""
+    out = {}
+    for f in dataclasses.fields(self):
+      value = getattr(self, f.name)
+      if f.name == 'extra_terms':
+        value = [[str(k), float(v)] for k, v in value]
+      elif isinstance(value, tuple):
+        value = list(value)
+      out[f.name] = value
+    return out
+
+  @classmethod
+  def from_dict(cls, d: Mapping[str, Any]) -> 'AgentConfig':
+    """The config a to_dict() record describes; every field must be present (ConfigError names
+    missing and unknown fields)."""
+    if not isinstance(d, Mapping):
+      raise ConfigError(f'AgentConfig.from_dict needs a mapping of fields, found {type(d).__name__}')
+    fields = [f.name for f in dataclasses.fields(cls)]
+    missing = [f for f in fields if f not in d]
+    unknown = sorted(set(d) - set(fields))
+    if missing or unknown:
+      raise ConfigError(f'AgentConfig record (agent {d.get("name", "?")!r}): '
+                        + (f'missing field(s) {missing}' if missing else '')
+                        + ('; ' if missing and unknown else '')
+                        + (f'unknown field(s) {unknown}' if unknown else '')
+                        + '; a record lists every field of rbve.agents.config.AgentConfig '
+                        '(write it with config.to_dict())')
+    values = dict(d)
+    values['hidden_sizes'] = tuple(int(h) for h in values['hidden_sizes'])
+    values['extra_terms'] = tuple((str(k), float(v)) for k, v in values['extra_terms'])
+    return cls(**values)
 
   # -- derived ----------------------------------------------------------------------------------
 
   @property
   def network_head(self) -> str:
-    """The networks.py head: 'tanh' for a reparametrised 'q' head, else `head`."""
+    """The registered head (rbve.agents.heads): 'tanh' for a reparametrised 'q' head, else `head`."""
     return 'tanh' if self.reparametrized else self.head
+
+  @property
+  def recurrent(self) -> bool:
+    """Whether `network` is a recurrent core (a sequence agent)."""
+    return heads_lib.is_recurrent(self)
 
   @property
   def alpha_batch_size(self) -> int:
@@ -138,7 +197,7 @@ class AgentConfig:
                           f'{value!r}')
 
     choice('backup', BACKUPS)
-    choice('head', HEADS)
+    choice('head', config_heads())
     choice('td_loss', TD_LOSSES)
     choice('network', NETWORKS)
     choice('alpha_factor_mode', ALPHA_FACTOR_MODES)
@@ -165,6 +224,16 @@ class AgentConfig:
     for field in ('ranking_coef', 'ranking_margin', 'alpha_reg_coef', 'cql_coef', 'bc_coef',
                   'iqn_kappa', 'adam_eps'):
       non_negative(field)
+    if self.lstm_size is not None:
+      positive_int('lstm_size')
+    if isinstance(self.burn_in, bool) or not isinstance(self.burn_in, int) or self.burn_in < 0:
+      raise ConfigError(f'AgentConfig {self.name}: burn_in must be an integer >= 0, found '
+                        f'{self.burn_in!r}')
+    for entry in self.extra_terms:
+      if (not isinstance(entry, tuple) or len(entry) != 2 or entry[0] not in terms_lib.TERMS
+          or not isinstance(entry[1], (int, float)) or isinstance(entry[1], bool)):
+        raise ConfigError(f'AgentConfig {self.name}: extra_terms must be (key, coefficient) pairs '
+                          f'with a registered key ({", ".join(terms_lib.TERMS)}), found {entry!r}')
     for field in ('learning_rate', 'ranking_beta', 'alpha_lr_factor', 'huber_delta'):
       non_negative(field)
       if getattr(self, field) == 0:
@@ -210,6 +279,10 @@ def _replace(config: AgentConfig, changes: dict[str, Any]) -> AgentConfig:
                       f'{", ".join(sorted(fields))}')
   if 'hidden_sizes' in changes:
     changes = dict(changes, hidden_sizes=tuple(int(h) for h in changes['hidden_sizes']))
+  if 'extra_terms' in changes:
+    extra = changes['extra_terms']
+    extra = extra.items() if isinstance(extra, Mapping) else extra
+    changes = dict(changes, extra_terms=tuple((str(k), float(v)) for k, v in extra))
   return dataclasses.replace(config, **changes)
 
 

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rbve.agents.networks import BsuiteMLP, NatureDQNTorso, preprocess
+from rbve.agents.modules import BsuiteMLP, NatureDQNTorso, preprocess
 from rbve.errors import ConfigError
 
 R2D2_LSTM_SIZE = 512
@@ -183,6 +183,7 @@ class RecurrentNetworks(NamedTuple):
   num_actions: int
   observation_shape: tuple[int, ...]
   observation_dtype: np.dtype
+  head: Any = None  # the rbve.agents.heads.RecurrentCore it was built for (None: built directly)
 
 
 def make_recurrent_networks(make_network: Callable[[], RecurrentQNetwork], num_actions: int,

@@ -26,12 +26,13 @@ import jax
 import jax.numpy as jnp
 
 from rbve.agents import losses
+from rbve.agents.backups import BACKUP_NAMES
 from rbve.datasets.sequences import n_step_components
 from rbve.errors import ConfigError
 
 Array = chex.Array
 RESCALING_EPS = 1e-3  # R2D2's epsilon of h
-SEQUENCE_BACKUPS = ("sarsa", "max", "double_q", "mc", "none")
+SEQUENCE_BACKUPS = BACKUP_NAMES  # every backup (rbve.agents.backups)
 
 
 def value_rescale(x: Array, eps: float = RESCALING_EPS) -> Array:

@@ -279,8 +279,7 @@ def appendix_a_study(out_dir: str | Path, *, steps: int = 2_000, learning_rate: 
 
     def snapshot(st) -> tuple[float, float, np.ndarray]:
       alpha = float(jnp.exp(st.log_alpha))
-      values = nets.apply(st.params, states[:, None]).values
-      q = np.asarray(values) * (alpha if nets.head == "tanh" else 1.0)
+      q = np.asarray(nets.head.action_values(nets.apply(st.params, states[:, None]), alpha))
       return float(st.params["~"]["w"]), alpha, q
 
     record("adam", method, 0, *snapshot(state))

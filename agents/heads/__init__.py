@@ -1,0 +1,75 @@
+"""Heads: one object per head kind, owning its network and the one map from network output to
+action values (the loss and the policy both call it). The registry has one line per head.
+
+  'q'     PlainQ                 Q(s, .) = Linear(A)(torso(s))
+  'tanh'  TanhQ                  Q = alpha Qhat, Qhat = tanh (refine-gated) in [-1, 1] (sec. 2.3)
+  'rem'   Rem                    random convex mixtures of H heads (Agarwal et al., 2020)
+  'iqn'   Iqn                    implicit quantiles (Dabney et al., 2018)
+  'bcq'   Bcq                    Q + BC logits, filtered argmax (Fujimoto et al., 2019)
+  'bc'    BehaviourCloningHead   logits only
+  recurrent cores (config.network in CORES): RecurrentCore (rbve.agents.heads.recurrent)
+
+`from_config(config)` picks the head of an AgentConfig; `register(name, cls)` adds one (see
+docs/extending.md).
+"""
+
+from __future__ import annotations
+
+from rbve.agents import modules
+from rbve.agents.heads.base import Head, HeadInputs
+from rbve.agents.heads.bc import BehaviourCloningHead
+from rbve.agents.heads.bcq import Bcq
+from rbve.agents.heads.iqn import Iqn
+from rbve.agents.heads.q import PlainQ
+from rbve.agents.heads.recurrent import CORES, RecurrentCore
+from rbve.agents.heads.rem import Rem
+from rbve.agents.heads.tanh import TanhQ
+
+HEADS: dict[str, type[Head]] = {
+    'q': PlainQ,
+    'tanh': TanhQ,
+    'rem': Rem,
+    'iqn': Iqn,
+    'bcq': Bcq,
+    'bc': BehaviourCloningHead,
+}
+
+# Feed-forward torsos and recurrent cores: the values of AgentConfig.network.
+NETWORKS: tuple[str, ...] = modules.TORSOS + CORES
+
+
+def names() -> tuple[str, ...]:
+  """The registered head names."""
+  return tuple(HEADS)
+
+
+def register(name: str, cls: type[Head]) -> type[Head]:
+  """Adds head class `cls` under `name` (AgentConfig.head = name then selects it)."""
+  if name in HEADS and HEADS[name] is not cls:
+    raise ValueError(f'a head {name!r} is registered already ({HEADS[name].__name__})')
+  HEADS[name] = cls
+  return cls
+
+
+def make(name: str) -> Head:
+  """The head `name` with its default options."""
+  return HEADS[name]()
+
+
+def is_recurrent(config) -> bool:
+  """Whether config.network names a recurrent core."""
+  return config.network in CORES
+
+
+def from_config(config) -> Head:
+  """The head object of an AgentConfig (its options from the config's fields)."""
+  if is_recurrent(config):
+    return RecurrentCore.from_config(config)
+  return HEADS[config.network_head].from_config(config)
+
+
+modules._head_resolver = make
+
+__all__ = ['CORES', 'HEADS', 'NETWORKS', 'Head', 'HeadInputs', 'RecurrentCore', 'from_config',
+           'is_recurrent', 'make', 'names', 'register', 'BehaviourCloningHead', 'Bcq', 'Iqn', 'PlainQ',
+           'Rem', 'TanhQ']

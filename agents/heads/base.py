@@ -1,0 +1,162 @@
+"""The Head interface: a head owns its Haiku network and the one map from network output to action
+values, which the loss and the policy both call (see docs/extending.md)."""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple, Optional, Sequence
+
+import haiku as hk
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from rbve.agents import actors
+from rbve.agents import losses
+from rbve.agents.loss_fns import TransitionLoss
+from rbve.agents.modules import AgentNetworks, NetworkOutput, make_torso
+
+
+class HeadInputs(NamedTuple):
+  """Per-update random inputs of a head's network (None where the head takes none).
+
+  taus [B, N] (online at s), taus_t [B, N'] (target at s'), taus_sel [B, K] (online at s', the
+  double-Q selection) for IQN; head_weights [H] (REM's convex mixture, one draw per update)."""
+
+  taus: Optional[jax.Array] = None
+  taus_t: Optional[jax.Array] = None
+  taus_sel: Optional[jax.Array] = None
+  head_weights: Optional[jax.Array] = None
+
+
+class Head:
+  """One head kind. Subclasses set `name` and override what differs from a plain Q head.
+
+  network_fn(num_actions, network, hidden_sizes) -> fn(observation, taus=None, head_weights=None)
+      -> NetworkOutput, to hk.transform
+  action_values(out, alpha, inputs) -> Q(s, .) [B, A]: the one map from network output to action
+      values (the regularisers, the metrics and the policy use it)
+  greedy_actions(out) -> a [B] or None (None: argmax of action_values)
+  td_loss(backup, ...) -> per-row TD loss [B] for `backup` (rbve.agents.backups)
+  sample_inputs(key, rows) / policy_inputs(key) -> HeadInputs
+  make_loss(config) -> the loss object the Learner is given
+  """
+
+  name = ''
+  has_values = True  # False: the outputs are not action values (BC's logits)
+  config_selectable = True  # AgentConfig.head may name it
+
+  @classmethod
+  def from_config(cls, config) -> 'Head':
+    """The head with the options of an AgentConfig (fields the head reads)."""
+    del config
+    return cls()
+
+  # -- network -------------------------------------------------------------------------------------
+
+  def network_fn(self, num_actions: int, network: str, hidden_sizes: Sequence[int]
+                 ) -> Callable[..., NetworkOutput]:
+    def fn(observation, taus=None, head_weights=None):
+      del taus, head_weights
+      h = make_torso(network, hidden_sizes)(observation)
+      return NetworkOutput(values=hk.Linear(num_actions, name='q')(h))
+
+    return fn
+
+  @property
+  def num_heads(self) -> int:
+    return 1
+
+  def init_taus(self) -> Optional[jax.Array]:
+    """The taus `init` traces the network with (IQN: [1, 1])."""
+    return None
+
+  def make_networks(self, config, spec) -> AgentNetworks:
+    """AgentNetworks of this head on config.network's torso for `spec` (an EnvironmentSpec)."""
+    fn = self.network_fn(int(spec.num_actions), config.network, config.hidden_sizes)
+    return AgentNetworks(
+        transformed=hk.without_apply_rng(hk.transform(fn)), head=self,
+        num_actions=int(spec.num_actions),
+        observation_shape=tuple(int(d) for d in spec.observation_shape),
+        observation_dtype=np.dtype(spec.observation_dtype), num_heads=self.num_heads)
+
+  # -- inputs --------------------------------------------------------------------------------------
+
+  def sample_inputs(self, key: jax.Array, rows: int) -> HeadInputs:
+    """One update's random inputs; the key is split in four (REM, taus, taus', selection taus)."""
+    keys = jax.random.split(key, 4)
+    return self._inputs(keys, rows)
+
+  def _inputs(self, keys, rows: int) -> HeadInputs:
+    del keys, rows
+    return HeadInputs()
+
+  def policy_inputs(self, key: jax.Array) -> HeadInputs:
+    """The inputs of one acting step (a batch of one observation)."""
+    del key
+    return HeadInputs()
+
+  # -- values --------------------------------------------------------------------------------------
+
+  def action_values(self, out: NetworkOutput, alpha: Any = None,
+                    inputs: Optional[HeadInputs] = None) -> jax.Array:
+    del alpha, inputs
+    return out.values
+
+  def greedy_actions(self, out: NetworkOutput) -> Optional[jax.Array]:
+    del out
+    return None
+
+  def td_loss(self, backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha,
+              alpha_target, inputs: HeadInputs, config) -> jax.Array:
+    """td_loss(td) [B] with td from the backup's losses.py function on action values."""
+    q_tm1 = self.action_values(out, alpha, inputs)
+    if not backup.bootstraps:
+      td = backup.td_error(q_tm1, a_tm1, r_t, d_t, None, None, a_t, g)
+    else:
+      q_t = self.action_values(out_t, alpha_target, inputs)
+      q_t_online = (self.action_values(out_t_online, alpha, inputs) if backup.online_next
+                    else None)
+      td = backup.td_error(q_tm1, a_tm1, r_t, d_t, q_t, q_t_online, a_t, g)
+    return losses.td_loss(td, config.td_loss, config.huber_delta)
+
+  # -- the loss ------------------------------------------------------------------------------------
+
+  def make_loss(self, config):
+    """The transition loss composing config's backup and terms with this head."""
+    return TransitionLoss(config, self)
+
+  # -- acting --------------------------------------------------------------------------------------
+
+  def make_policy(self, networks, config, epsilon: float):
+    """policy(policy_params, key, observation [*obs]) -> (action int32[], q_of_action float32[]):
+    greedy w.r.t. action_values (or greedy_actions) with probability 1 - epsilon, else uniform."""
+    del config
+    num_actions = networks.num_actions
+
+    def policy(policy_params, key, observation):
+      k_values, k_explore, k_action = jax.random.split(key, 3)
+      obs = jnp.asarray(observation)[None]
+      inputs = self.policy_inputs(k_values)
+      out = networks.apply(policy_params.params, obs, inputs.taus, inputs.head_weights)
+      q = self.action_values(out, jnp.exp(policy_params.log_alpha), inputs)
+      greedy = self.greedy_actions(out)
+      q = q[0]
+      greedy = jnp.argmax(q).astype(jnp.int32) if greedy is None else greedy[0]
+      explore = jax.random.uniform(k_explore) < epsilon
+      random_action = jax.random.randint(k_action, (), 0, num_actions, dtype=jnp.int32)
+      action = jnp.where(explore, random_action, greedy)
+      return action, q[action]
+
+    return policy
+
+  def make_actor(self, policy, environment, *, discount: float, seed: int):
+    """An EvaluatorActor playing `policy` (a dm_env environment or a seed -> environment factory)."""
+    return actors.EvaluatorActor(policy, environment, discount=discount, seed=seed)
+
+  def __repr__(self) -> str:
+    return f'{type(self).__name__}()'
+
+
+def uniform_head_weights(num_heads: int) -> jax.Array:
+  """The mean over heads as REM weights: 1 / H each."""
+  return jnp.full((num_heads,), 1.0 / num_heads, jnp.float32)

@@ -1,0 +1,9 @@
+"""The plain Q head: Q(s, .) = Linear(A)(torso(s))."""
+
+from __future__ import annotations
+
+from rbve.agents.heads.base import Head
+
+
+class PlainQ(Head):
+  name = 'q'

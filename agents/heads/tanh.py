@@ -1,0 +1,64 @@
+"""The reparametrised head (section 2.3): Q = alpha Qhat, Qhat = tanh(Linear(A)(torso(s))) in
+[-1, 1], or its refine-gated form (appendix E; rbve.agents.modules). alpha = exp(log_alpha) is held
+by the learner, not the network."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from rbve.agents import losses
+from rbve.agents.heads.base import Head
+from rbve.agents.modules import NetworkOutput, TanhHead, make_torso
+
+
+class TanhQ(Head):
+  name = 'tanh'
+  config_selectable = False  # chosen by AgentConfig.reparametrized=True with head 'q'
+
+  def __init__(self, refine_gates: bool = True):
+    self.refine_gates = bool(refine_gates)
+
+  @classmethod
+  def from_config(cls, config):
+    return cls(config.refine_gates)
+
+  def network_fn(self, num_actions, network, hidden_sizes):
+    refine_gates = self.refine_gates
+
+    def fn(observation, taus=None, head_weights=None):
+      del taus, head_weights
+      h = make_torso(network, hidden_sizes)(observation)
+      return NetworkOutput(values=TanhHead(num_actions, refine_gates)(h))
+
+    return fn
+
+  def action_values(self, out, alpha=None, inputs=None):
+    """Q = alpha Qhat."""
+    del inputs
+    return alpha * out.values
+
+  def bootstrap_action(self, backup, out_t, out_t_online, a_t):
+    """a' of eq. 6: the dataset's a_t (SARSA), None (max over Qhat', 'max'), or the online
+    argmax (double-Q; alpha > 0, so the argmax of Qhat is that of Q)."""
+    if backup.on_dataset:
+      return a_t
+    selector = backup.selector(out_t, out_t_online)
+    if selector is out_t:
+      return None
+    return jnp.argmax(selector.values, axis=-1).astype(jnp.int32)
+
+  def td_loss(self, backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha,
+              alpha_target, inputs, config):
+    qhat_tm1 = out.values
+    if not backup.bootstraps:
+      td = backup.td_error(alpha * qhat_tm1, a_tm1, r_t, d_t, None, None, a_t, g)
+    else:
+      td = losses.reparametrized_td_error(
+          qhat_tm1, a_tm1, r_t, d_t, out_t.values, alpha, alpha_target,
+          self.bootstrap_action(backup, out_t, out_t_online, a_t))
+    return losses.td_loss(td, config.td_loss, config.huber_delta)
+
+  def __repr__(self):
+    return f'TanhQ(refine_gates={self.refine_gates})'
+
+

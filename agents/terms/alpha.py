@@ -1,0 +1,73 @@
+"""The scale alpha of the reparametrised critic Q = alpha Qhat (eqs. 6, 7; algorithm 1).
+
+On all B2 rows, Qhat from the current theta with its gradient stopped (the first B1 rows reuse the
+theta pass, the other B2 - B1 rows get a forward pass of their own):
+  alpha_loss     = mean td_loss(td(alpha)) over the rows with a target   (eq. 6, in alpha)
+  alpha_reg_loss = mean relu(alpha Qhat(s, a) - G^B)^2                  (eq. 7), weight alpha_reg_coef
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from rbve.agents import losses
+from rbve.agents.terms.base import Term
+
+
+def weighted_mean(x, weights):
+  """mean(x), or sum(w x) / max(sum(w), 1) over the rows that have a target (w in {0, 1})."""
+  if weights is None:
+    return jnp.mean(x)
+  return jnp.sum(weights * x) / jnp.maximum(jnp.sum(weights), 1.0)
+
+
+def alpha_terms(ctx):
+  """(alpha_loss, alpha_reg_loss), computed once per update and shared through ctx.cache."""
+  if 'alpha_terms' in ctx.cache:
+    return ctx.cache['alpha_terms']
+  cfg, batch, backup = ctx.config, ctx.batch, ctx.backup
+  sg = jax.lax.stop_gradient
+  b1 = cfg.batch_size
+  rest = lambda x: x[b1:]  # noqa: E731
+  qhat_rest = ctx.networks.apply(sg(ctx.online.params),
+                                 jax.tree.map(rest, batch.observation)).values
+  qhat = jnp.concatenate([sg(ctx.out.values), qhat_rest], axis=0)  # [B2, A]
+  alpha = jnp.exp(ctx.online.log_alpha)
+  a_tm1 = batch.action.astype(jnp.int32)
+  g = batch.return_to_go.astype(jnp.float32)
+  if not backup.bootstraps:
+    td = backup.td_error(alpha * qhat, a_tm1, None, None, None, None, None, g)
+  else:
+    qhat_t = sg(ctx.out_t.values)
+    a_star = ctx.head.bootstrap_action(backup, ctx.out_t, ctx.out_t_online,
+                                       batch.next_action.astype(jnp.int32))
+    td = losses.reparametrized_td_error(
+        qhat, a_tm1, batch.reward.astype(jnp.float32), batch.discount.astype(jnp.float32), qhat_t,
+        alpha, jnp.exp(ctx.target.log_alpha), a_star)
+  alpha_td = weighted_mean(losses.td_loss(td, cfg.td_loss, cfg.huber_delta), ctx.has_target)
+  alpha_reg = jnp.mean(losses.alpha_regularizer(alpha * losses.select(qhat, a_tm1), g))
+  ctx.cache['alpha_terms'] = (alpha_td, alpha_reg)
+  return alpha_td, alpha_reg
+
+
+class AlphaTd(Term):
+  name = 'alpha_loss'
+
+  @classmethod
+  def from_config(cls, config):
+    return cls(None) if config.reparametrized else None
+
+  def __call__(self, ctx):
+    return alpha_terms(ctx)[0]
+
+
+class AlphaRegularizer(Term):
+  name = 'alpha_reg_loss'
+
+  @classmethod
+  def from_config(cls, config):
+    return cls(config.alpha_reg_coef) if config.reparametrized else None
+
+  def __call__(self, ctx):
+    return alpha_terms(ctx)[1]

@@ -1,0 +1,19 @@
+"""Behaviour cloning: bc_coef * mean_B -log softmax(logits)[a] on the head's logits (BCQ, BC)."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from rbve.agents import losses
+from rbve.agents.terms.base import Term
+
+
+class BehaviourCloning(Term):
+  name = 'bc_loss'
+
+  @classmethod
+  def from_config(cls, config):
+    return cls(config.bc_coef) if config.bc_coef > 0 else None
+
+  def __call__(self, ctx):
+    return jnp.mean(losses.bc_cross_entropy(ctx.out.logits, ctx.a_tm1))
