@@ -31,6 +31,7 @@ from rbve.datasets import memory_generation, sequences
 from rbve.environments import memory_envs
 from rbve.errors import ConfigError
 from rbve.studies.figures import line_figure
+from rbve.experiments import loop
 from rbve.experiments.logging import CsvLogger
 
 DEFAULTS = dict(agents=("BC", "R2D2", "CQL", "B", "BR"), epsilons=(0.0, 0.01, 0.1, 0.25), seeds=(0, 1, 2),
@@ -120,16 +121,26 @@ def run_study(out: str | Path, *, agents: Sequence[str] = DEFAULTS["agents"],
         evaluator = ra.RecurrentEvaluator(
             networks, memory_envs.make_environment(memory_length, seed=10_000 + int(seed)), discount=discount,
             value_rescaling=True, seed=int(seed))
-        state = learner.init(jax.random.PRNGKey(int(seed)))
-        score, metrics = float("nan"), {}
-        for step in range(per_call, int(updates) + 1, per_call):
-          state, metrics = learner.update(state, store)
-          if step % eval_every == 0 or step == updates:
-            score = evaluator.run_episodes(learner.policy_params(state), eval_episodes).mean_return
-            curves.write({"step": step, "agent": name, "epsilon": float(epsilon), "seed": int(seed),
-                          "mean_return": score})
+        last: dict[str, Any] = {"score": float("nan"), "metrics": {}}
+
+        def evaluate(step: int, state: Any, name=name, epsilon=epsilon, seed=seed,
+                     evaluator=evaluator, last=last) -> None:
+          last["score"] = evaluator.run_episodes(learner.policy_params(state), eval_episodes).mean_return
+          curves.write({"step": step, "agent": name, "epsilon": float(epsilon), "seed": int(seed),
+                        "mean_return": last["score"]})
+
+        def log(step: int, metrics: dict[str, Any], last=last) -> None:
+          last["metrics"] = metrics
+
+        # The one training loop (rbve.experiments.loop): K = per_call updates per call from the store.
+        loop.train(learner, loop.StoreSource(store), learner.init(jax.random.PRNGKey(int(seed))), step=0,
+                   cadence=loop.Cadence(num_steps=int(updates), updates_per_call=per_call,
+                                        log_every=int(updates), eval_every=int(eval_every),
+                                        checkpoint_every=int(updates)),
+                   hooks=loop.Hooks(log=log, evaluate=evaluate))
         runs.write({"step": int(updates), "agent": name, "epsilon": float(epsilon), "seed": int(seed),
-                    "score": score, "loss": metrics.get("loss"), "wall_s": round(time.time() - start, 2)})
+                    "score": last["score"], "loss": last["metrics"].get("loss"),
+                    "wall_s": round(time.time() - start, 2)})
 
   rows = runs.read()
   series: dict[str, Any] = {}
