@@ -234,6 +234,15 @@ def program(agent: AgentConfig, spec: Any, updates_per_call: int, *,
   return made
 
 
+def has_values(builder: Any) -> bool:
+  """Whether the agent's outputs are action values (BC's are logits): its head says so where the
+  builder has one (rbve.agents.heads), else its config's head is not 'bc'."""
+  head = getattr(builder, "head", None)
+  if head is not None and hasattr(head, "has_values"):
+    return bool(head.has_values)
+  return builder.config.head != "bc"
+
+
 def clear_programs() -> None:
   """Forgets the built programs (a later restore compiles afresh, as a new process would)."""
   _PROGRAMS.clear()

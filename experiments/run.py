@@ -391,7 +391,7 @@ def run_experiment(
   if evaluations:
     bar.update(0, eval=evaluations[-1]["mean_return"])
 
-  has_values = agent.head != "bc"
+  has_values = restore_lib.has_values(made.builder)
   timer = {"t": time.perf_counter(), "step": step}  # the last timing row: its time and step
 
   def evaluate(at: int, state: Any) -> None:

@@ -200,7 +200,7 @@ def checkpoint_evaluate_fn(run_dir: str | Path, *, task: str | None = None, seed
                                      else ("factory", id(environment_factory)), s["factory"])
     row = run_lib.evaluation_row(actor, restored.policy_params, step, seed=s["seed"],
                                  episodes=s["episodes"], envs=s["envs"],
-                                 has_values=restored.config.head != "bc")
+                                 has_values=restore.has_values(restored.builder))
     row.pop("step")
     return row
 
