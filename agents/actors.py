@@ -354,7 +354,12 @@ def make_recurrent_policy(networks: Any, epsilon: float, value_rescaling: bool =
 
 
 class RecurrentEvaluator:
-  """Plays a recurrent policy in a dm_env environment (state, previous action and reward carried)."""
+  """Plays a recurrent policy in a dm_env environment (state, previous action and reward carried).
+
+  `environment` is a dm_env.Environment (its RNG carries over between calls) or a factory
+  seed -> environment, built afresh as factory(episode_seed(seed, 1)) by every run_episodes call (as
+  EvaluatorActor does), so that an evaluation depends only on (params, seed).
+  """
 
   def __init__(self, networks: Any, environment, *, epsilon: float = EVALUATION_EPSILON,
                discount: float = 0.997, value_rescaling: bool = True, seed: int = 0,
@@ -377,9 +382,12 @@ class RecurrentEvaluator:
     params = getattr(params, "params", params)  # PolicyParams or bare network params
     seed = self._seed if seed is None else int(seed)
     key = jax.random.PRNGKey(episode_seed(seed, 0))
+    environment = self._environment
+    if not isinstance(environment, dm_env.Environment) and callable(environment):
+      environment = environment(episode_seed(seed, 1))
     returns, lengths, qs, gs, owners = [], [], [], [], []
     for episode in range(num_episodes):
-      ts = self._environment.reset()
+      ts = environment.reset()
       state = self._initial_state(1)
       prev_action, prev_reward, first = 0, 0.0, True
       rewards, values, t = [], [], 0
@@ -387,7 +395,7 @@ class RecurrentEvaluator:
         k = jax.random.fold_in(jax.random.fold_in(key, episode), t)
         action, value, state = self._act(params, k, ts.observation, prev_action, prev_reward, first, state)
         action = int(action)
-        ts = self._environment.step(action)
+        ts = environment.step(action)
         reward = 0.0 if ts.reward is None else float(ts.reward)
         rewards.append(reward)
         values.append(float(value))

@@ -64,7 +64,7 @@ def is_recurrent(config) -> bool:
 def from_config(config) -> Head:
   """The head object of an AgentConfig (its options from the config's fields)."""
   if is_recurrent(config):
-    return RecurrentCore.from_config(config)
+    return RecurrentCore.from_config(config, HEADS[config.network_head])
   return HEADS[config.network_head].from_config(config)
 
 

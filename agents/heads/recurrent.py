@@ -36,8 +36,10 @@ class RecurrentCore(Head):
     self.value_rescaling = bool(value_rescaling)
 
   @classmethod
-  def from_config(cls, config):
-    return cls(config.head != 'bc', config.value_rescaling)
+  def from_config(cls, config, output_head: type[Head] = Head):
+    """output_head: the registered head class of config.head; its has_values says whether the
+    core's outputs are action values (False for BC's logits)."""
+    return cls(output_head.has_values, config.value_rescaling)
 
   def make_networks(self, config, spec) -> rn.RecurrentNetworks:
     kind, kwargs = _core_kwargs(config)
