@@ -181,16 +181,23 @@ class AgentBuilder:
   def make_dataset_iterator(self, source, *, streaming: bool = False,
                             updates_per_call: Optional[int] = None, loader: str = "rlds",
                             **load_kwargs: Any):
-    """DeviceStore of `source` (default), or with streaming=True an iterator of Transitions stacked
+    """DeviceStore of `source` (default), or with streaming=True an iterator of batches stacked
     [K, sample_batch_size, ...] (K = updates_per_call, default the learner's) for update_batches.
-    `loader` names how the source is read (rbve.datasets.loaders: 'rlds', 'rlu_atari')."""
+    `loader` names how the source is read (rbve.datasets.loaders: 'rlds', 'rlu_atari', ...); a
+    sequence loader ('sequences', 'rlu_dmlab') gives a DeviceSequenceStore (recurrent agents).
+    The config's discount, n_step and frame_stack are passed where the loader takes them."""
     from rbve import datasets  # lazily: the data layer pulls in TensorFlow
-    from rbve.datasets import loaders
+    from rbve.datasets import loaders, sequences
 
     read = loaders.get(loader)
-    kwargs = self.load_kwargs(**load_kwargs)
+    accepted = loaders.kwargs_of(loader)
+    kwargs = {k: v for k, v in self.load_kwargs().items() if k in accepted}
+    kwargs.update(load_kwargs)
     if not streaming:
-      return datasets.device_store(read.load(source, **kwargs))
+      store = read.load(source, **kwargs)
+      if loaders.batches_of(loader) == "sequences":
+        return sequences.device_sequence_store(store)
+      return datasets.device_store(store)
     k = updates_per_call or self._config.updates_per_call
     if k is None:
       k = default_updates_per_call(self._config.network)

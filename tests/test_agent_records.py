@@ -54,6 +54,16 @@ def test_heads_come_from_the_config_and_the_constant_has_one_definition():
   assert recurrent_config('R2D2').network == 'r2d2' and recurrent_config('R2D2').recurrent
 
 
+def test_a_recurrent_builder_reads_sequence_datasets(tmp_path):
+  path = MG.ensure_dataset(0.25, 0, episodes=30, memory_length=2, root=tmp_path)
+  builder = builder_for('B', recurrent=True, network='mlp_lstm', hidden_sizes=(8,), batch_size=4,
+                        discount=0.99)
+  store = builder.make_dataset_iterator(str(path), loader='sequences')
+  assert isinstance(store, S.DeviceSequenceStore)
+  batch = store.sample(jax.random.PRNGKey(0), 4)
+  assert batch.action.ndim == 2 and batch.action.shape[0] == 4
+
+
 def test_a_recurrent_agent_through_the_shared_builder_and_learner():
   episodes = list(MG.run_episodes(40, epsilon=0.25, seed=0, memory_length=2))
   store = S.device_sequence_store(S.load_sequences(episodes, n_step=5, discount=0.99))
