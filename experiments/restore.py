@@ -36,7 +36,6 @@ from rbve import io as rbve_io
 from rbve.agents import builders
 from rbve.agents.config import AgentConfig
 from rbve.experiments import checkpointing
-from rbve.experiments import recurrent
 
 RUN_RECORD = "run.json"
 RECORD_FORMAT = "rbve.run"
@@ -66,49 +65,29 @@ def _json_default(value: Any) -> Any:
 
 
 def agent_config_to_dict(config: AgentConfig) -> dict[str, Any]:
-  """Every field of `config` (AgentConfig.to_dict() where it exists)."""
-  to_dict = getattr(config, "to_dict", None)
-  values = to_dict() if to_dict is not None else dataclasses.asdict(config)
-  return jsonable(values)
+  """Every field of `config`, JSON-able (AgentConfig.to_dict)."""
+  return jsonable(config.to_dict())
 
 
 def agent_config_from_dict(values: Mapping[str, Any]) -> AgentConfig:
-  """The AgentConfig of agent_config_to_dict (AgentConfig.from_dict where it exists)."""
-  from_dict = getattr(AgentConfig, "from_dict", None)
-  if from_dict is not None:
-    return from_dict(dict(values))
-  fields = {f.name: f for f in dataclasses.fields(AgentConfig)}
-  unknown = sorted(set(values) - set(fields))
-  if unknown:
-    raise errors.ConfigError(f"agent config has unknown fields {unknown}: written by another rbve "
-                             f"version")
-  kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
-  return AgentConfig(**kwargs)
+  """The AgentConfig of agent_config_to_dict (AgentConfig.from_dict: ConfigError naming missing and
+  unknown fields, e.g. of a record another version wrote)."""
+  return AgentConfig.from_dict(dict(values))
 
 
 def spec_to_dict(spec: Any) -> dict[str, Any]:
-  """EnvironmentSpec.to_dict() where it exists, else its fields (dtype by name)."""
-  to_dict = getattr(spec, "to_dict", None)
-  if to_dict is not None:
-    return jsonable(to_dict())
-  return {"observation_shape": [int(d) for d in spec.observation_shape],
-          "observation_dtype": np.dtype(spec.observation_dtype).name,
-          "num_actions": int(spec.num_actions)}
+  """EnvironmentSpec.to_dict(): shape as a list, dtype by name, action count."""
+  return jsonable(spec.to_dict())
 
 
 def spec_from_dict(values: Mapping[str, Any]) -> Any:
   """The EnvironmentSpec of spec_to_dict."""
-  from_dict = getattr(builders.EnvironmentSpec, "from_dict", None)
-  if from_dict is not None:
-    return from_dict(dict(values))
-  return builders.EnvironmentSpec(tuple(int(d) for d in values["observation_shape"]),
-                                  np.dtype(values["observation_dtype"]), int(values["num_actions"]))
+  return builders.EnvironmentSpec.from_dict(dict(values))
 
 
 def builder_of(config: AgentConfig) -> Any:
-  """The AgentBuilder of a resolved config (builders.builder_from_config where it exists)."""
-  make = getattr(builders, "builder_from_config", None)
-  return make(config) if make is not None else builders.AgentBuilder(config)
+  """The AgentBuilder of a resolved config, recurrent agents included."""
+  return builders.builder_from_config(config)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -120,13 +99,11 @@ def record_path(run_dir: str | Path) -> Path:
 
 
 def make_record(config: Any, agent: AgentConfig, spec: Any, dataset: str, updates_per_call: int, *,
-                batches: str = "transitions",
-                network: Mapping[str, Any] | None = None) -> dict[str, Any]:
+                batches: str = "transitions") -> dict[str, Any]:
   """The run record of ExperimentConfig `config` resolved to `agent`, `spec`, `dataset` and K."""
   return jsonable({
       "format": RECORD_FORMAT, "version": RECORD_VERSION, "rbve_version": rbve.__version__,
       "agent": agent_config_to_dict(agent),
-      "network": None if network is None else dict(network),  # a recurrent run's Q-network
       "requested": {"agent": config.agent, "agent_overrides": dict(config.agent_overrides)},
       "environment_spec": spec_to_dict(spec),
       "data": {"dataset": str(dataset), "loader": config.loader,
@@ -214,16 +191,14 @@ _PROGRAMS: "collections.OrderedDict[tuple, Program]" = collections.OrderedDict()
 _MAX_PROGRAMS = 8
 
 
-def program(agent: AgentConfig, spec: Any, updates_per_call: int, *,
-            network: Mapping[str, Any] | None = None) -> Program:
-  """The Program of (agent, spec, K[, recurrent network]), reused in-process: learners and policies
-  are stateless apart from their jit caches, so runs of one agent in one process compile the update
-  and policy once."""
-  key = (agent, tuple(spec), int(updates_per_call), json.dumps(network, sort_keys=True))
+def program(agent: AgentConfig, spec: Any, updates_per_call: int) -> Program:
+  """The Program of (agent, spec, K), reused in-process: learners and policies are stateless apart
+  from their jit caches, so runs of one agent in one process compile the update and policy once."""
+  key = (agent, tuple(spec), int(updates_per_call))
   if key in _PROGRAMS:
     _PROGRAMS.move_to_end(key)
     return _PROGRAMS[key]
-  builder = builder_of(agent) if network is None else recurrent.RecurrentBuilder(agent, network)
+  builder = builder_of(agent)
   networks = builder.make_networks(spec)
   learner = builder.make_learner(networks, spec, updates_per_call=int(updates_per_call))
   policy = builder.make_policy(networks, evaluation=True)
@@ -338,7 +313,7 @@ def restore_agent(run_dir_or_checkpoint: str | Path, step: int | None = None, *,
   agent = agent_config_from_dict(record["agent"])
   spec = spec_from_dict(record["environment_spec"])
   k = int(updates_per_call or record["training"]["updates_per_call"])
-  made = program(agent, spec, k, network=record.get("network"))
+  made = program(agent, spec, k)
   seed = int(record["training"]["seed"])
   try:
     restored = checkpointing.restore(checkpoint,

@@ -326,10 +326,9 @@ def run_experiment(
         f"the dataset was recorded in")
   spec = spec._replace(num_actions=env_spec.num_actions)
 
-  network = None
   if batches == "sequences":
-    agent, network = recurrent.configure(agent, spec, config.agent_overrides)
-  made = restore_lib.program(agent, spec, k, network=network)
+    agent = recurrent.configure(agent, spec, config.agent_overrides)
+  made = restore_lib.program(agent, spec, k)
   learner = made.learner
   env_key = (task_key(config.task, config.task_kwargs) if config.environment_factory is None
              else ("factory", id(env_factory)))
@@ -346,8 +345,7 @@ def run_experiment(
 
   workdir = config.workdir_path
   ckpt_root = workdir / restore_lib.CHECKPOINT_SUBDIR if workdir is not None else None
-  record = restore_lib.make_record(config, agent, spec, dataset, k, batches=batches,
-                                   network=network)
+  record = restore_lib.make_record(config, agent, spec, dataset, k, batches=batches)
   state = None
   step = 0
   evaluations: list[dict[str, float]] = []

@@ -16,12 +16,6 @@ from rbve import io as rbve_io
 from rbve.experiments import restore
 
 
-def _core(record) -> str:
-  """The recurrent core a record holds: its "network" entry, or the agent's own `network` field
-  where AgentConfig names recurrent cores."""
-  return record["network"]["kind"] if record["network"] else record["agent"]["network"]
-
-
 def _leaves_bytes(tree):
   import jax
   return [np.asarray(x).tobytes() for x in jax.tree_util.tree_leaves(tree)]
@@ -48,7 +42,7 @@ def test_train_a_recurrent_agent_on_the_memory_testbed_resume_and_evaluate(memor
   record = restore.read_record(whole)
   assert record["data"]["loader"] == "sequences" and record["data"]["batches"] == "sequences"
   assert record["agent"]["discount"] == 0.997 and record["agent"]["n_step"] == 5  # table 6
-  assert _core(record) == "mlp_lstm" and record["evaluation"]["task"] == "memory/3"
+  assert record["agent"]["network"] == "mlp_lstm" and record["evaluation"]["task"] == "memory/3"
   evals = rbve_io.read_csv(whole / "logs" / "eval.csv")
   assert [int(r["step"]) for r in evals] == [20, 40] and int(float(evals[0]["episodes"])) == 5
   assert [int(r["step"]) for r in rbve_io.read_csv(whole / "logs" / "train.csv")] == [20, 40]
@@ -99,7 +93,7 @@ def test_train_r2d2_on_rlu_dmlab_data_without_deepmind_lab(tmp_path, capsys):
   record = restore.read_record(workdir)
   assert record["environment_spec"] == {"observation_shape": [72, 96, 3], "observation_dtype": "uint8",
                                         "num_actions": 15}
-  assert _core(record) == "r2d2" and record["agent"]["name"] == "R2D2"
+  assert record["agent"]["network"] == "r2d2" and record["agent"]["name"] == "R2D2"
   assert [int(r["step"]) for r in rbve_io.read_csv(workdir / "logs" / "train.csv")] == [1, 2]
   assert not (workdir / "logs" / "eval.csv").exists()
   restored = restore.restore_agent(workdir)
