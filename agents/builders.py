@@ -6,18 +6,18 @@ Final public API (stable; rbve.experiments builds on it):
     EnvironmentSpec.from_environment(environment: dm_env.Environment) -> EnvironmentSpec
     EnvironmentSpec.from_store(store) -> EnvironmentSpec (TransitionStore, DeviceStore, Transitions)
   AgentBuilder(config: AgentConfig)
-    .config -> AgentConfig
-    .make_networks(spec: EnvironmentSpec) -> AgentNetworks
+    .config -> AgentConfig;  .head -> the rbve.agents.heads Head object
+    .make_networks(spec: EnvironmentSpec) -> AgentNetworks (RecurrentNetworks for recurrent cores)
     .make_learner(networks: AgentNetworks, spec: EnvironmentSpec | None = None, *,
                   updates_per_call: int | None = None) -> Learner
     .make_policy(networks: AgentNetworks, evaluation: bool = True, epsilon: float | None = None)
         -> policy(policy_params: PolicyParams, key, observation [*obs])
            -> (action int32[], q float32[])
     .make_actor(policy, environment, *, discount: float | None = None, seed: int = 0)
-        -> rbve.agents.actors.EvaluatorActor
+        -> rbve.agents.actors.EvaluatorActor (RecurrentEvaluator for recurrent cores)
     .make_dataset_iterator(source, *, streaming: bool = False, loader: str = 'rlds', **load_kwargs)
-        -> rbve.datasets.DeviceStore (default) or, streaming=True, an iterator of Transitions
-           [K, sample_batch_size, ...] for Learner.update_batches
+        -> rbve.datasets.DeviceStore (default; DeviceSequenceStore for a sequence loader) or,
+           streaming=True, an iterator of batches [K, sample_batch_size, ...] for update_batches
     .load_kwargs(**load_kwargs) -> dict   (discount, n_step, frame_stack from the config, then yours)
   stacked_batches(iterator, k) -> iterator of k consecutive batches stacked on a new leading axis
   builder_for(name: str, *, atari: bool = False, recurrent: bool = False, **overrides)

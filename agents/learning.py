@@ -69,7 +69,7 @@ class PolicyParams(NamedTuple):
 def default_updates_per_call(network: str, backend: Optional[str] = None) -> int:
   """K when config.updates_per_call is None.
 
-  MLP: 1000 (benchmarks/learner_benchmark.py; dispatch amortised, see BUILD_NOTES.md section 4). Nature-DQN
+  MLP: 1000 (benchmarks/learner_benchmark.py; dispatch amortised, see docs/benchmarks.md). Nature-DQN
   torso: 1 on CPU (a conv backward pass inside lax.scan ran 6-10x slower on XLA:CPU), 100 elsewhere.
   """
   backend = backend or jax.default_backend()
