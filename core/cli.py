@@ -30,6 +30,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
                                         "coverage study (fig. 8) on the partially observable memory testbed"),
     ("experiment", "atari"): ("rbve.studies.atari_table", "the RL Unplugged Atari table"),
     ("evaluator",): ("rbve.commands.evaluator", "evaluate a learner's checkpoints as they appear"),
+    ("evaluate-offline",): ("rbve.commands.evaluate_offline", "estimate a run's policy value from a dataset (fitted Q evaluation)"),
 }
 
 

@@ -107,3 +107,66 @@ def test_fqe_converges_to_exact_policy_value(tmp_path):
                              atol=0.02)
   assert abs(result.estimate - expected) < 0.01, (result.estimate, expected)
   assert result.low <= result.estimate <= result.high
+
+
+# ------------------------------------------------------------------------------------------------
+# A tiny trained run on bsuite catch, through the command.
+
+
+@pytest.fixture(scope='module')
+def catch_run(tmp_path_factory):
+  import rbve.agents  # noqa: F401  # rlax (via distrax/tfp) must load before TensorFlow
+  from rbve.datasets import bsuite_generation
+  from rbve.experiments import run as run_lib
+  from rbve.experiments.config import ExperimentConfig
+
+  root = tmp_path_factory.mktemp('catch')
+  data = bsuite_generation.generate_dataset('catch', 0.5, 0, root / 'data', episodes=20,
+                                            fraction=1.0, progress=False)
+  config = ExperimentConfig(agent='B', dataset=str(data), task='catch', num_steps=100,
+                            eval_every=100, eval_episodes=2, seed=0, workdir=str(root / 'run'),
+                            progress=False, tensorboard=False, print_evaluations=False,
+                            agent_overrides={'updates_per_call': 50})
+  run_lib.run_experiment(config)
+  return root, data
+
+
+def test_evaluate_offline_command_on_a_catch_run(catch_run, capsys):
+  import json
+
+  from rbve import cli
+
+  root, data = catch_run
+  out = root / 'fqe' / 'result.json'
+  code = cli.main(['evaluate-offline', '--run', str(root / 'run'), '--dataset', str(data),
+                   '--steps', '300', '--fqe-seeds', '2', '--bootstrap', '300',
+                   '--output', str(out)])
+  assert code == 0
+  printed = capsys.readouterr().out
+  assert 'V^pi =' in printed and 'bootstrap interval' in printed
+  result = json.loads(out.read_text())
+  assert np.isfinite(result['estimate'])
+  assert result['low'] <= result['estimate'] <= result['high']
+  assert result['num_episodes'] == 20 and result['num_seeds'] == 2
+  assert result['epsilon'] == pytest.approx(0.4 ** 8)
+  assert out.with_suffix('.csv').read_text().startswith('run,checkpoint_step,agent,')
+  # Catch returns lie in [-1, 1]; 300 updates from zero cannot leave that range far behind.
+  assert -2.0 < result['estimate'] < 2.0
+
+
+def test_evaluate_offline_refuses_a_dataset_of_another_task(catch_run, tmp_path):
+  from rbve.experiments import offline_evaluation as ope
+
+  root, _ = catch_run
+  chain_dataset(tmp_path / 'chain', episodes=3)
+  with pytest.raises(ConfigError, match='dataset of the run'):
+    ope.evaluate_run(root / 'run', str(tmp_path / 'chain'), num_steps=10)
+
+
+def test_rank_correlation_by_hand():
+  from rbve.experiments.offline_evaluation import rank_correlation
+
+  assert rank_correlation([1, 2, 3], [10, 20, 30]) == pytest.approx(1.0)
+  assert rank_correlation([1, 2, 3], [3, 2, 1]) == pytest.approx(-1.0)
+  # ranks x (1, 2.5, 2.5), y (1, 2, 3): rho = 0.866...
+  assert rank_correlation([0, 5, 5], [1, 2, 3]) == pytest.approx(np.sqrt(3) / 2)
