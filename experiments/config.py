@@ -8,10 +8,13 @@ from pathlib import Path
 from typing import Any, Callable, Mapping
 
 from rbve.datasets import loaders
+from rbve.environments import jax_bsuite
 from rbve.errors import ConfigError
 
 # Keyword arguments `rbve.datasets.load_store` (the 'rlds' loader) accepts besides the source.
 LOAD_KWARGS: tuple[str, ...] = loaders.COMMON_KWARGS
+# ExperimentConfig.eval_backend: bsuite's Python environments, or the JAX ones in one compiled call.
+EVAL_BACKENDS: tuple[str, ...] = ("python", "jax")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,6 +59,10 @@ class ExperimentConfig:
       The stream is seeded by `seed` (same episode subset); each checkpoint saves the stream's
       position, so a resumed streaming run continues the uninterrupted run's batches exactly.
     shuffle_buffer: transitions held by the streaming shuffle buffer.
+    eval_backend: how evaluations play their episodes: 'python' (bsuite's own environments through
+      EvaluatorActor, the reference) or 'jax' (the JAX bsuite environments, all episodes in one
+      compiled call: rbve.agents.ingraph_eval.InGraphEvaluator; bsuite tasks without task_kwargs
+      only; the same numbers, see docs/decisions/0090 and 0110). Recorded in run.json.
   """
 
   agent: str
@@ -83,6 +90,7 @@ class ExperimentConfig:
   tensorboard: bool = True
   streaming: bool = False
   shuffle_buffer: int = 20_000
+  eval_backend: str = "python"
 
   @property
   def checkpoint_interval(self) -> int:
@@ -126,6 +134,14 @@ class ExperimentConfig:
       raise ConfigError(f"score_window must lie in (0, 1], got {self.score_window}")
     if self.keep_checkpoints < 1:
       raise ConfigError(f"keep_checkpoints must be >= 1, got {self.keep_checkpoints}")
+    if self.eval_backend not in EVAL_BACKENDS:
+      raise ConfigError(f"eval_backend must be one of {', '.join(EVAL_BACKENDS)}, got "
+                        f"{self.eval_backend!r} (--eval-backend python|jax)")
+    if self.eval_backend == "jax" and (self.environment_factory is not None or self.task_kwargs
+                                       or self.task not in jax_bsuite.ENVIRONMENTS):
+      raise ConfigError(f"eval_backend='jax' evaluates the JAX bsuite tasks "
+                        f"({', '.join(jax_bsuite.ENVIRONMENTS)}) without task_kwargs or an "
+                        f"environment_factory; task {self.task!r} needs --eval-backend python")
     accepted = loaders.kwargs_of(self.loader)
     unknown = sorted(set(self.load_kwargs) - set(accepted))
     if unknown:

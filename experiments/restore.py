@@ -7,7 +7,8 @@ A run directory (`ExperimentConfig.workdir`) holds `run.json`, written atomicall
    "requested":        {"agent": name, "agent_overrides": {...}}   (what the command line asked for),
    "environment_spec": the spec the networks were built from (EnvironmentSpec.to_dict()),
    "data":             {"dataset", "loader", "load_kwargs", "streaming", "shuffle_buffer", "batches"},
-   "evaluation":       {"task", "task_kwargs", "environment", "episodes", "envs", "every", "at_start"},
+   "evaluation":       {"task", "task_kwargs", "environment", "episodes", "envs", "every", "at_start",
+                        "backend"},   (backend: 'python' or 'jax', ExperimentConfig.eval_backend)
    "training":         {"seed", "num_steps", "updates_per_call"}}
 
 `restore_agent(run_dir_or_checkpoint, step=None)` rebuilds networks, learner, policy and learner state
@@ -113,7 +114,8 @@ def make_record(config: Any, agent: AgentConfig, spec: Any, dataset: str, update
       "evaluation": {"task": config.task, "task_kwargs": dict(getattr(config, "task_kwargs", {})),
                      "environment": "task" if config.environment_factory is None else "factory",
                      "episodes": int(config.eval_episodes), "envs": int(config.eval_envs),
-                     "every": int(config.eval_every), "at_start": bool(config.eval_at_start)},
+                     "every": int(config.eval_every), "at_start": bool(config.eval_at_start),
+                     "backend": str(getattr(config, "eval_backend", "python"))},
       "training": {"seed": int(config.seed), "num_steps": int(config.num_steps),
                    "updates_per_call": int(updates_per_call)},
   })
@@ -162,6 +164,9 @@ def record_differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> 
   """'field: recorded X, now Y' for each entry (but num_steps and the version) that differs."""
   mutable = {".".join(m) for m in _MUTABLE}
   a, b = _flatten(saved), _flatten(current)
+  for flat in (a, b):  # a record written before eval_backend evaluated in Python
+    if "evaluation.task" in flat:
+      flat.setdefault("evaluation.backend", "python")
   return [f"{k}: recorded {a.get(k)!r}, now {b.get(k)!r}" for k in sorted(set(a) | set(b))
           if k not in mutable and a.get(k) != b.get(k)]
 
@@ -332,6 +337,11 @@ def restore_agent(run_dir_or_checkpoint: str | Path, step: int | None = None, *,
 
 # ------------------------------------------------------------------------------------------------
 # What callers do with a restored agent.
+
+
+def eval_backend(record: Mapping[str, Any]) -> str:
+  """The recorded evaluation backend ('python' for records written before it was recorded)."""
+  return str(record["evaluation"].get("backend", "python"))
 
 
 def environment_factory(record: Mapping[str, Any],

@@ -45,9 +45,11 @@ import numpy as np
 
 # rbve.agents before anything that loads TensorFlow (rlax -> distrax -> tfp breaks otherwise).
 from rbve.agents import builders
+from rbve.agents import ingraph_eval
 from rbve.agents.config import AGENTS, agent_config, atari_config
 from rbve.agents.learning import default_updates_per_call
 from rbve import environments
+from rbve.environments import jax_bsuite
 from rbve import io as rbve_io
 from rbve.datasets import loaders
 from rbve.datasets import rlu_dmlab
@@ -191,14 +193,22 @@ _ACTORS: "collections.OrderedDict[tuple, Any]" = collections.OrderedDict()
 _MAX_ACTORS = 8
 
 
-def evaluation_actor(builder: Any, policy: Any, env_key: Any, env_factory: Any) -> Any:
+def evaluation_actor(builder: Any, policy: Any, env_key: Any, env_factory: Any, *,
+                     backend: str = "python", task: str | None = None) -> Any:
   """The evaluator actor of an evaluation policy in an environment, reused in-process (the policy
-  compiles once per program)."""
-  key = (id(policy), env_key)
+  compiles once per program). backend 'jax': an InGraphEvaluator of JAX bsuite `task` (the same
+  run_episodes, all episodes in one compiled call; docs/decisions/0110)."""
+  key = (id(policy), env_key, backend)
   if key in _ACTORS and _ACTORS[key][0] is policy:
     _ACTORS.move_to_end(key)
     return _ACTORS[key][1]
-  if recurrent.is_recurrent(builder):
+  if backend == "jax":
+    if recurrent.is_recurrent(builder) or task not in jax_bsuite.ENVIRONMENTS:
+      raise ConfigError(f"eval_backend 'jax' plays feed-forward agents in the JAX bsuite tasks "
+                        f"({', '.join(jax_bsuite.ENVIRONMENTS)}); task {task!r} needs "
+                        f"--eval-backend python")
+    actor = ingraph_eval.InGraphEvaluator(policy, task, discount=builder.config.discount)
+  elif recurrent.is_recurrent(builder):
     actor = recurrent.evaluation_actor(builder, policy, env_factory)
   else:
     actor = builder.make_actor(policy, env_factory)
@@ -334,7 +344,8 @@ def run_experiment(
              else ("factory", id(env_factory)))
   actor = None
   if env_factory is not None:
-    actor = evaluation_actor(made.builder, made.policy, env_key, env_factory)
+    actor = evaluation_actor(made.builder, made.policy, env_key, env_factory,
+                             backend=config.eval_backend, task=config.task)
   else:
     print(f"rbve: {config.agent} on {config.task}: evaluation skipped ({skipped}); the run trains, "
           f"checkpoints and logs as usual", flush=True)

@@ -189,7 +189,8 @@ def checkpoint_evaluate_fn(run_dir: str | Path, *, task: str | None = None, seed
           factory=restore.environment_factory(record, factory),
           seed=int(record["training"]["seed"] if seed is None else seed),
           episodes=int(ev["episodes"] if eval_episodes is None else eval_episodes),
-          envs=int(ev.get("envs", 1) if eval_envs is None else eval_envs))
+          envs=int(ev.get("envs", 1) if eval_envs is None else eval_envs),
+          backend=restore.eval_backend(record) if factory is None else "python")
     return settings
 
   def evaluate(path: Path, step: int) -> dict[str, Any]:
@@ -197,7 +198,8 @@ def checkpoint_evaluate_fn(run_dir: str | Path, *, task: str | None = None, seed
     restored = restore.restore_agent(path, run_dir=run_dir)
     actor = run_lib.evaluation_actor(restored.builder, restored.policy,
                                      run_lib.task_key(s["task"], {}) if environment_factory is None
-                                     else ("factory", id(environment_factory)), s["factory"])
+                                     else ("factory", id(environment_factory)), s["factory"],
+                                     backend=s["backend"], task=s["task"])
     row = run_lib.evaluation_row(actor, restored.policy_params, step, seed=s["seed"],
                                  episodes=s["episodes"], envs=s["envs"],
                                  has_values=restore.has_values(restored.builder))

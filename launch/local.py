@@ -312,7 +312,8 @@ def run_seeds_vmapped(configs: Sequence[Any]) -> list[SeedResult]:
   # One actor (one compiled policy) for every seed: each evaluation passes its own seed.
   env_key = (run_lib.task_key(c0.task, c0.task_kwargs) if c0.environment_factory is None
              else ("factory", id(env_factory)))
-  actor = run_lib.evaluation_actor(made.builder, made.policy, env_key, env_factory)
+  actor = run_lib.evaluation_actor(made.builder, made.policy, env_key, env_factory,
+                                   backend=c0.eval_backend, task=c0.task)
   states = learner.init_seeds(jnp.stack([jax.random.PRNGKey(c.seed) for c in configs]))
   loggers = []
   for c in configs:

@@ -36,12 +36,13 @@ from rbve.launch import ray_sweep
 from rbve.experiments import sweeps
 from rbve.experiments.sweeps import RunSpec
 from rbve.datasets import bsuite_generation as gen
-from rbve.experiments.config import ExperimentConfig
+from rbve.experiments.config import EVAL_BACKENDS, ExperimentConfig
 from rbve.experiments import run as run_lib
 from rbve.launch import evaluator
 from rbve.experiments.run import run_experiment
 from rbve.launch import local
 from rbve.studies import figures
+from rbve.studies import fqe_selection
 from rbve.studies import statistics
 from rbve.studies import tables
 
@@ -99,7 +100,8 @@ def ensure_study_dataset(key: DatasetKey, data_root: str | None = None,
 # One run
 
 
-def experiment_config(spec: RunSpec, run_dir: Path, dataset: str, *, progress: bool = False) -> Any:
+def experiment_config(spec: RunSpec, run_dir: Path, dataset: str, *, progress: bool = False,
+                      eval_backend: str = "python") -> Any:
   load_kwargs: dict[str, Any] = {}
   if spec.load_fraction != 1.0:
     load_kwargs = {"fraction": spec.load_fraction, "subsample": "episodes", "seed": spec.seed}
@@ -108,7 +110,7 @@ def experiment_config(spec: RunSpec, run_dir: Path, dataset: str, *, progress: b
       agent_overrides=spec.agent_overrides(), eval_every=spec.eval_every,
       eval_episodes=spec.eval_episodes, score_window=spec.score_window, seed=spec.seed,
       workdir=str(run_dir), progress=progress, tensorboard=False, load_kwargs=load_kwargs,
-      keep_checkpoints=2)
+      keep_checkpoints=2, eval_backend=eval_backend)
 
 
 def _window_mean(evaluations: Sequence[dict[str, Any]], spec: RunSpec, key: str) -> float:
@@ -149,11 +151,12 @@ def _train_metrics(run_dir: Path,
 
 
 def run_spec(spec: RunSpec, run_dir: Path, *, data_root: str | None = None, progress: bool = False,
-             evaluator_process: bool = False) -> dict[str, Any]:
+             evaluator_process: bool = False, eval_backend: str = "python") -> dict[str, Any]:
   """Trains and evaluates one run; returns its metrics (score: D.1.1's final-window mean return)."""
   import_agents_first()
   dataset = ensure_study_dataset(dataset_key(spec), data_root)
-  config = experiment_config(spec, Path(run_dir), dataset, progress=progress)
+  config = experiment_config(spec, Path(run_dir), dataset, progress=progress,
+                             eval_backend=eval_backend)
   t0 = time.perf_counter()
   if evaluator_process:
     evaluations = evaluator.run_learner_and_evaluator(config)
@@ -170,11 +173,12 @@ def run_spec(spec: RunSpec, run_dir: Path, *, data_root: str | None = None, prog
 
 
 def run_group(specs: Sequence[RunSpec], run_dirs: Sequence[Path], *, data_root: str | None = None,
-              progress: bool = False) -> list[dict[str, Any]]:
+              progress: bool = False, eval_backend: str = "python") -> list[dict[str, Any]]:
   """The seeds of one cell (same method, setting, task, epsilon) as one vmapped program."""
   import_agents_first()
   configs = [experiment_config(s, Path(d), ensure_study_dataset(dataset_key(s), data_root),
-                               progress=progress) for s, d in zip(specs, run_dirs)]
+                               progress=progress, eval_backend=eval_backend)
+             for s, d in zip(specs, run_dirs)]
   t0 = time.perf_counter()
   results = local.run_seeds_vmapped(configs)
   wall = round(time.perf_counter() - t0, 3)
@@ -243,7 +247,7 @@ def run_study(specs: Sequence[RunSpec], out: str | Path, *, launcher: str = "loc
               ray_address: str | None = None, num_cpus: int | None = None,
               data_root: str | None = None, progress: bool = True, select: str = "cell",
               run_progress: bool = False, outputs: bool = True,
-              vmap_seeds: bool = False) -> StudyResult:
+              vmap_seeds: bool = False, eval_backend: str = "python") -> StudyResult:
   """Datasets, then every unfinished run on `launcher`, then the table and figures."""
   if launcher not in LAUNCHERS:
     raise errors.ConfigError(f"--launcher {launcher!r}: expected one of {LAUNCHERS}")
@@ -255,7 +259,8 @@ def run_study(specs: Sequence[RunSpec], out: str | Path, *, launcher: str = "loc
     started = ray_sweep.init_ray(ray_address, num_cpus)
     try:
       prepare_datasets(pending, launcher=launcher, data_root=data_root, progress=progress)
-      fn = functools.partial(run_spec, data_root=data_root, progress=run_progress)
+      fn = functools.partial(run_spec, data_root=data_root, progress=run_progress,
+                             eval_backend=eval_backend)
       res = ray_sweep.run_sweep(specs, fn, out, progress=progress, shutdown=False)
     finally:
       if started:
@@ -265,13 +270,14 @@ def run_study(specs: Sequence[RunSpec], out: str | Path, *, launcher: str = "loc
     if pending:
       prepare_datasets(pending, launcher=launcher, data_root=data_root, progress=progress)
     fn = functools.partial(run_spec, data_root=data_root, progress=run_progress,
-                           evaluator_process=launcher == "processes")
+                           evaluator_process=launcher == "processes", eval_backend=eval_backend)
     group_fn = None
     if vmap_seeds:
       if launcher == "processes":
         raise errors.ConfigError("--vmap-seeds runs a cell's seeds in one process: use "
                                  "--launcher local")
-      group_fn = functools.partial(run_group, data_root=data_root, progress=run_progress)
+      group_fn = functools.partial(run_group, data_root=data_root, progress=run_progress,
+                                   eval_backend=eval_backend)
     res = local.run_sweep(specs, fn, out, progress=progress, group_fn=group_fn)
   table_path, figs = write_outputs(out, select=select) if outputs else (None, [])
   return StudyResult(out / "runs.csv", table_path, figs, len(specs), len(res.rows), res.skipped,
@@ -303,11 +309,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--eval-episodes", type=int, default=None)
   parser.add_argument("--data-root", default=None,
                       help="dataset cache root (default $RBVE_CACHE/datasets)")
-  parser.add_argument("--select", choices=("cell", "task", "global"), default="cell",
+  parser.add_argument("--select", choices=("cell", "task", "global", "fqe"), default="cell",
                       help="best setting per method chosen per (task, epsilon) cell, per task or "
-                           "overall")
+                           "overall; fqe: the cell table, then FQE's choice beside it "
+                           "(rbve.studies.fqe_selection)")
+  parser.add_argument("--fqe-steps", type=int, default=20_000,
+                      help="--select fqe: FQE updates per run (default 20000)")
   parser.add_argument("--vmap-seeds", action="store_true",
                       help="local launcher: train the seeds of each cell as one vmapped program")
+  parser.add_argument("--eval-backend", choices=EVAL_BACKENDS, default="python",
+                      help="evaluate in bsuite's Python environments (default) or the JAX ones, "
+                           "all episodes in one compiled call (the same numbers; docs/decisions/0110)")
   parser.add_argument("--list", action="store_true", help="print the run list and exit")
   parser.add_argument("--run-progress", action="store_true", help="show each run's progress bar")
   parser.add_argument("--no-progress", action="store_true")
@@ -329,6 +341,7 @@ def preset_from_args(args: argparse.Namespace) -> sweeps.Preset:
 
 def run(args: argparse.Namespace) -> int:
   preset = preset_from_args(args)
+  table_select = "cell" if args.select == "fqe" else args.select
   specs = sweeps.make_runs(preset, tasks=args.tasks, methods=args.methods, epsilons=args.epsilons,
                            seeds=args.seeds)
   if args.list:
@@ -344,11 +357,14 @@ def run(args: argparse.Namespace) -> int:
   print(f"bsuite study, preset {preset.name}: {len(specs)} runs -> {out}", flush=True)
   res = run_study(specs, out, launcher=args.launcher, ray_address=args.ray_address,
                   num_cpus=args.num_cpus, data_root=args.data_root, progress=not args.no_progress,
-                  select=args.select, run_progress=args.run_progress, vmap_seeds=args.vmap_seeds)
+                  select=table_select, run_progress=args.run_progress, vmap_seeds=args.vmap_seeds,
+                  eval_backend=args.eval_backend)
   if res.table_path is not None:
     print(res.table_path.read_text())
     if (out / "aggregates.md").exists():
       print((out / "aggregates.md").read_text())
+  if args.select == "fqe":  # a post-pass over the finished runs' directories
+    print(fqe_selection.fqe_selection(out, num_steps=args.fqe_steps)["md"].read_text())
   print(f"{res.ran} runs ran, {res.skipped} already finished, {len(res.failures)} failed; "
         f"{res.wall_time_s:.0f} s. CSV {res.csv_path}, table {res.table_path}, "
         f"figures {', '.join(str(p) for p in res.figures)}")

@@ -24,7 +24,7 @@ from typing import Any
 from rbve.errors import ConfigError
 from rbve.overrides import parse_overrides
 from rbve.datasets import loaders, minari_loader, rlu_atari
-from rbve.experiments.config import ExperimentConfig
+from rbve.experiments.config import EVAL_BACKENDS, ExperimentConfig
 from rbve.datasets import bsuite_generation
 from rbve.datasets import memory_generation
 from rbve import environments
@@ -59,6 +59,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--eval-episodes", type=int, default=20, help="episodes per evaluation")
   parser.add_argument("--eval-envs", type=int, default=1,
                       help="environments an evaluation plays in lockstep (batched policy calls)")
+  parser.add_argument("--eval-backend", choices=EVAL_BACKENDS, default="python",
+                      help="evaluate in bsuite's Python environments (default) or the JAX ones, "
+                           "all episodes in one compiled call (bsuite tasks; docs/decisions/0110)")
   parser.add_argument("--eval-at-start", action="store_true", help="also evaluate at step 0")
   parser.add_argument("--score-window", type=float, default=0.1,
                       help="final score: mean return of the evaluations in this final share of "
@@ -172,7 +175,8 @@ def config_from_args(args: argparse.Namespace):
       workdir=workdir, checkpoint_every=args.checkpoint_every,
       keep_checkpoints=args.keep_checkpoints, log_every=args.log_every,
       progress=not args.no_progress, tensorboard=not args.no_tensorboard,
-      streaming=args.streaming, shuffle_buffer=args.shuffle_buffer)
+      streaming=args.streaming, shuffle_buffer=args.shuffle_buffer,
+      eval_backend=args.eval_backend)
 
 
 def run(args: argparse.Namespace) -> int:
