@@ -170,3 +170,22 @@ def test_rank_correlation_by_hand():
   assert rank_correlation([1, 2, 3], [3, 2, 1]) == pytest.approx(-1.0)
   # ranks x (1, 2.5, 2.5), y (1, 2, 3): rho = 0.866...
   assert rank_correlation([0, 5, 5], [1, 2, 3]) == pytest.approx(np.sqrt(3) / 2)
+
+
+@pytest.mark.parametrize('agent', ['BRr', 'REM'])
+def test_target_probabilities_match_the_agents_own_greedy_policy(agent):
+  import jax
+
+  from rbve.agents.builders import builder_for
+
+  builder = builder_for(agent, hidden_sizes=(8,))
+  spec = EnvironmentSpec((3,), np.dtype(np.float32), 3)
+  networks = builder.make_networks(spec)
+  learner = builder.make_learner(networks, updates_per_call=1)
+  params = learner.policy_params(learner.init(jax.random.PRNGKey(1)))
+  policy = jax.jit(builder.make_policy(networks, evaluation=False))  # epsilon 0: greedy
+  obs = np.random.default_rng(0).normal(size=(16, 3)).astype(np.float32)
+  probs = np.asarray(fqe.target_probabilities(networks, params, 0.3)(jnp.asarray(obs)))
+  greedy = [int(policy(params, jax.random.PRNGKey(i), o)[0]) for i, o in enumerate(obs)]
+  np.testing.assert_allclose(probs.sum(axis=1), 1.0, rtol=1e-6)
+  np.testing.assert_allclose(probs[np.arange(16), greedy], 0.7 + 0.1, rtol=1e-6)
