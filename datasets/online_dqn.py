@@ -78,7 +78,7 @@ class OnlineDQNConfig:
 
 TABLE4_ONLINE = OnlineDQNConfig()
 
-# Per-task settings (BUILD_NOTES.md section 6 says why each differs from table 4): table 4's 20k minimum
+# Per-task settings (docs/data.md, 'bsuite datasets', says why each differs from table 4): table 4's 20k minimum
 # replay and 250k-step epsilon decay exceed or dwarf the episode budgets, so the replay warm-up, the
 # decay and the target period are scaled to each run's length, as Acme's bsuite defaults are.
 TASK_CONFIGS: dict[str, OnlineDQNConfig] = {

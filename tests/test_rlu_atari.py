@@ -16,7 +16,7 @@ import pytest
 pytest.importorskip("ale_py")
 
 # rbve.agents imports rlax -> tensorflow_probability, which demands tf_keras when TensorFlow is already
-# loaded; import it before any TensorFlow import (see BUILD_NOTES.md section 2).
+# loaded; import it before any TensorFlow import (see docs/decisions/0002-tensorflow-and-tf-keras.md).
 from rbve.agents import builders  # noqa: E402
 from rbve.datasets import atari_generation as gen  # noqa: E402
 from rbve.datasets import rlu_atari as rlu  # noqa: E402
