@@ -224,7 +224,8 @@ class EvaluatorActor:
       t = 0
       while not timestep.last():
         action, q = self._act(policy_params, key, episode, t, timestep.observation)
-        action = int(np.asarray(action))
+        action = np.asarray(action)
+        action = int(action) if action.ndim == 0 else action  # float action vectors pass as they are
         episode_q.append(float(np.asarray(q)))
         timestep = environment.step(action)
         rewards.append(0.0 if timestep.reward is None else float(timestep.reward))
@@ -291,7 +292,7 @@ class EvaluatorActor:
       actions, qs = jax.device_get((actions, qs))
       for i in active:
         q_values[i].append(float(qs[i]))
-        timesteps[i] = envs[i].step(int(actions[i]))
+        timesteps[i] = envs[i].step(int(actions[i]) if np.ndim(actions[i]) == 0 else actions[i])
         reward = timesteps[i].reward
         rewards[i].append(0.0 if reward is None else float(reward))
         t[i] += 1

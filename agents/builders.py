@@ -2,7 +2,9 @@
 
 Final public API (stable; rbve.experiments builds on it):
 
-  EnvironmentSpec(observation_shape: tuple[int, ...], observation_dtype: np.dtype, num_actions: int)
+  EnvironmentSpec(observation_shape: tuple[int, ...], observation_dtype: np.dtype, num_actions: int,
+                  action_minimum: tuple[float, ...] = (), action_maximum: tuple[float, ...] = ())
+    (float actions: num_actions 0 and the bounds of each action dimension; `continuous`)
     EnvironmentSpec.from_environment(environment: dm_env.Environment) -> EnvironmentSpec
     EnvironmentSpec.from_store(store) -> EnvironmentSpec (TransitionStore, DeviceStore, Transitions)
   AgentBuilder(config: AgentConfig)
@@ -55,17 +57,29 @@ Policy = Callable[[PolicyParams, jax.Array, Any], tuple[jax.Array, jax.Array]]
 
 
 class EnvironmentSpec(NamedTuple):
-  """What the networks need to know about the environment."""
+  """What the networks need to know about the environment. Discrete actions: num_actions. Float
+  action vectors [D]: num_actions 0 and action_minimum / action_maximum, D floats each."""
 
   observation_shape: tuple[int, ...]
   observation_dtype: np.dtype
   num_actions: int
+  action_minimum: tuple[float, ...] = ()
+  action_maximum: tuple[float, ...] = ()
+
+  @property
+  def continuous(self) -> bool:
+    """Whether actions are float vectors (bounds given)."""
+    return bool(self.action_minimum)
 
   @classmethod
   def from_environment(cls, environment) -> 'EnvironmentSpec':
     """From a dm_env environment: observation_spec() shape/dtype and action_spec().num_values."""
     obs_spec = environment.observation_spec()
     action_spec = environment.action_spec()
+    if (getattr(action_spec, 'num_values', None) is None and len(getattr(action_spec, 'shape', ())) == 1
+        and np.dtype(action_spec.dtype).kind == 'f'):  # a BoundedArray of float actions [D]
+      return cls(tuple(int(d) for d in obs_spec.shape), np.dtype(obs_spec.dtype), 0,
+                 *_bounds(action_spec.minimum, action_spec.maximum, action_spec.shape[0]))
     num_actions = getattr(action_spec, 'num_values', None)
     if num_actions is None:
       maximum = getattr(action_spec, 'maximum', None)
@@ -88,6 +102,13 @@ class EnvironmentSpec(NamedTuple):
     else:
       raise ConfigError(f'EnvironmentSpec.from_store: {type(store).__name__} has neither '
                         f'observation_spec nor observation; pass a TransitionStore or DeviceStore')
+    if np.dtype(np.asarray(store.action).dtype).kind == 'f':  # float action vectors [N, D]
+      actions = np.asarray(store.action)
+      options = getattr(store, 'options', None) or {}
+      lo, hi = options.get('action_minimum'), options.get('action_maximum')
+      if lo is None or hi is None:  # no recorded bounds (a DeviceStore): the actions' own range
+        lo, hi = actions.min(axis=0), actions.max(axis=0)
+      return cls(tuple(int(d) for d in shape), dtype, 0, *_bounds(lo, hi, actions.shape[-1]))
     num_actions = getattr(store, 'num_actions', None)
     if not num_actions:
       num_actions = int(max(np.max(np.asarray(store.action)),
@@ -96,9 +117,13 @@ class EnvironmentSpec(NamedTuple):
 
   def to_dict(self) -> dict[str, Any]:
     """JSON-able: observation_shape as a list, observation_dtype by name."""
-    return {'observation_shape': [int(d) for d in self.observation_shape],
-            'observation_dtype': np.dtype(self.observation_dtype).name,
-            'num_actions': int(self.num_actions)}
+    out = {'observation_shape': [int(d) for d in self.observation_shape],
+           'observation_dtype': np.dtype(self.observation_dtype).name,
+           'num_actions': int(self.num_actions)}
+    if self.continuous:  # discrete specs keep their three fields
+      out.update(action_minimum=[float(x) for x in self.action_minimum],
+                 action_maximum=[float(x) for x in self.action_maximum])
+    return out
 
   @classmethod
   def from_dict(cls, d) -> 'EnvironmentSpec':
@@ -106,7 +131,7 @@ class EnvironmentSpec(NamedTuple):
     fields = list(cls._fields)
     if not hasattr(d, 'keys'):
       raise ConfigError(f'EnvironmentSpec.from_dict needs a mapping, found {type(d).__name__}')
-    missing = [f for f in fields if f not in d]
+    missing = [f for f in fields if f not in d and f not in cls._field_defaults]
     unknown = sorted(set(d) - set(fields))
     if missing or unknown:
       raise ConfigError(f'EnvironmentSpec record: missing field(s) {missing}, unknown field(s) '
@@ -116,7 +141,16 @@ class EnvironmentSpec(NamedTuple):
     except TypeError as e:
       raise ConfigError(f'EnvironmentSpec record: observation_dtype {d["observation_dtype"]!r} is '
                         f'not a numpy dtype name') from e
-    return cls(tuple(int(x) for x in d['observation_shape']), dtype, int(d['num_actions']))
+    return cls(tuple(int(x) for x in d['observation_shape']), dtype, int(d['num_actions']),
+               tuple(float(x) for x in d.get('action_minimum', ())),
+               tuple(float(x) for x in d.get('action_maximum', ())))
+
+
+def _bounds(minimum, maximum, size: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
+  """(minimum, maximum) as tuples of `size` floats (scalars broadcast)."""
+  lo = np.broadcast_to(np.asarray(minimum, np.float64), (int(size),))
+  hi = np.broadcast_to(np.asarray(maximum, np.float64), (int(size),))
+  return tuple(float(x) for x in lo), tuple(float(x) for x in hi)
 
 
 class AgentBuilder:

@@ -82,6 +82,8 @@ class AgentConfig:
     burn_in: steps unrolled before the trained ones with the state's gradient stopped (recurrent).
     extra_terms: ((term key, coefficient), ...) for loss terms registered outside AgentConfig's
       fields (rbve.agents.terms.register; see docs/extending.md).
+    action_bins: K, the bins per action dimension of float actions (head 'decoupled'; see
+      docs/decisions/0100-decoupled-discretised-q.md).
   """
 
   name: str = 'B'
@@ -123,6 +125,7 @@ class AgentConfig:
   value_rescaling: bool = True
   burn_in: int = 0
   extra_terms: tuple[tuple[str, float], ...] = ()
+  action_bins: int = 3
 
   def __post_init__(self):
     self.validate()
@@ -148,7 +151,7 @@ class AgentConfig:
     if not isinstance(d, Mapping):
       raise ConfigError(f'AgentConfig.from_dict needs a mapping of fields, found {type(d).__name__}')
     fields = [f.name for f in dataclasses.fields(cls)]
-    missing = [f for f in fields if f not in d]
+    missing = [f for f in fields if f not in d and f not in _LATER_FIELDS]
     unknown = sorted(set(d) - set(fields))
     if missing or unknown:
       raise ConfigError(f'AgentConfig record (agent {d.get("name", "?")!r}): '
@@ -157,7 +160,7 @@ class AgentConfig:
                         + (f'unknown field(s) {unknown}' if unknown else '')
                         + '; a record lists every field of rbve.agents.config.AgentConfig '
                         '(write it with config.to_dict())')
-    values = dict(d)
+    values = {**_LATER_FIELDS, **d}
     values['hidden_sizes'] = tuple(int(h) for h in values['hidden_sizes'])
     values['extra_terms'] = tuple((str(k), float(v)) for k, v in values['extra_terms'])
     return cls(**values)
@@ -167,7 +170,7 @@ class AgentConfig:
   @property
   def network_head(self) -> str:
     """The registered head (rbve.agents.heads): 'tanh' for a reparametrised 'q' head, else `head`."""
-    return 'tanh' if self.reparametrized else self.head
+    return 'tanh' if self.reparametrized and self.head == 'q' else self.head
 
   @property
   def recurrent(self) -> bool:
@@ -210,8 +213,11 @@ class AgentConfig:
 
     for field in ('batch_size', 'target_update_period', 'alpha_batch_multiplier', 'rem_heads',
                   'iqn_num_online', 'iqn_num_target', 'iqn_num_policy', 'iqn_num_cosines', 'n_step',
-                  'frame_stack'):
+                  'frame_stack', 'action_bins'):
       positive_int(field)
+    if self.action_bins < 2:
+      raise ConfigError(f'AgentConfig {self.name}: action_bins must be >= 2 (bins per action '
+                        f'dimension), found {self.action_bins!r}')
     if self.updates_per_call is not None:
       positive_int('updates_per_call')
 
@@ -254,21 +260,38 @@ class AgentConfig:
       raise ConfigError(f'AgentConfig {self.name}: hidden_sizes must be positive layer widths, '
                         f'found {self.hidden_sizes!r}')
     # Combinations.
-    if self.reparametrized and self.head != 'q':
+    head_cls = heads_lib.HEADS[self.head]
+    if self.reparametrized and not head_cls.reparametrizable:
       raise ConfigError(f"AgentConfig {self.name}: reparametrized=True needs head='q' (the tanh x "
-                        f"alpha head), found head={self.head!r}")
-    if self.head == 'bc' and (self.backup != 'none' or self.ranking_coef or self.cql_coef):
+                        f"alpha head) or 'decoupled', found head={self.head!r}")
+    if not head_cls.has_values and (self.backup != 'none' or self.ranking_coef or self.cql_coef):
       raise ConfigError(f"AgentConfig {self.name}: head='bc' has no action values: use "
                         f"backup='none' and ranking_coef=cql_coef=0 (found backup={self.backup!r})")
-    if self.head == 'bc' and self.bc_coef <= 0:
+    if not head_cls.has_values and self.bc_coef <= 0:
       raise ConfigError(f'AgentConfig {self.name}: head=\'bc\' trains only the BC loss; bc_coef '
                         f'must be > 0, found {self.bc_coef}')
     if self.head == 'iqn' and self.backup not in ('sarsa', 'max', 'double_q'):
       raise ConfigError(f"AgentConfig {self.name}: head='iqn' needs a bootstrapped backup "
                         f"('sarsa', 'max' or 'double_q'), found {self.backup!r}")
-    if self.backup == 'none' and self.head != 'bc':
+    if self.backup == 'none' and head_cls.has_values:
       raise ConfigError(f"AgentConfig {self.name}: backup='none' (no TD term) is only for "
                         f"head='bc'")
+
+
+# Fields added after records were first written: a record without one gets this value.
+_LATER_FIELDS: dict[str, Any] = {'action_bins': 3}
+
+
+def for_float_actions(config: AgentConfig) -> AgentConfig:
+  """The config with its head's float-action form (heads.FLOAT_ACTION_HEADS: 'q' -> 'decoupled',
+  'bc' -> 'decoupled_bc'; a float-action head is kept), for data with float action vectors."""
+  if heads_lib.HEADS[config.head].action_dims:
+    return config
+  if config.head not in heads_lib.FLOAT_ACTION_HEADS:
+    raise ConfigError(f'agent {config.name}: head {config.head!r} has no form for float (continuous) '
+                      f'actions; the agents with one use the heads '
+                      f'{", ".join(heads_lib.FLOAT_ACTION_HEADS)} (see docs/control.md)')
+  return config.replace(head=heads_lib.FLOAT_ACTION_HEADS[config.head])
 
 
 def _replace(config: AgentConfig, changes: dict[str, Any]) -> AgentConfig:

@@ -69,8 +69,9 @@ class TransitionLoss:
 
   def check_batches(self, batches, seeds: bool, rows: int) -> None:
     shape = np.shape(batches.action)
-    rank = 3 if seeds else 2
-    if len(shape) != rank or shape[-1] != rows:
+    extra = int(self.head.action_dims)  # float action vectors: one more trailing dimension
+    rank = (3 if seeds else 2) + extra
+    if len(shape) != rank or shape[rank - 1 - extra] != rows:
       lead = '[S, K, B]' if seeds else '[K, B]'
       raise ConfigError(f'agent {self.config.name}: batches.action must have shape {lead} with '
                         f'B = sample_batch_size = {rows}, found {tuple(shape)}'
@@ -83,8 +84,8 @@ class TransitionLoss:
     b1 = cfg.batch_size
     inputs = head.sample_inputs(key, b1)
 
-    a_tm1 = batch.action.astype(jnp.int32)
-    a_t = batch.next_action.astype(jnp.int32)
+    a_tm1 = head.dataset_actions(networks, batch.action)
+    a_t = head.dataset_actions(networks, batch.next_action)
     has_target = backup.has_target(batch)  # [B2] or None
     r_t = batch.reward.astype(jnp.float32)
     d_t = batch.discount.astype(jnp.float32)
@@ -125,6 +126,7 @@ class TransitionLoss:
         batch=batch, inputs=inputs, out=out, q=q1, a_tm1=a_tm1[rows], r_t=r_t[rows],
         d_t=d_t[rows], a_t=a_t[rows], g=g[rows], out_t=out_t_all, out_t_online=out_t_online_all,
         has_target=has_target)
+    ctx = head.term_view(ctx)
     for term in self.terms:
       value = term(ctx)
       metrics[term.name] = value
@@ -132,12 +134,12 @@ class TransitionLoss:
     metrics['loss'] = total
 
     if head.has_values:
-      q_sg = sg(q1)
+      q_sg = sg(ctx.q)
       metrics['q_mean'] = jnp.mean(q_sg)
       metrics['q_max'] = jnp.max(q_sg)
       metrics['action_gap'] = jnp.mean(losses.action_gap(q_sg))
       metrics['ranking_violations'] = jnp.mean(
-          losses.ranking_violations(q_sg, a_tm1[rows], cfg.ranking_margin))
+          losses.ranking_violations(q_sg, ctx.a_tm1, cfg.ranking_margin))
     metrics['alpha'] = jnp.exp(sg(online.log_alpha))
     return total, metrics
 

@@ -205,6 +205,7 @@ class AgentNetworks:
     -> NetworkOutput (taus for IQN; head_weights for REM: the mixture sum_k w_k Q_k [B, A]
     instead of the heads [B, H, A]).
   `head` is a rbve.agents.heads Head (a registered name is resolved to one with default options).
+  action_grid: the bin values [D, K] of float actions (rbve.agents.heads.decoupled), else None.
   """
 
   transformed: hk.Transformed
@@ -213,6 +214,7 @@ class AgentNetworks:
   observation_shape: tuple[int, ...]
   observation_dtype: Any
   num_heads: int = 1
+  action_grid: Any = None
 
   def __post_init__(self):
     if isinstance(self.head, str):

@@ -167,6 +167,8 @@ def record_differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> 
   for flat in (a, b):  # a record written before eval_backend evaluated in Python
     if "evaluation.task" in flat:
       flat.setdefault("evaluation.backend", "python")
+    if "agent.name" in flat:  # a record written before action_bins (AgentConfig._LATER_FIELDS)
+      flat.setdefault("agent.action_bins", 3)
   return [f"{k}: recorded {a.get(k)!r}, now {b.get(k)!r}" for k in sorted(set(a) | set(b))
           if k not in mutable and a.get(k) != b.get(k)]
 

@@ -46,7 +46,7 @@ import numpy as np
 # rbve.agents before anything that loads TensorFlow (rlax -> distrax -> tfp breaks otherwise).
 from rbve.agents import builders
 from rbve.agents import ingraph_eval
-from rbve.agents.config import AGENTS, agent_config, atari_config
+from rbve.agents.config import AGENTS, agent_config, atari_config, for_float_actions
 from rbve.agents.learning import default_updates_per_call
 from rbve import environments
 from rbve.environments import jax_bsuite
@@ -155,7 +155,8 @@ def _streaming_spec(builder: Any, dataset: str, config: ExperimentConfig, env_sp
   """The observation spec of a streamed dataset, from its features (nothing is read: the stream
   itself opens at the first update), and the environment's action count."""
   spec = loaders.get(config.loader).spec(dataset, **builder.load_kwargs(**config.load_kwargs))
-  return builders.EnvironmentSpec(tuple(spec.shape), np.dtype(spec.dtype), env_spec.num_actions)
+  return builders.EnvironmentSpec(tuple(spec.shape), np.dtype(spec.dtype), env_spec.num_actions,
+                                  env_spec.action_minimum, env_spec.action_maximum)
 
 
 def _stream_opener(builder: Any, dataset: str, config: ExperimentConfig,
@@ -334,7 +335,11 @@ def run_experiment(
         f"actions) does not fit task {config.task!r} (observations "
         f"{tuple(env_spec.observation_shape)}, {env_spec.num_actions} actions): pass the --task "
         f"the dataset was recorded in")
-  spec = spec._replace(num_actions=env_spec.num_actions)
+  spec = spec._replace(num_actions=env_spec.num_actions,  # float actions: the task's bounds
+                      action_minimum=env_spec.action_minimum or spec.action_minimum,
+                      action_maximum=env_spec.action_maximum or spec.action_maximum)
+  if spec.continuous:  # float action vectors: the head's float-action form (docs/control.md)
+    agent = for_float_actions(agent)
 
   if batches == "sequences":
     agent = recurrent.configure(agent, spec, config.agent_overrides)

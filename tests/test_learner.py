@@ -492,8 +492,8 @@ def test_environment_spec_helpers():
     def action_spec(self):
       return specs.DiscreteArray(5)
 
-  assert EnvironmentSpec.from_environment(Env()) == ((2, 3), np.dtype(np.float32), 5)
+  assert EnvironmentSpec.from_environment(Env()) == EnvironmentSpec((2, 3), np.dtype(np.float32), 5)
   spec = EnvironmentSpec.from_store(_transitions())
-  assert spec == ((OBS_DIM,), np.dtype(np.float32), NUM_ACTIONS)
+  assert spec == EnvironmentSpec((OBS_DIM,), np.dtype(np.float32), NUM_ACTIONS)
   with pytest.raises(ConfigError, match='AgentConfig'):
     AgentBuilder('BRr')

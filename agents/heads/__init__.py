@@ -7,6 +7,8 @@ action values (the loss and the policy both call it). The registry has one line 
   'iqn'   Iqn                    implicit quantiles (Dabney et al., 2018)
   'bcq'   Bcq                    Q + BC logits, filtered argmax (Fujimoto et al., 2019)
   'bc'    BehaviourCloningHead   logits only
+  'decoupled'     DecoupledQ     float actions: Q(s, a) = mean_d Q_d(s, a_d), K bins per dimension
+  'decoupled_bc'  DecoupledBC    float actions: per-dimension BC logits
   recurrent cores (config.network in CORES): RecurrentCore (rbve.agents.heads.recurrent)
 
 `from_config(config)` picks the head of an AgentConfig; `register(name, cls)` adds one (see
@@ -19,6 +21,7 @@ from rbve.agents import modules
 from rbve.agents.heads.base import Head, HeadInputs
 from rbve.agents.heads.bc import BehaviourCloningHead
 from rbve.agents.heads.bcq import Bcq
+from rbve.agents.heads.decoupled import DecoupledBC, DecoupledQ
 from rbve.agents.heads.iqn import Iqn
 from rbve.agents.heads.q import PlainQ
 from rbve.agents.heads.recurrent import CORES, RecurrentCore
@@ -32,7 +35,13 @@ HEADS: dict[str, type[Head]] = {
     'iqn': Iqn,
     'bcq': Bcq,
     'bc': BehaviourCloningHead,
+    'decoupled': DecoupledQ,
+    'decoupled_bc': DecoupledBC,
 }
+
+# The head a float-action (continuous) dataset uses in place of a discrete one (rbve.agents.config
+# .for_float_actions); heads not listed have no float-action form.
+FLOAT_ACTION_HEADS: dict[str, str] = {'q': 'decoupled', 'bc': 'decoupled_bc'}
 
 # Feed-forward torsos and recurrent cores: the values of AgentConfig.network.
 NETWORKS: tuple[str, ...] = modules.TORSOS + CORES
@@ -70,6 +79,7 @@ def from_config(config) -> Head:
 
 modules._head_resolver = make
 
-__all__ = ['CORES', 'HEADS', 'NETWORKS', 'Head', 'HeadInputs', 'RecurrentCore', 'from_config',
+__all__ = ['CORES', 'FLOAT_ACTION_HEADS', 'HEADS', 'DecoupledBC', 'DecoupledQ', 'NETWORKS',
+           'Head', 'HeadInputs', 'RecurrentCore', 'from_config',
            'is_recurrent', 'make', 'names', 'register', 'BehaviourCloningHead', 'Bcq', 'Iqn', 'PlainQ',
            'Rem', 'TanhQ']

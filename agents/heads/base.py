@@ -44,6 +44,8 @@ class Head:
   name = ''
   has_values = True  # False: the outputs are not action values (BC's logits)
   config_selectable = True  # AgentConfig.head may name it
+  reparametrizable = False  # AgentConfig.reparametrized=True may use it
+  action_dims = 0  # trailing dimensions of a dataset action (1: float action vectors [D])
 
   @classmethod
   def from_config(cls, config) -> 'Head':
@@ -106,17 +108,36 @@ class Head:
     del out
     return None
 
-  def td_loss(self, backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha,
-              alpha_target, inputs: HeadInputs, config) -> jax.Array:
-    """td_loss(td) [B] with td from the backup's losses.py function on action values."""
+  def dataset_actions(self, networks, action) -> jax.Array:
+    """The int32 actions the loss indexes values with, from a batch's action field."""
+    del networks
+    return action.astype(jnp.int32)
+
+  def term_view(self, ctx):
+    """The LossContext the terms read (a head with several values per row maps it to rows of
+    [rows, A] values here; see rbve.agents.heads.decoupled)."""
+    return ctx
+
+  def q_of_action(self, values, a) -> jax.Array:
+    """values[b, a[b]] [B] (Q(s, a) from a head's values)."""
+    return losses.select(values, a)
+
+  def td_error(self, backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha,
+               alpha_target, inputs: HeadInputs) -> jax.Array:
+    """td [B] from the backup's losses.py function on action values."""
     q_tm1 = self.action_values(out, alpha, inputs)
     if not backup.bootstraps:
-      td = backup.td_error(q_tm1, a_tm1, r_t, d_t, None, None, a_t, g)
-    else:
-      q_t = self.action_values(out_t, alpha_target, inputs)
-      q_t_online = (self.action_values(out_t_online, alpha, inputs) if backup.online_next
-                    else None)
-      td = backup.td_error(q_tm1, a_tm1, r_t, d_t, q_t, q_t_online, a_t, g)
+      return backup.td_error(q_tm1, a_tm1, r_t, d_t, None, None, a_t, g)
+    q_t = self.action_values(out_t, alpha_target, inputs)
+    q_t_online = (self.action_values(out_t_online, alpha, inputs) if backup.online_next
+                  else None)
+    return backup.td_error(q_tm1, a_tm1, r_t, d_t, q_t, q_t_online, a_t, g)
+
+  def td_loss(self, backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha,
+              alpha_target, inputs: HeadInputs, config) -> jax.Array:
+    """td_loss(td) [B] with td = self.td_error(...)."""
+    td = self.td_error(backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha,
+                       alpha_target, inputs)
     return losses.td_loss(td, config.td_loss, config.huber_delta)
 
   # -- the loss ------------------------------------------------------------------------------------

@@ -7,3 +7,4 @@ from rbve.agents.heads.base import Head
 
 class PlainQ(Head):
   name = 'q'
+  reparametrizable = True  # as the tanh head (AgentConfig.network_head)

@@ -18,6 +18,8 @@ class LossContext:
   batch: the whole batch (B2 rows for reparametrised agents); out_t, out_t_online: next-state
   outputs over all rows (None where the backup needs none); has_target [B2] or None;
   online, target: LossParams (params, log_alpha); cache: a dict terms may share results through.
+  A head's term_view may map q, the actions, r_t, d_t, g and out to rows of its own (the decoupled
+  head: one row per action dimension); `unviewed` is then the context before that view.
   """
 
   config: Any
@@ -39,6 +41,7 @@ class LossContext:
   out_t_online: Any = None
   has_target: Optional[jax.Array] = None
   cache: dict = dataclasses.field(default_factory=dict)
+  unviewed: Optional['LossContext'] = None
 
 
 class Term:
