@@ -23,6 +23,13 @@ them after every call (a non-finite loss term raises NonFiniteLossError naming a
 term).
 Several seeds run as one compiled program: `init_seeds` / `update_seeds` vmap over the state.
 
+Traced hyperparameters (`Learner(..., traced=('learning_rate', 'ranking_coef'))`): the learning
+rate and the listed term coefficients live in the state, in the optimiser's
+optax.inject_hyperparams state (opt_state.hyperparams), instead of being compiled in as constants;
+`with_hyperparams(state, {...})` sets them. Runs differing only in those values then train as one
+vmapped program (update_seeds over states of different hyperparameters), and the values are
+checkpointed and restored with the state. Without `traced` nothing changes.
+
 The batch's `discount` already holds gamma^n times the dataset discount (rbve.datasets.Transitions),
 so the learner never multiplies by config.discount.
 """
@@ -30,7 +37,7 @@ so the learner never multiplies by config.discount.
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Mapping, NamedTuple, Optional
+from typing import Any, Callable, Mapping, NamedTuple, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -100,7 +107,7 @@ class Learner:
   """
 
   def __init__(self, networks: Any, config: AgentConfig, *, loss: Any = None,
-               updates_per_call: Optional[int] = None):
+               updates_per_call: Optional[int] = None, traced: Sequence[str] = ()):
     self._networks = networks
     self._config = config
     if loss is None:
@@ -115,15 +122,32 @@ class Learner:
     if k < 1:
       raise ConfigError(f'updates_per_call must be >= 1, found {k}')
     self._k = int(k)
-    self._optimizer = self._make_optimizer(config.learning_rate)
+    self._traced = tuple(traced)
+    coefficients = tuple(getattr(loss, 'coefficients', ()))
+    unknown = [n for n in self._traced if n != 'learning_rate' and n not in coefficients]
+    if unknown:
+      raise ConfigError(f'agent {config.name}: traced hyperparameters {unknown} are not among '
+                        f'learning_rate and the coefficients of its loss terms {list(coefficients)} '
+                        f'(a term with a zero coefficient is left out of the loss: give it a '
+                        f'positive one)')
+    self._traced_coefs = tuple(n for n in self._traced if n != 'learning_rate')
     b1, b2 = config.batch_size, config.alpha_batch_size
-    alpha_lr = config.learning_rate * config.alpha_lr_factor
     self._alpha_grad_scale = 1.0
+    self._alpha_lr_scale = config.alpha_lr_factor
     if config.alpha_factor_mode == 'step_size':
-      alpha_lr *= math.sqrt(b1 / b2)
+      self._alpha_lr_scale *= math.sqrt(b1 / b2)
     else:
       self._alpha_grad_scale = math.sqrt(b1 / b2)
-    self._alpha_optimizer = optax.adam(alpha_lr, eps=config.adam_eps)
+    if self._traced:
+      coefs = {n: float(getattr(config, n)) for n in self._traced_coefs}
+      self._optimizer = optax.inject_hyperparams(self._make_optimizer)(
+          learning_rate=config.learning_rate, **coefs)
+      self._alpha_optimizer = optax.inject_hyperparams(optax.adam, static_args=('eps',))(
+          learning_rate=self._alpha_lr(config.learning_rate), eps=config.adam_eps)
+    else:
+      self._optimizer = self._make_optimizer(config.learning_rate)
+      self._alpha_optimizer = optax.adam(self._alpha_lr(config.learning_rate),
+                                         eps=config.adam_eps)
 
     self._update_jit = jax.jit(self._update_many)
     self._update_batches_jit = jax.jit(self._update_batches_many)
@@ -133,7 +157,16 @@ class Learner:
     self._init_jit = jax.jit(self.init_pure)
     self._init_seeds_jit = jax.jit(jax.vmap(self.init_pure))
 
-  def _make_optimizer(self, learning_rate: float) -> optax.GradientTransformation:
+  def _alpha_lr(self, learning_rate):
+    """eta2 = eta1 * alpha_lr_factor (* sqrt(B1 / B2) in 'step_size' mode)."""
+    if isinstance(learning_rate, (int, float)):
+      return learning_rate * self._config.alpha_lr_factor * (
+          math.sqrt(self._config.batch_size / self._config.alpha_batch_size)
+          if self._config.alpha_factor_mode == 'step_size' else 1.0)
+    return learning_rate * self._alpha_lr_scale
+
+  def _make_optimizer(self, learning_rate: float, **coefficients) -> optax.GradientTransformation:
+    del coefficients  # traced term coefficients ride in the injected hyperparameters only
     adam = optax.adam(learning_rate, eps=self._config.adam_eps)
     if self._config.max_grad_norm is None:
       return adam
@@ -153,6 +186,38 @@ class Learner:
   def loss(self) -> Any:
     """The loss object: loss(networks, online, target, batch, key) -> (loss, metrics)."""
     return self._loss_fn
+
+  @property
+  def traced(self) -> tuple[str, ...]:
+    """The hyperparameters held in the state (opt_state.hyperparams) rather than compiled in."""
+    return self._traced
+
+  def with_hyperparams(self, state: LearnerState, values: Mapping[str, Any]) -> LearnerState:
+    """`state` with traced hyperparameters set (learning_rate also sets the alpha optimiser's
+    eta2 = eta1 * alpha_lr_factor (* sqrt(B1 / B2))); pure, vmappable. Host floats are rounded to
+    float32 once, as a compiled-in constant is."""
+    if not self._traced:
+      raise ConfigError(f'agent {self._config.name}: this Learner has no traced hyperparameters; '
+                        f'build it with traced=(...)')
+    unknown = sorted(set(values) - set(self._traced))
+    if unknown:
+      raise ConfigError(f'with_hyperparams: {unknown} are not traced (traced: {list(self._traced)})')
+    as32 = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+    hyper = dict(state.opt_state.hyperparams)
+    hyper.update({n: as32(v) for n, v in values.items()})
+    alpha_state = state.alpha_opt_state
+    if 'learning_rate' in values:
+      alpha_hyper = dict(alpha_state.hyperparams)
+      alpha_hyper['learning_rate'] = as32(self._alpha_lr(values['learning_rate']))
+      alpha_state = alpha_state._replace(hyperparams=alpha_hyper)
+    return state._replace(opt_state=state.opt_state._replace(hyperparams=hyper),
+                          alpha_opt_state=alpha_state)
+
+  def hyperparams(self, state: LearnerState) -> dict[str, Any]:
+    """The traced hyperparameters of `state` ({} without traced)."""
+    if not self._traced:
+      return {}
+    return {n: state.opt_state.hyperparams[n] for n in self._traced}
 
   @property
   def updates_per_call(self) -> int:
@@ -191,10 +256,13 @@ class Learner:
 
   # -- the loss -----------------------------------------------------------------------------------
 
-  def _loss(self, params, log_alpha, target_params, target_log_alpha, batch, key: jax.Array):
-    """The loss object on (params, log_alpha) and their targets -> (loss, metrics)."""
+  def _loss(self, params, log_alpha, target_params, target_log_alpha, batch, key: jax.Array,
+            weights=None):
+    """The loss object on (params, log_alpha) and their targets -> (loss, metrics); `weights`
+    (traced term coefficients) only where the learner traces some."""
+    extra = {} if weights is None else {'weights': weights}
     return self._loss_fn(self._networks, LossParams(params, log_alpha),
-                         LossParams(target_params, target_log_alpha), batch, key)
+                         LossParams(target_params, target_log_alpha), batch, key, **extra)
 
   # -- one update and K of them -------------------------------------------------------------------
 
@@ -202,8 +270,10 @@ class Learner:
     """One update of algorithm 1 on `batch` (sample_batch_size rows) -> (state, metrics)."""
     cfg = self._config
     grad_fn = jax.grad(self._loss, argnums=(0, 1), has_aux=True)
+    weights = ({n: state.opt_state.hyperparams[n] for n in self._traced_coefs}
+               if self._traced_coefs else None)
     (g_params, g_rho), metrics = grad_fn(state.params, state.log_alpha, state.target_params,
-                                         state.target_log_alpha, batch, key)
+                                         state.target_log_alpha, batch, key, weights)
     updates, opt_state = self._optimizer.update(g_params, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     log_alpha, alpha_opt_state = state.log_alpha, state.alpha_opt_state

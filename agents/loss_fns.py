@@ -5,6 +5,8 @@ Every loss object has Acme's shape
   loss(networks, online: LossParams, target: LossParams, batch, key) -> (scalar loss, metrics)
 
 with LossParams = (network params, log_alpha), and says which batches it takes (`check_batches`).
+TransitionLoss also takes `weights={coef field: value}` (traced scalars replacing the weights of
+the terms whose `coef` is that AgentConfig field: a grid of coefficients as one vmapped program).
 
 TransitionLoss (rbve.types.Transitions [B2, ...]; algorithm 1 of appendix E):
   L = mean_{B1} td_loss(td)                 the head's TD loss for the backup, over rows with a target
@@ -79,7 +81,12 @@ class TransitionLoss:
                            'rows; theta uses the first batch_size)'
                            if self.config.reparametrized else ''))
 
-  def __call__(self, networks, online: LossParams, target: LossParams, batch, key):
+  @property
+  def coefficients(self) -> tuple[str, ...]:
+    """The AgentConfig fields the terms' weights come from (what `weights=` may replace)."""
+    return tuple(t.coef for t in self.terms if t.coef and t.weight is not None)
+
+  def __call__(self, networks, online: LossParams, target: LossParams, batch, key, weights=None):
     cfg, head, backup = self.config, self.head, self.backup
     b1 = cfg.batch_size
     inputs = head.sample_inputs(key, b1)
@@ -130,7 +137,8 @@ class TransitionLoss:
     for term in self.terms:
       value = term(ctx)
       metrics[term.name] = value
-      total = total + (value if term.weight is None else term.weight * value)
+      weight = term.weight if weights is None else weights.get(term.coef, term.weight)
+      total = total + (value if weight is None else weight * value)
     metrics['loss'] = total
 
     if head.has_values:
@@ -152,6 +160,7 @@ class SequenceLoss:
   """
 
   trains_alpha = False
+  coefficients = ()
 
   def __init__(self, config):
     self.config = config

@@ -187,14 +187,18 @@ def _progress(total: int, initial: int, desc: str, enabled: bool, unit: str = "r
 
 def run_sweep(specs: Sequence[RunSpec], run_fn: RunFn, out_dir: str | Path, *,
               group_fn: GroupRunFn | None = None, progress: bool = True,
-              stop_on_error: bool = False) -> SweepResult:
-  """Runs every unfinished spec in this process, in order; with group_fn a cell's seeds at once."""
+              stop_on_error: bool = False,
+              group_by: Callable[[Sequence[RunSpec]], list[list[RunSpec]]] | None = None
+              ) -> SweepResult:
+  """Runs every unfinished spec in this process, in order; with group_fn a cell's seeds at once
+  (or the groups `group_by` forms, default sweeps.group_by_seeds)."""
   store = ResultsStore(out_dir)
   pending = store.pending(specs)
   skipped = len(specs) - len(pending)
   bar = _progress(len(specs), skipped, "sweep", progress)
   rows, failures = [], []
-  units: list[list[RunSpec]] = group_by_seeds(pending) if group_fn else [[s] for s in pending]
+  units: list[list[RunSpec]] = ((group_by or group_by_seeds)(pending) if group_fn
+                                else [[s] for s in pending])
   for unit in units:
     try:
       if group_fn is not None and len(unit) > 1:

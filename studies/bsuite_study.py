@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import hashlib
 import json
 import os
 import time
@@ -39,6 +40,7 @@ from rbve.datasets import bsuite_generation as gen
 from rbve.experiments.config import EVAL_BACKENDS, ExperimentConfig
 from rbve.experiments import run as run_lib
 from rbve.launch import evaluator
+from rbve.launch import grid
 from rbve.experiments.run import run_experiment
 from rbve.launch import local
 from rbve.studies import figures
@@ -188,6 +190,35 @@ def run_group(specs: Sequence[RunSpec], run_dirs: Sequence[Path], *, data_root: 
           for s, r, d in zip(specs, results, run_dirs)]
 
 
+def group_by_grid(specs: Sequence[RunSpec]) -> list[list[RunSpec]]:
+  """Runs equal up to seed, learning rate and coefficient (one method, task and epsilon: one network
+  and data shape), each group in input order: the units of --fuse."""
+  groups: dict[RunSpec, list[RunSpec]] = {}
+  for s in specs:
+    key = dataclasses.replace(s, seed=0, learning_rate=0.0,
+                              coefficient=None if s.coefficient is None else 0.0)
+    groups.setdefault(key, []).append(s)
+  return list(groups.values())
+
+
+def run_fused(specs: Sequence[RunSpec], run_dirs: Sequence[Path], *, data_root: str | None = None,
+              progress: bool = False, eval_backend: str = "python") -> list[dict[str, Any]]:
+  """One grid (seeds x settings of a cell group, group_by_grid) as one vmapped program
+  (rbve.launch.grid.run_grid), checkpointed under OUT/grids/<id> so a killed study resumes it."""
+  import_agents_first()
+  configs = [experiment_config(s, Path(d), ensure_study_dataset(dataset_key(s), data_root),
+                               progress=progress, eval_backend=eval_backend)
+             for s, d in zip(specs, run_dirs)]
+  name = hashlib.sha1("\n".join(s.run_id for s in specs).encode()).hexdigest()[:16]
+  t0 = time.perf_counter()
+  result = grid.run_grid(configs, workdir=Path(run_dirs[0]).parent.parent / "grids" / name)
+  wall = round(time.perf_counter() - t0, 3)
+  return [_metrics(s, list(r.evaluations),
+                   {"evaluator": "in-process", "updates_per_call": r.updates_per_call,
+                    "train_wall_s": wall, "grid_size": len(specs), **_train_metrics(Path(d))})
+          for s, r, d in zip(specs, result.runs, run_dirs)]
+
+
 # ------------------------------------------------------------------------------------------------
 # The study
 
@@ -247,7 +278,8 @@ def run_study(specs: Sequence[RunSpec], out: str | Path, *, launcher: str = "loc
               ray_address: str | None = None, num_cpus: int | None = None,
               data_root: str | None = None, progress: bool = True, select: str = "cell",
               run_progress: bool = False, outputs: bool = True,
-              vmap_seeds: bool = False, eval_backend: str = "python") -> StudyResult:
+              vmap_seeds: bool = False, eval_backend: str = "python",
+              fuse: bool = False) -> StudyResult:
   """Datasets, then every unfinished run on `launcher`, then the table and figures."""
   if launcher not in LAUNCHERS:
     raise errors.ConfigError(f"--launcher {launcher!r}: expected one of {LAUNCHERS}")
@@ -271,14 +303,21 @@ def run_study(specs: Sequence[RunSpec], out: str | Path, *, launcher: str = "loc
       prepare_datasets(pending, launcher=launcher, data_root=data_root, progress=progress)
     fn = functools.partial(run_spec, data_root=data_root, progress=run_progress,
                            evaluator_process=launcher == "processes", eval_backend=eval_backend)
-    group_fn = None
-    if vmap_seeds:
+    group_fn = group_by = None
+    if fuse:
+      if launcher == "processes" or vmap_seeds:
+        raise errors.ConfigError("--fuse runs a whole grid in one process: use --launcher local "
+                                 "without --vmap-seeds")
+      group_fn = functools.partial(run_fused, data_root=data_root, progress=run_progress,
+                                   eval_backend=eval_backend)
+      group_by = group_by_grid
+    elif vmap_seeds:
       if launcher == "processes":
         raise errors.ConfigError("--vmap-seeds runs a cell's seeds in one process: use "
                                  "--launcher local")
       group_fn = functools.partial(run_group, data_root=data_root, progress=run_progress,
                                    eval_backend=eval_backend)
-    res = local.run_sweep(specs, fn, out, progress=progress, group_fn=group_fn)
+    res = local.run_sweep(specs, fn, out, progress=progress, group_fn=group_fn, group_by=group_by)
   table_path, figs = write_outputs(out, select=select) if outputs else (None, [])
   return StudyResult(out / "runs.csv", table_path, figs, len(specs), len(res.rows), res.skipped,
                      res.failures, time.perf_counter() - t0)
@@ -315,6 +354,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                            "(rbve.studies.fqe_selection)")
   parser.add_argument("--fqe-steps", type=int, default=20_000,
                       help="--select fqe: FQE updates per run (default 20000)")
+  parser.add_argument("--fuse", action="store_true",
+                      help="train each grid (runs of one method, task and epsilon: seeds x "
+                           "learning rates x coefficients) as one vmapped program, checkpointed "
+                           "(rbve.launch.grid; docs/decisions/0110)")
   parser.add_argument("--vmap-seeds", action="store_true",
                       help="local launcher: train the seeds of each cell as one vmapped program")
   parser.add_argument("--eval-backend", choices=EVAL_BACKENDS, default="python",
@@ -358,6 +401,7 @@ def run(args: argparse.Namespace) -> int:
   res = run_study(specs, out, launcher=args.launcher, ray_address=args.ray_address,
                   num_cpus=args.num_cpus, data_root=args.data_root, progress=not args.no_progress,
                   select=table_select, run_progress=args.run_progress, vmap_seeds=args.vmap_seeds,
+                  fuse=args.fuse,
                   eval_backend=args.eval_backend)
   if res.table_path is not None:
     print(res.table_path.read_text())

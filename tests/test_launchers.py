@@ -321,6 +321,30 @@ def test_vmapped_seeds_reproduce_the_sequential_runs(tmp_path, data_root, local_
     assert float(r["overestimation_error"]) == pytest.approx(want, rel=1e-4)
 
 
+def test_fused_grids_reproduce_the_sequential_runs(tmp_path, data_root, local_study):
+  from rbve.studies import bsuite_study
+  out, _ = local_study
+  specs = sweeps.make_runs(_TINY.replace(learning_rates=(1e-4, 3e-4)), tasks=["catch"],
+                           methods=["BR"])
+  assert [len(g) for g in bsuite_study.group_by_grid(specs)] == [4]
+  res = bsuite_study.run_study(specs, tmp_path, launcher="local", data_root=data_root,
+                               progress=False, fuse=True, eval_backend="jax", outputs=False)
+  assert res.ran == 4 and not res.failures
+  seq = {r["run_id"]: r for r in tables.read_rows(out / "runs.csv")}
+  rows = tables.read_rows(tmp_path / "runs.csv")
+  assert sorted(float(r["learning_rate"]) for r in rows) == [1e-4, 1e-4, 3e-4, 3e-4]
+  compared = 0
+  for r in rows:
+    assert r["group_size"] == "4" and r["grid_size"] == "4"
+    if r["run_id"] in seq:  # the settings the sequential study ran: the same scores (catch)
+      compared += 1
+      assert float(r["score"]) == float(seq[r["run_id"]]["score"])
+      want = float(seq[r["run_id"]]["overestimation_error"])
+      assert float(r["overestimation_error"]) == pytest.approx(want, rel=1e-3)
+  assert compared == 2
+  assert list((tmp_path / "grids").iterdir())  # the grid's checkpoints
+
+
 def test_learner_and_evaluator_processes_match_the_in_process_evaluation(tmp_path, data_root,
                                                                          local_study):
   from rbve.studies import bsuite_study

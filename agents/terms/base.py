@@ -50,10 +50,13 @@ class Term:
 
   from_config(config) -> the term, or None where the config leaves it out (e.g. a zero coefficient).
   A term that is not an AgentConfig field reads its coefficient from config.extra_terms
-  (`extra_coef`).
+  (`extra_coef`). `coef` names the AgentConfig field its weight comes from ('' for none): the
+  Learner's `traced` hyperparameters replace that weight by a traced value (a grid of coefficients
+  in one vmapped program; docs/decisions/0110).
   """
 
   name = ''
+  coef = ''
 
   def __init__(self, weight: Optional[float] = None):
     self.weight = weight

@@ -10,6 +10,7 @@ from rbve.agents.terms.base import Term
 
 class BehaviourCloning(Term):
   name = 'bc_loss'
+  coef = 'bc_coef'
 
   @classmethod
   def from_config(cls, config):

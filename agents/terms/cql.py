@@ -10,6 +10,7 @@ from rbve.agents.terms.base import Term
 
 class Cql(Term):
   name = 'cql_loss'
+  coef = 'cql_coef'
 
   @classmethod
   def from_config(cls, config):

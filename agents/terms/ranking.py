@@ -10,6 +10,7 @@ from rbve.agents.terms.base import Term
 
 class Ranking(Term):
   name = 'ranking_loss'
+  coef = 'ranking_coef'
 
   def __init__(self, weight, margin, beta):
     super().__init__(weight)
