@@ -102,7 +102,7 @@ class EnvironmentSpec(NamedTuple):
     else:
       raise ConfigError(f'EnvironmentSpec.from_store: {type(store).__name__} has neither '
                         f'observation_spec nor observation; pass a TransitionStore or DeviceStore')
-    if np.dtype(np.asarray(store.action).dtype).kind == 'f':  # float action vectors [N, D]
+    if np.dtype(store.action.dtype).kind == 'f':  # float action vectors [N, D]
       actions = np.asarray(store.action)
       options = getattr(store, 'options', None) or {}
       lo, hi = options.get('action_minimum'), options.get('action_maximum')
