@@ -167,8 +167,13 @@ def run_grid(configs: Sequence[Any], *, workdir: str | Path | None = None,
   k = run_lib.choose_updates_per_call(c0, base.updates_per_call,
                                       default_updates_per_call(base.network))
   sources = [str(c.dataset if c.dataset is not None else c.dataset_factory()) for c in configs]
-  stores = [builder.make_dataset_iterator(src, loader=c.loader, **dict(c.load_kwargs))
-            for src, c in zip(sources, configs)]
+  loaded: dict[str, Any] = {}  # a dataset the grid's runs share is loaded once
+  stores = []
+  for src, c in zip(sources, configs):
+    key = json.dumps([src, c.loader, dict(c.load_kwargs)], sort_keys=True, default=repr)
+    if key not in loaded:  # run_experiment's in-process store cache, as a run alone reads it
+      loaded[key] = run_lib._load_store(builder, src, c.load_kwargs, c.loader)
+    stores.append(loaded[key])
   env_factory = run_lib.environments.environment_factory(c0.task, **dict(c0.task_kwargs))
   spec = EnvironmentSpec.from_store(stores[0])
   spec = spec._replace(num_actions=EnvironmentSpec.from_environment(env_factory(0)).num_actions)
