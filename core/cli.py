@@ -29,6 +29,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("experiment", "memory-coverage"): ("rbve.studies.memory_coverage",
                                         "coverage study (fig. 8) on the partially observable memory testbed"),
     ("experiment", "atari"): ("rbve.studies.atari_table", "the RL Unplugged Atari table"),
+    ("experiment", "control"): ("rbve.studies.control_study", "the paper's agents on generated control-suite data"),
     ("evaluator",): ("rbve.commands.evaluator", "evaluate a learner's checkpoints as they appear"),
     ("evaluate-offline",): ("rbve.commands.evaluate_offline", "estimate a run's policy value from a dataset (fitted Q evaluation)"),
 }
