@@ -52,6 +52,8 @@ from rbve.agents.learning import Learner, PolicyParams, default_updates_per_call
 from rbve.agents.modules import AgentNetworks
 from rbve.agents.recurrent_agents import recurrent_config
 from rbve.errors import ConfigError
+from rbve import datasets
+from rbve.datasets import loaders, sequences
 
 Policy = Callable[[PolicyParams, jax.Array, Any], tuple[jax.Array, jax.Array]]
 
@@ -220,8 +222,6 @@ class AgentBuilder:
     `loader` names how the source is read (rbve.datasets.loaders: 'rlds', 'rlu_atari', ...); a
     sequence loader ('sequences', 'rlu_dmlab') gives a DeviceSequenceStore (recurrent agents).
     The config's discount, n_step and frame_stack are passed where the loader takes them."""
-    from rbve import datasets  # lazily: the data layer pulls in TensorFlow
-    from rbve.datasets import loaders, sequences
 
     read = loaders.get(loader)
     accepted = loaders.kwargs_of(loader)

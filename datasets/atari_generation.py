@@ -35,6 +35,8 @@ import numpy as np
 from rbve.environments import atari_envs
 from rbve.datasets import rlds_writer
 from rbve.errors import ConfigError, DatasetError
+from rbve.datasets.rlds_writer import write_rlds
+from rbve.datasets.rlds_writer import METADATA_FILE
 
 # uint8 [84, 84, 4] stack -> action; a trained agent's greedy policy is
 # rbve.experiments.restore.checkpoint_policy(RUN, ...), which `rbve dataset atari --policy checkpoint RUN`
@@ -233,7 +235,6 @@ def write_rlu_dataset(
       variants write split 'checkpoint_<id:02d>' per block.
     metadata: a dict, or a callable giving it once every episode is written (rbve_metadata.json).
   """
-  from rbve.datasets.rlds_writer import write_rlds
 
   _check_variant(variant)
   game = atari_envs.canonical_game(game)
@@ -291,7 +292,6 @@ def _merge_splits(parts: Sequence[tuple[str, Path]], out: Path) -> None:
 
 def _set_identity(path: Path, name: str, config: str, metadata: Mapping[str, Any]) -> None:
   """Names the dataset `name`/`config` at the TFDS builder's version in dataset_info.json."""
-  from rbve.datasets.rlds_writer import METADATA_FILE
 
   f = path / "dataset_info.json"
   info = json.loads(f.read_text())

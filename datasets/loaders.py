@@ -27,6 +27,16 @@ from typing import Any, Callable
 import numpy as np
 
 from rbve.errors import ConfigError
+from rbve.datasets.iterators import stream_spec
+from rbve.datasets.rlds_reader import open_source
+from rbve.datasets.iterators import streaming_iterator
+from rbve.datasets.store import load_store
+from rbve.datasets import rlu_atari
+from rbve.datasets import sequences
+from rbve.datasets import rlu_dmlab
+from rbve.datasets.store import ObservationSpec
+from rbve.datasets import rlu_control
+from rbve.datasets import minari_loader
 
 # Keyword arguments every loader takes besides the source (`load_store`'s), and each loader's.
 COMMON_KWARGS: tuple[str, ...] = (
@@ -60,27 +70,21 @@ class Loader:
 
 
 def _rlds_spec(source, *, frame_stack: int = 1, data_dir=None, split: str = "train", **unused: Any):
-  from rbve.datasets.iterators import stream_spec
-  from rbve.datasets.rlds_reader import open_source
 
   return stream_spec(open_source(source, data_dir=data_dir, split=split), frame_stack)
 
 
 def _rlds() -> Loader:
-  from rbve.datasets.iterators import streaming_iterator
-  from rbve.datasets.store import load_store
 
   return Loader(load_store, streaming_iterator, _rlds_spec)
 
 
 def _rlu_atari() -> Loader:
-  from rbve.datasets import rlu_atari
 
   return Loader(rlu_atari.load_rlu_atari, rlu_atari.stream_rlu_atari, rlu_atari.observation_spec)
 
 
 def _sequences() -> Loader:
-  from rbve.datasets import sequences
 
   def load(source, **kwargs: Any):
     return sequences.load_sequences(source, **kwargs)
@@ -97,8 +101,6 @@ def _sequences() -> Loader:
 
 
 def _rlu_dmlab() -> Loader:
-  from rbve.datasets import rlu_dmlab
-  from rbve.datasets.store import ObservationSpec
 
   def spec(source, **unused: Any):
     return ObservationSpec(rlu_dmlab.PIXELS_SHAPE, np.dtype(np.uint8))
@@ -111,13 +113,11 @@ def _rlu_dmlab() -> Loader:
 
 
 def _rlu_control() -> Loader:
-  from rbve.datasets import rlu_control
 
   return Loader(rlu_control.load_rlu_control, rlu_control.stream_rlu_control, rlu_control.observation_spec)
 
 
 def _minari() -> Loader:
-  from rbve.datasets import minari_loader
 
   return Loader(minari_loader.load_minari, minari_loader.stream_minari, minari_loader.observation_spec)
 

@@ -14,7 +14,6 @@ expected, what was found and how to fix it.
 from __future__ import annotations
 
 import dataclasses
-import logging
 import os
 import re
 from pathlib import Path
@@ -22,38 +21,14 @@ from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 
+from rbve.datasets.rlds_writer import read_metadata
+from rbve.datasets.tensorflow_import import tf_module, tfds_module
 from rbve.errors import ConfigError, DatasetError
 
 # Step fields the transition transforms need (is_first is optional: episode starts come from offsets).
 REQUIRED_STEP_FIELDS = ("observation", "action", "reward", "discount", "is_last", "is_terminal")
 STANDARD_STEP_FIELDS = REQUIRED_STEP_FIELDS + ("is_first",)
 _FIX_WRITE = "write it with rbve.datasets.write_rlds (see its docstring for the RLDS layout)"
-
-
-def tf_module():
-  """Imports TensorFlow quietly (no GPU: JAX owns accelerators) and returns it."""
-  os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-  os.environ.setdefault("TF_ENABLE_ONEDNN_OPTS", "0")
-  import tensorflow as tf
-
-  logging.getLogger("tensorflow").setLevel(logging.ERROR)  # deprecation notices from tfds' decoders
-  logging.getLogger("absl").addFilter(_quiet_tfds)
-  try:
-    tf.config.set_visible_devices([], "GPU")
-  except (RuntimeError, ValueError):  # already initialised: leave it
-    pass
-  return tf
-
-
-def _quiet_tfds(record: logging.LogRecord) -> bool:
-  return "is deprecated" not in record.getMessage()
-
-
-def tfds_module():
-  tf_module()
-  import tensorflow_datasets as tfds
-
-  return tfds
 
 
 @dataclasses.dataclass(frozen=True)
@@ -206,7 +181,6 @@ def open_source(source: str | os.PathLike, *, data_dir: str | os.PathLike | None
       raise DatasetError(f"{path}: {info_dir / 'dataset_info.json'} (or features.json beside it) cannot be "
                          f"read by tfds ({_first_line(e)}). Fix: fetch the dataset's metadata files again "
                          f"(or rewrite the dataset), then run `rbve dataset verify {path}`") from e
-    from rbve.datasets.rlds_writer import read_metadata
 
     metadata = read_metadata(info_dir)
   elif _looks_like_path(text) or not isinstance(source, str):  # a Path object is always a path
@@ -225,7 +199,6 @@ def open_source(source: str | os.PathLike, *, data_dir: str | os.PathLike | None
       raise DatasetError(f"{name}: tfds cannot make a builder for it ({_first_line(e)}). "
                          f"Fix: check the name/config (e.g. 'rlu_atari/Pong_run_1')") from None
     if builder.data_dir and Path(builder.data_dir).exists():
-      from rbve.datasets.rlds_writer import read_metadata
 
       metadata = read_metadata(builder.data_dir)
   if "steps" not in builder.info.features:

@@ -23,14 +23,13 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from rbve.datasets.tensorflow_import import tfds_module
 from rbve.errors import DatasetError
 
 METADATA_FILE = "rbve_metadata.json"
 
 
 def _tfds():
-  from rbve.datasets.rlds_reader import tfds_module  # heavy import, kept lazy and quiet (no TF GPU, no logs)
-
   return tfds_module()
 
 

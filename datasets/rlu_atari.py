@@ -28,6 +28,15 @@ import numpy as np
 
 from rbve.environments import atari_envs
 from rbve.errors import ConfigError, DatasetError
+from rbve.datasets.rlds_reader import open_source
+from rbve.datasets.rlds_reader import _find_info_dir, tfds_module
+from rbve.datasets.rlds_reader import iter_episodes
+from rbve.datasets.rlds_reader import select_episodes
+from rbve.datasets.rlds_reader import Episodes, check_features, validate_episodes
+from rbve.datasets.store import TransitionStore
+from rbve.datasets import transforms
+from rbve.datasets.iterators import StreamPart, stream_parts
+from rbve.datasets.iterators import stream_spec
 
 VARIANTS: tuple[str, ...] = ("rlu_atari", "rlu_atari_checkpoints", "rlu_atari_checkpoints_ordered")
 CHECKPOINT_VARIANTS = VARIANTS[1:]
@@ -110,14 +119,12 @@ def resolve_source(source: str | os.PathLike, *, run: int = 1, variant: str = "r
 
 
 def _open(src: RLUSource, split: str):
-  from rbve.datasets.rlds_reader import open_source
 
   return open_source(src.source, data_dir=src.data_dir, split=split)
 
 
 def _split_names(src: RLUSource) -> list[str]:
   """Split names of a source, when it has no 'train' split (a checkpoint variant)."""
-  from rbve.datasets.rlds_reader import _find_info_dir, tfds_module
 
   tfds = tfds_module()
   text = src.source
@@ -139,7 +146,6 @@ def _split_names(src: RLUSource) -> list[str]:
 
 def _describe(src: RLUSource):
   """(variant, game, split names, an opened split) of a source, from its dataset_info."""
-  from rbve.datasets.rlds_reader import open_source
 
   try:
     opened = open_source(src.source, data_dir=src.data_dir, split="train")
@@ -204,7 +210,6 @@ _FIELD_FIXES = {"checkpoint_id": "subsample by episodes instead", "episode_retur
 def _episode_fields(opened, fields: Sequence[str]) -> dict[str, np.ndarray]:
   """The given episode fields of every episode of a split, in position order: one pass over the split
   that decodes one scalar step field and no frames."""
-  from rbve.datasets.rlds_reader import iter_episodes
 
   for field in fields:
     if field not in opened.builder.info.features:
@@ -238,7 +243,6 @@ def plan(source: str | os.PathLike, *, run: int = 1, variant: str = "rlu_atari",
          return_bin: str | None = None) -> Plan:
   """Resolves the source and decides which splits and episodes are read: checkpoints, then the
   return bin (cut at the mean return of the episodes the checkpoints keep), then a fraction."""
-  from rbve.datasets.rlds_reader import select_episodes
 
   if subsample not in SUBSAMPLE:
     raise ConfigError(f"subsample={subsample!r}: expected one of {list(SUBSAMPLE)}")
@@ -310,7 +314,6 @@ def plan(source: str | os.PathLike, *, run: int = 1, variant: str = "rlu_atari",
 
 def read_rlu_episodes(p: Plan):
   """The planned episodes as one rlds_reader.Episodes (ids unique across splits)."""
-  from rbve.datasets.rlds_reader import Episodes, check_features, iter_episodes, validate_episodes
 
   eps, ids, metadata, name = [], [], {}, p.source.source
   for split, selection, offset in zip(p.splits, p.selections, p.id_offsets):
@@ -361,7 +364,6 @@ def load_rlu_atari(source: str | os.PathLike, *, run: int = 1, variant: str = "r
   Returns:
     rbve.datasets.TransitionStore; `len(store)` transitions, `ram_bytes_per_transition()` each.
   """
-  from rbve.datasets.store import TransitionStore
 
   p = plan(source, run=run, variant=variant, data_dir=data_dir, fraction=fraction, subsample=subsample,
            checkpoints=checkpoints, seed=seed, split=split, return_bin=return_bin)
@@ -397,8 +399,6 @@ def stream_rlu_atari(source: str | os.PathLike, batch_size: int, *, run: int = 1
   1.1 GB at the default 20,000) and a few decoded episodes.
   One pass (repeat=False, drop_remainder=False) yields the transitions of `load_rlu_atari` in another order.
   """
-  from rbve.datasets import transforms
-  from rbve.datasets.iterators import StreamPart, stream_parts
 
   transforms.check_options(discount, n_step, frame_stack, fraction, "episodes")
   if batch_size < 1:
@@ -421,7 +421,6 @@ def observation_spec(source: str | os.PathLike, *, run: int = 1, variant: str = 
                      frame_stack: int = 4, **unused: Any):
   """The observation spec of `stream_rlu_atari` with these arguments, from the dataset's features
   alone (no episode is read; the selection arguments in `unused` do not change it)."""
-  from rbve.datasets.iterators import stream_spec
 
   src = resolve_source(source, run=run, variant=variant, data_dir=data_dir)
   first = _describe(src)[3]

@@ -46,6 +46,7 @@ from rbve.environments.control_envs import RLU_CONFIGS
 from rbve.environments.observation_keys import flatten_observation
 from rbve.errors import ConfigError, DatasetError, RbveError
 from rbve.types import Transitions, transition_dtypes
+from rbve.datasets.rlds_reader import tfds_module
 
 TFDS_NAME = "rlu_control_suite"
 TFDS_VERSION = "1.0.0"
@@ -64,7 +65,6 @@ def rlu_control_features(observation_sizes: Mapping[str, int], action_size: int)
   The same connectors as `RluControlSuite.get_features_dict` (ZLIB float32 vectors per observation key,
   a float32 [action_size] action, float32 reward and discount, int64 episode_id and timestamp).
   """
-  from rbve.datasets.rlds_reader import tfds_module
 
   tfds = tfds_module()
   observation = tfds.features.FeaturesDict({

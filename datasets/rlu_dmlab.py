@@ -40,6 +40,7 @@ import numpy as np
 from rbve.datasets import rlds_reader
 from rbve.datasets import sequences
 from rbve.errors import ConfigError, DatasetError
+from rbve.datasets.rlds_writer import write_rlds
 
 PIXELS_SHAPE = (72, 96, 3)
 NUM_ACTIONS = 15
@@ -246,7 +247,6 @@ def write_rlu_dmlab_schema(data_dir: str | os.PathLike, source: str, episodes: I
   'action', 'reward', 'discount', 'is_first', 'is_last', 'is_terminal'}, 'episode_id', 'episode_return'}.
   For tests and for converting other DeepMind Lab recordings into what `load_rlu_dmlab` reads.
   """
-  from rbve.datasets.rlds_writer import write_rlds
 
   lv, config = split_source(source)
   path = Path(data_dir) / lv.tfds_name / config / TFDS_VERSION

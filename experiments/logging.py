@@ -20,6 +20,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from rbve import io as rbve_io
+from rbve.datasets.rlds_reader import tf_module
 
 STEP = "step"
 
@@ -122,7 +123,6 @@ class TensorBoardLogger:
   """
 
   def __init__(self, logdir: str | os.PathLike):
-    from rbve.datasets.rlds_reader import tf_module  # lazily: TensorFlow is slow to import
     from tensorflow.core.framework import summary_pb2
     tf = tf_module()
     self._tf = tf
