@@ -10,6 +10,7 @@ import argparse
 import importlib
 import sys
 
+import rbve
 from rbve import errors
 
 # (command words) -> (module, one-line help)
@@ -31,7 +32,8 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("experiment", "atari"): ("rbve.studies.atari_table", "the RL Unplugged Atari table"),
     ("experiment", "control"): ("rbve.studies.control_study", "the paper's agents on generated control-suite data"),
     ("evaluator",): ("rbve.commands.evaluator", "evaluate a learner's checkpoints as they appear"),
-    ("evaluate-offline",): ("rbve.commands.evaluate_offline", "estimate a run's policy value from a dataset (fitted Q evaluation)"),
+    ("evaluate-offline",): ("rbve.commands.evaluate_offline",
+                            "estimate a run's policy value from a dataset (fitted Q evaluation)"),
 }
 
 
@@ -58,7 +60,6 @@ def main(argv: list[str] | None = None) -> int:
     print(_top_level_help())
     return 0
   if argv[0] == "--version":
-    import rbve
     print(rbve.__version__)
     return 0
   found = _find(argv)
