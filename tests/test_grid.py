@@ -147,3 +147,12 @@ def test_a_grid_equals_its_runs_one_by_one_and_resumes_exactly(datasets, tmp_pat
 def test_a_zero_coefficient_cannot_be_traced(datasets):
   with pytest.raises(ConfigError, match="ranking_coef = 0"):
     grid.run_grid([config(datasets, 0, 1e-3, 0.5), config(datasets, 0, 1e-3, 0.0)])
+
+
+def test_a_grid_evaluating_in_python_gives_the_in_graph_rows_on_catch(datasets):
+  configs = [config(datasets, s, 1e-3, 0.5, num_steps=200, eval_every=100) for s in (0, 1)]
+  jax_rows = [r.evaluations for r in grid.run_grid(configs).runs]
+  py_rows = [r.evaluations for r in grid.run_grid([c.replace(eval_backend="python")
+                                                   for c in configs]).runs]
+  assert [[e["step"] for e in r] for r in py_rows] == [[100, 200]] * 2
+  assert py_rows == jax_rows
