@@ -173,7 +173,7 @@ def _stream_opener(builder: Any, dataset: str, config: ExperimentConfig,
   return open_stream
 
 
-def _load_store(builder: Any, dataset: str, load_kwargs: Mapping[str, Any], loader: str) -> Any:
+def cached_store(builder: Any, dataset: str, load_kwargs: Mapping[str, Any], loader: str) -> Any:
   """The DeviceStore of (dataset, loader, load kwargs). The latest two small stores (< 256 MiB) are
   cached in-process, so the demo's agents and repeated runs read a bsuite dataset once."""
   kwargs = builder.load_kwargs(**load_kwargs)
@@ -324,7 +324,7 @@ def run_experiment(
     store = None
     spec = _streaming_spec(builder, dataset, config, env_spec)
   else:
-    store = _load_store(builder, dataset, config.load_kwargs, config.loader)
+    store = cached_store(builder, dataset, config.load_kwargs, config.loader)
     spec = builders.EnvironmentSpec.from_store(store)
   if env_spec is None:
     env_spec = spec  # no environment here: the dataset's spec is the one recorded

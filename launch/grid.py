@@ -172,7 +172,7 @@ def run_grid(configs: Sequence[Any], *, workdir: str | Path | None = None,
   for src, c in zip(sources, configs):
     key = json.dumps([src, c.loader, dict(c.load_kwargs)], sort_keys=True, default=repr)
     if key not in loaded:  # run_experiment's in-process store cache, as a run alone reads it
-      loaded[key] = run_lib._load_store(builder, src, c.load_kwargs, c.loader)
+      loaded[key] = run_lib.cached_store(builder, src, c.load_kwargs, c.loader)
     stores.append(loaded[key])
   env_factory = run_lib.environments.environment_factory(c0.task, **dict(c0.task_kwargs))
   spec = EnvironmentSpec.from_store(stores[0])

@@ -177,7 +177,7 @@ class SweepResult:
   failures: list[tuple[str, str]]  # (run_id, error text)
 
 
-def _progress(total: int, initial: int, desc: str, enabled: bool, unit: str = "run"):
+def progress_bar(total: int, initial: int, desc: str, enabled: bool, unit: str = "run"):
   if not enabled:
     return None
   from tqdm import tqdm
@@ -195,7 +195,7 @@ def run_sweep(specs: Sequence[RunSpec], run_fn: RunFn, out_dir: str | Path, *,
   store = ResultsStore(out_dir)
   pending = store.pending(specs)
   skipped = len(specs) - len(pending)
-  bar = _progress(len(specs), skipped, "sweep", progress)
+  bar = progress_bar(len(specs), skipped, "sweep", progress)
   rows, failures = [], []
   units: list[list[RunSpec]] = ((group_by or group_by_seeds)(pending) if group_fn
                                 else [[s] for s in pending])

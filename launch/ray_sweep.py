@@ -88,7 +88,7 @@ def map_tasks(fn: Callable[[Any], Any], items: Sequence[Any], *, num_cpus: float
   remote = ray.remote(num_cpus=num_cpus, max_retries=0)(_apply)
   fn_ref = ray.put(fn)
   refs = [remote.remote(fn_ref, x) for x in items]
-  bar = local._progress(len(refs), 0, desc, progress, unit="task")
+  bar = local.progress_bar(len(refs), 0, desc, progress, unit="task")
   left = list(refs)
   while left:
     ready, left = ray.wait(left, num_returns=1)
@@ -126,7 +126,7 @@ def run_sweep(specs: Sequence[RunSpec], run_fn: local.RunFn, out_dir: str | Path
                         retry_exceptions=False)(_ray_execute)
     fn_ref = ray.put(run_fn)
     refs = {remote.remote(spec, fn_ref, str(Path(out_dir).resolve())): spec for spec in pending}
-    bar = local._progress(len(specs), skipped, "sweep (ray)", progress)
+    bar = local.progress_bar(len(specs), skipped, "sweep (ray)", progress)
     while refs:
       ready, _ = ray.wait(list(refs), num_returns=1)
       for ref in ready:

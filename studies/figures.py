@@ -105,7 +105,7 @@ def score_vs_epsilon_series(rows: Iterable[dict[str, Any]], task: str, *, select
   stats = [s for s in tables.cell_stats(rows, score_key) if s.task == task]
   chosen = tables.best_settings(stats, select) if stats else {}
   out: dict[str, tuple[list, list, list]] = {}
-  for m in tables._order({k[0] for k in chosen}, method_order):
+  for m in tables.ordered({k[0] for k in chosen}, method_order):
     pts = sorted((e, s.mean, s.stderr) for (mm, _, e), s in chosen.items() if mm == m)
     out[m] = ([p[0] for p in pts], [p[1] for p in pts], [p[2] for p in pts])
   return out

@@ -120,7 +120,7 @@ def _fmt(mean: float, se: float, digits: int) -> str:
   return f"{mean:.{digits}f} ± {se:.{digits}f}"
 
 
-def _order(names: Iterable[str], preferred: Sequence[str]) -> list[str]:
+def ordered(names: Iterable[str], preferred: Sequence[str]) -> list[str]:
   names = set(names)
   return [m for m in preferred if m in names] + sorted(names - set(preferred))
 
@@ -138,7 +138,7 @@ def markdown_table(rows: Iterable[dict[str, Any]], *, select: str = "cell",
     raise errors.ConfigError("results table: no rows with a score")
   chosen = best_settings(stats, select)
   columns = sorted({(s.task, s.epsilon) for s in stats})
-  methods = _order({s.method for s in stats}, method_order)
+  methods = ordered({s.method for s in stats}, method_order)
   seeds = sorted({s.n for s in chosen.values()})
   head = "| method | " + " | ".join(f"{t} ε={e:g}" for t, e in columns) + " |"
   sep = "|---|" + "---|" * len(columns)
