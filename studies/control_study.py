@@ -19,8 +19,8 @@
    [0, 1]: the suite's reward is in [0, 1] per step). A rerun skips the runs already finished.
 
 Presets: `tiny` (tests: 1 task, 2 agents, 1 noise level, 1 seed, 200 updates, 100-step episodes),
-`reduced` (2 tasks x 8 agents x 3 noise levels x 1 seed, 1000-step episodes; about 30 minutes on 2
-CPU cores, estimated in docs/control.md), `paper` (2 tasks x 10 agents x 3 noise levels x 5 seeds,
+`reduced` (2 tasks x 8 agents x 3 noise levels x 2 seeds, 1000-step episodes; about 33 minutes on
+2 CPU cores, estimated from measured per-run and per-dataset times in docs/control.md), `paper` (2 tasks x 10 agents x 3 noise levels x 5 seeds,
 500k updates).
 """
 
@@ -100,10 +100,11 @@ TINY = ControlPreset(
     name="tiny", num_steps=200, eval_every=100, eval_episodes=2, episode_steps=100, batch_size=32,
     tasks=("cartpole_swingup",), methods=("B", "BR"), epsilons=(0.25,), seeds=(0,),
     policy="random", episodes=6)
-# 2 cores: 8 agents x 2 tasks x 3 noise levels x 1 seed = 48 runs of 5,000 updates, evaluated at
-# 2,500 and 5,000 (5 episodes of 1000 steps each), on the REDUCED behaviour data (docs/control.md).
+# 2 cores: 8 agents x 2 tasks x 3 noise levels x 2 seeds = 96 runs of 5,000 updates, evaluated at
+# 2,500 and 5,000 (5 episodes of 1000 steps each), on the REDUCED behaviour data; estimated from
+# measured times at about 33 minutes, datasets included (docs/control.md).
 REDUCED = ControlPreset(
-    name="reduced", num_steps=5_000, eval_every=2_500, eval_episodes=5,
+    name="reduced", num_steps=5_000, eval_every=2_500, eval_episodes=5, seeds=(0, 1),
     methods=("B", "BR", "BRr", "QR", "QRr", "DDQN", "CQL", "BC"))
 PAPER = ControlPreset(
     name="paper", num_steps=500_000, eval_every=50_000, eval_episodes=10, score_window=0.1,
@@ -328,8 +329,8 @@ def run_study(preset: ControlPreset, specs: Sequence[RunSpec], out: str | Path, 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.description = (
       "The paper's agents on generated control-suite data (docs/control.md). Presets: tiny (tests, "
-      "under a minute, random-policy data), reduced (2 tasks x 8 agents x 3 noise levels x 1 seed; "
-      "estimated about 30 minutes on 2 CPU cores, datasets included), paper (10 agents, 5 seeds, "
+      "under a minute, random-policy data), reduced (2 tasks x 8 agents x 3 noise levels x 2 seeds, "
+      "5,000 updates; estimated about 33 minutes on 2 CPU cores, datasets included), paper (10 agents, 5 seeds, "
       "500k updates).")
   parser.add_argument("--preset", choices=sorted(PRESETS), default="reduced")
   parser.add_argument("--out", default=None, help="output directory (runs.csv, table.md, figures/)")

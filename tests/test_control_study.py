@@ -41,8 +41,8 @@ def test_tiny_study_writes_outputs_and_resumes(tmp_path, capsys):
 def test_list_counts(capsys):
   assert cli.main(["experiment", "control", "--preset", "reduced", "--list"]) == 0
   lines = capsys.readouterr().out.strip().splitlines()
-  assert lines[-1] == "48 runs"  # 8 methods x 2 tasks x 3 epsilons x 1 seed
-  assert len(lines) == 49 and len(set(lines[:-1])) == 48
+  assert lines[-1] == "96 runs"  # 8 methods x 2 tasks x 3 epsilons x 2 seeds
+  assert len(lines) == 97 and len(set(lines[:-1])) == 96
   assert cli.main(["experiment", "control", "--preset", "paper", "--list"]) == 0
   assert capsys.readouterr().out.strip().splitlines()[-1] == "300 runs"  # 10 x 2 x 3 x 5
 
