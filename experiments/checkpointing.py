@@ -43,6 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rbve import io as rbve_io
 from rbve.errors import CheckpointError, CheckpointNotFoundError, CheckpointWriteError, ConfigError
 
 FORMAT_VERSION = 2  # 1: the tree structure was a pickle (treedef.pkl); 2: JSON in tree.json
@@ -115,8 +116,9 @@ def _encode_leaf(leaf: Any) -> tuple[np.ndarray, dict]:
     record["python_type"] = type(leaf).__name__
     array = np.asarray(leaf)
   else:
-    raise TypeError(f"cannot checkpoint a leaf of type {type(leaf).__name__}: only arrays and "
-                    f"python scalars are supported")
+    raise TypeError(
+      f"cannot checkpoint a leaf of type {type(leaf).__name__}: only arrays and python scalars are supported"
+    )
   record["dtype"] = array.dtype.name
   record["shape"] = list(array.shape)
   if array.dtype.kind not in "biufc":  # ml_dtypes (bfloat16, float8, int4, ...): raw bytes
@@ -139,8 +141,7 @@ def _decode_leaf(array: np.ndarray, record: dict) -> Any:
   if kind == "numpy_scalar":
     return array[()]
   if kind == "python":
-    return {"bool": bool, "int": int, "float": float, "complex": complex}[record["python_type"]](
-        array[()])
+    return {"bool": bool, "int": int, "float": float, "complex": complex}[record["python_type"]](array[()])
   raise ValueError(f"unknown leaf kind {kind!r} in checkpoint")
 
 
@@ -196,12 +197,13 @@ def _decode_structure(spec: Any, leaves: Iterator[Any], path: Path) -> Any:
     cls = _loaded_class(spec["namedtuple"])
     if cls is None or not issubclass(cls, tuple) or list(getattr(cls, "_fields", ())) != spec["fields"]:
       # the class is not loaded (or changed): an equivalent named tuple of the same fields
-      cls = collections.namedtuple(spec["namedtuple"].rpartition(".")[2].rpartition(":")[2],
-                                   spec["fields"])
+      cls = collections.namedtuple(spec["namedtuple"].rpartition(".")[2].rpartition(":")[2], spec["fields"])
     return cls(*children)
   if "node" in spec:
-    raise CheckpointError(f"{path}: the tree holds a node of type {spec['node']}, which a checkpoint "
-                          f"rebuilds only from a template. Fix: restore(path, like=<template tree>)")
+    raise CheckpointError(
+      f"{path}: the tree holds a node of type {spec['node']}, which a checkpoint "
+      f"rebuilds only from a template. Fix: restore(path, like=<template tree>)"
+    )
   raise CheckpointError(f"{path / 'tree.json'}: unknown tree node {sorted(spec)}")
 
 
@@ -246,13 +248,13 @@ def latest_checkpoint(root: str | os.PathLike) -> Path | None:
 
 
 def save(
-    root: str | os.PathLike,
-    step: int,
-    tree: Any,
-    state: dict | None = None,
-    *,
-    keep: int | None = 3,
-    extra: Callable[[Path], None] | None = None,
+  root: str | os.PathLike,
+  step: int,
+  tree: Any,
+  state: dict | None = None,
+  *,
+  keep: int | None = 3,
+  extra: Callable[[Path], None] | None = None,
 ) -> Path:
   """Atomically writes checkpoint `step` of `tree` (+ JSON `state`) under `root`; returns its path.
 
@@ -279,8 +281,13 @@ def save(
     buffer = io.BytesIO()
     np.savez(buffer, **arrays)
     _write_bytes(tmp / "arrays.npz", buffer.getvalue())
-    meta = {"format": FORMAT_VERSION, "step": int(step), "leaves": records,
-            "structure": _encode_structure(treedef), "treedef": str(treedef)}
+    meta = {
+      "format": FORMAT_VERSION,
+      "step": int(step),
+      "leaves": records,
+      "structure": _encode_structure(treedef),
+      "treedef": str(treedef),
+    }
     _write_bytes(tmp / "tree.json", json.dumps(meta, indent=1).encode())
     state_json = json.dumps({} if state is None else state, indent=1, allow_nan=True)
     _write_bytes(tmp / "state.json", state_json.encode())
@@ -315,19 +322,24 @@ def save(
 
 def _write_error(root: Path, step: int, e: OSError, written: Path | None = None) -> CheckpointWriteError:
   kept = written or latest_checkpoint(root)
-  what = (f"checkpoint {written} is complete but the '{_LATEST}' pointer could not be updated"
-          if written else "nothing of it was kept")
-  previous = (f"the newest complete checkpoint, {kept}, is intact and a rerun resumes from it" if kept
-              else "there is no earlier checkpoint, so a rerun starts from the beginning")
+  what = (
+    f"checkpoint {written} is complete but the '{_LATEST}' pointer could not be updated"
+    if written
+    else "nothing of it was kept"
+  )
+  previous = (
+    f"the newest complete checkpoint, {kept}, is intact and a rerun resumes from it"
+    if kept
+    else "there is no earlier checkpoint, so a rerun starts from the beginning"
+  )
   return CheckpointWriteError(
-      f"{root}: writing checkpoint {int(step)} failed ({type(e).__name__}: {e}); {what}; {previous}. "
-      f"Fix: free disk space (or check permissions) under {root}, then rerun the same command")
+    f"{root}: writing checkpoint {int(step)} failed ({type(e).__name__}: {e}); {what}; {previous}. "
+    f"Fix: free disk space (or check permissions) under {root}, then rerun the same command"
+  )
 
 
 def _write_pointer(root: Path, name: str) -> None:
-  tmp = root / f"{_TMP}{_LATEST}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-  _write_bytes(tmp, name.encode())
-  os.replace(tmp, root / _LATEST)
+  rbve_io.atomic_write(root / _LATEST, name)
   _fsync_dir(root)
 
 
@@ -369,24 +381,31 @@ def restore(path: str | os.PathLike, *, like: Any = None) -> Checkpoint:
     records = meta["leaves"]
   except (OSError, ValueError, KeyError, TypeError) as e:
     _raise_if_gone(path, e)
-    raise CheckpointError(f"{path / 'tree.json'}: cannot be read ({type(e).__name__}: {e}). Fix: "
-                          f"restore an older checkpoint of the run (delete this one) or retrain") from e
+    raise CheckpointError(
+      f"{path / 'tree.json'}: cannot be read ({type(e).__name__}: {e}). Fix: "
+      f"restore an older checkpoint of the run (delete this one) or retrain"
+    ) from e
   version = meta.get("format")
   if version == 1 and like is None:
     raise CheckpointError(
-        f"{path}: written by an older version of rbve (checkpoint format 1, whose tree structure is a "
-        f"pickle, treedef.pkl); this version never unpickles files, since that can run code. Fix: "
-        f"restore it with like=<template tree> (as resuming a run and the evaluator do), or retrain")
+      f"{path}: written by an older version of rbve (checkpoint format 1, whose tree structure is a "
+      f"pickle, treedef.pkl); this version never unpickles files, since that can run code. Fix: "
+      f"restore it with like=<template tree> (as resuming a run and the evaluator do), or retrain"
+    )
   if version not in (1, FORMAT_VERSION):
-    raise CheckpointError(f"{path}: checkpoint format {version} is not {FORMAT_VERSION} (written by "
-                          f"another version of rbve). Fix: use the rbve version that wrote it, or retrain")
+    raise CheckpointError(
+      f"{path}: checkpoint format {version} is not {FORMAT_VERSION} (written by "
+      f"another version of rbve). Fix: use the rbve version that wrote it, or retrain"
+    )
   try:
     with np.load(path / "arrays.npz", allow_pickle=False) as data:
       leaves = [_decode_leaf(data[f"leaf_{i}"], r) for i, r in enumerate(records)]
   except (OSError, ValueError, KeyError, zipfile.BadZipFile) as e:
     _raise_if_gone(path, e)
-    raise CheckpointError(f"{path / 'arrays.npz'}: cannot be read ({type(e).__name__}: {e}). Fix: "
-                          f"restore an older checkpoint of the run (delete this one) or retrain") from e
+    raise CheckpointError(
+      f"{path / 'arrays.npz'}: cannot be read ({type(e).__name__}: {e}). Fix: "
+      f"restore an older checkpoint of the run (delete this one) or retrain"
+    ) from e
   if like is not None:
     like_with_path, treedef = jax.tree_util.tree_flatten_with_path(like)
     stored = [r["path"] for r in records]
@@ -394,15 +413,15 @@ def restore(path: str | os.PathLike, *, like: Any = None) -> Checkpoint:
     if stored != wanted:
       missing = sorted(set(wanted) - set(stored))[:5]
       extra = sorted(set(stored) - set(wanted))[:5]
-      raise CheckpointError(f"{path}: checkpoint tree does not match the template (missing {missing}, "
-                            f"unexpected {extra})")
+      raise CheckpointError(
+        f"{path}: checkpoint tree does not match the template (missing {missing}, unexpected {extra})"
+      )
     for record, (_, leaf) in zip(records, like_with_path):
       if record["kind"] == "key":  # stored as key data: [..., 2] for threefry
         continue
       shape = list(leaf.shape) if hasattr(leaf, "shape") else list(np.shape(leaf))
       if shape != record["shape"]:
-        raise CheckpointError(f"{path}: leaf {record['path']} has shape {record['shape']}, the "
-                              f"template {shape}")
+        raise CheckpointError(f"{path}: leaf {record['path']} has shape {record['shape']}, the template {shape}")
     tree = jax.tree_util.tree_unflatten(treedef, leaves)
   else:
     if "structure" not in meta:
@@ -411,17 +430,19 @@ def restore(path: str | os.PathLike, *, like: Any = None) -> Checkpoint:
     try:
       tree = _decode_structure(meta["structure"], remaining, path)
     except StopIteration:
-      raise CheckpointError(f"{path / 'tree.json'}: the structure holds more leaves than arrays.npz "
-                            f"({len(leaves)})") from None
+      raise CheckpointError(
+        f"{path / 'tree.json'}: the structure holds more leaves than arrays.npz ({len(leaves)})"
+      ) from None
     if next(remaining, _END) is not _END:
-      raise CheckpointError(f"{path / 'tree.json'}: the structure holds fewer leaves than arrays.npz "
-                            f"({len(leaves)})")
+      raise CheckpointError(f"{path / 'tree.json'}: the structure holds fewer leaves than arrays.npz ({len(leaves)})")
   try:
     state = json.loads((path / "state.json").read_text())
   except (OSError, ValueError) as e:
     _raise_if_gone(path, e)
-    raise CheckpointError(f"{path / 'state.json'}: cannot be read ({type(e).__name__}: {e}). Fix: "
-                          f"restore an older checkpoint of the run (delete this one) or retrain") from e
+    raise CheckpointError(
+      f"{path / 'state.json'}: cannot be read ({type(e).__name__}: {e}). Fix: "
+      f"restore an older checkpoint of the run (delete this one) or retrain"
+    ) from e
   return Checkpoint(tree=tree, state=state, step=int(meta["step"]), path=path)
 
 

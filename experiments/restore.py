@@ -31,8 +31,7 @@ import jax
 import numpy as np
 
 import rbve
-from rbve import environments
-from rbve import errors
+from rbve import environments, errors
 from rbve import io as rbve_io
 from rbve.agents import builders
 from rbve.agents.config import AgentConfig
@@ -99,26 +98,43 @@ def record_path(run_dir: str | Path) -> Path:
   return Path(run_dir) / RUN_RECORD
 
 
-def make_record(config: Any, agent: AgentConfig, spec: Any, dataset: str, updates_per_call: int, *,
-                batches: str = "transitions") -> dict[str, Any]:
+def make_record(
+  config: Any, agent: AgentConfig, spec: Any, dataset: str, updates_per_call: int, *, batches: str = "transitions"
+) -> dict[str, Any]:
   """The run record of ExperimentConfig `config` resolved to `agent`, `spec`, `dataset` and K."""
-  return jsonable({
-      "format": RECORD_FORMAT, "version": RECORD_VERSION, "rbve_version": rbve.__version__,
+  return jsonable(
+    {
+      "format": RECORD_FORMAT,
+      "version": RECORD_VERSION,
+      "rbve_version": rbve.__version__,
       "agent": agent_config_to_dict(agent),
       "requested": {"agent": config.agent, "agent_overrides": dict(config.agent_overrides)},
       "environment_spec": spec_to_dict(spec),
-      "data": {"dataset": str(dataset), "loader": config.loader,
-               "load_kwargs": dict(config.load_kwargs), "streaming": bool(config.streaming),
-               "shuffle_buffer": int(config.shuffle_buffer) if config.streaming else None,
-               "batches": batches},
-      "evaluation": {"task": config.task, "task_kwargs": dict(getattr(config, "task_kwargs", {})),
-                     "environment": "task" if config.environment_factory is None else "factory",
-                     "episodes": int(config.eval_episodes), "envs": int(config.eval_envs),
-                     "every": int(config.eval_every), "at_start": bool(config.eval_at_start),
-                     "backend": str(getattr(config, "eval_backend", "python"))},
-      "training": {"seed": int(config.seed), "num_steps": int(config.num_steps),
-                   "updates_per_call": int(updates_per_call)},
-  })
+      "data": {
+        "dataset": str(dataset),
+        "loader": config.loader,
+        "load_kwargs": dict(config.load_kwargs),
+        "streaming": bool(config.streaming),
+        "shuffle_buffer": int(config.shuffle_buffer) if config.streaming else None,
+        "batches": batches,
+      },
+      "evaluation": {
+        "task": config.task,
+        "task_kwargs": dict(getattr(config, "task_kwargs", {})),
+        "environment": "task" if config.environment_factory is None else "factory",
+        "episodes": int(config.eval_episodes),
+        "envs": int(config.eval_envs),
+        "every": int(config.eval_every),
+        "at_start": bool(config.eval_at_start),
+        "backend": str(getattr(config, "eval_backend", "python")),
+      },
+      "training": {
+        "seed": int(config.seed),
+        "num_steps": int(config.num_steps),
+        "updates_per_call": int(updates_per_call),
+      },
+    }
+  )
 
 
 def write_record(run_dir: str | Path, record: Mapping[str, Any]) -> Path:
@@ -129,23 +145,31 @@ def write_record(run_dir: str | Path, record: Mapping[str, Any]) -> Path:
 def read_record(run_dir: str | Path) -> dict[str, Any]:
   """The record of a run directory; RunRecordError (file, version, fix) when it is missing or old."""
   path = record_path(run_dir)
+  if not Path(run_dir).is_dir():
+    raise errors.RunRecordError(
+      f"{Path(run_dir)}: no such run directory; pass the --workdir of a run (rbve train ... --workdir DIR)"
+    )
   if not path.is_file():
     raise errors.RunRecordError(
-        f"{path}: no run record. The run directory {Path(run_dir)} was written by an rbve version "
-        f"before run records (0.1.0 without {RUN_RECORD}) or is not a run directory; retrain it "
-        f"(rbve train ... --workdir NEW_DIR), or evaluate it with the rbve version that wrote it")
+      f"{path}: no run record. The run directory {Path(run_dir)} was written by an rbve version "
+      f"before run records (0.1.0 without {RUN_RECORD}) or is not a run directory; retrain it "
+      f"(rbve train ... --workdir NEW_DIR), or evaluate it with the rbve version that wrote it"
+    )
   try:
     record = json.loads(path.read_text())
   except (OSError, json.JSONDecodeError) as e:
     raise errors.RunRecordError(f"{path}: unreadable run record ({e}); retrain in a new --workdir") from None
   if not isinstance(record, dict) or record.get("format") != RECORD_FORMAT:
-    raise errors.RunRecordError(f"{path}: not an rbve run record (format {record.get('format')!r} is not "
-                        f"{RECORD_FORMAT!r}); pass the directory of an rbve run")
+    raise errors.RunRecordError(
+      f"{path}: not an rbve run record (format {record.get('format')!r} is not "
+      f"{RECORD_FORMAT!r}); pass the directory of an rbve run"
+    )
   if record.get("version") != RECORD_VERSION:
     raise errors.RunRecordError(
-        f"{path}: run record version {record.get('version')!r}, written by rbve "
-        f"{record.get('rbve_version', '?')}; this rbve {rbve.__version__} reads version "
-        f"{RECORD_VERSION}. Retrain the run, or use rbve {record.get('rbve_version', '?')} to read it")
+      f"{path}: run record version {record.get('version')!r}, written by rbve "
+      f"{record.get('rbve_version', '?')}; this rbve {rbve.__version__} reads version "
+      f"{RECORD_VERSION}. Retrain the run, or use rbve {record.get('rbve_version', '?')} to read it"
+    )
   return record
 
 
@@ -169,17 +193,22 @@ def record_differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> 
       flat.setdefault("evaluation.backend", "python")
     if "agent.name" in flat:  # a record written before action_bins (AgentConfig._LATER_FIELDS)
       flat.setdefault("agent.action_bins", 3)
-  return [f"{k}: recorded {a.get(k)!r}, now {b.get(k)!r}" for k in sorted(set(a) | set(b))
-          if k not in mutable and a.get(k) != b.get(k)]
+  return [
+    f"{k}: recorded {a.get(k)!r}, now {b.get(k)!r}"
+    for k in sorted(set(a) | set(b))
+    if k not in mutable and a.get(k) != b.get(k)
+  ]
 
 
 def check_same_run(saved: Mapping[str, Any], current: Mapping[str, Any], path: Path) -> None:
   """ConfigError naming every difference when `current` is not the run `saved` records."""
   diffs = record_differences(saved, current)
   if diffs:
-    raise errors.ConfigError(f"{path} was written by a run with a different configuration "
-                             f"({'; '.join(diffs)}): rerun with the same settings to resume, or use "
-                             f"a new --workdir")
+    raise errors.ConfigError(
+      f"{path} was written by a run with a different configuration "
+      f"({'; '.join(diffs)}): rerun with the same settings to resume, or use "
+      f"a new --workdir"
+    )
 
 
 # ------------------------------------------------------------------------------------------------
@@ -273,8 +302,9 @@ def locate(path: str | Path) -> tuple[Path, Path | None]:
   if path.name.startswith("ckpt_") and path.parent.name == CHECKPOINT_SUBDIR:
     return path.parent.parent, path
   if not path.exists():
-    raise errors.CheckpointNotFoundError(f"{path}: no such run directory (pass a run's --workdir, its "
-                                  f"checkpoints/ directory or one ckpt_<step> directory)")
+    raise errors.CheckpointNotFoundError(
+      f"{path}: no such run directory (pass a run's --workdir, its checkpoints/ directory or one ckpt_<step> directory)"
+    )
   return path, None
 
 
@@ -284,21 +314,25 @@ def find_checkpoint(run_dir: Path, step: int | None = None) -> Path:
   if step is None:
     found = checkpointing.latest_checkpoint(root)
     if found is None:
-      raise errors.CheckpointNotFoundError(f"{root}: no complete checkpoint yet; train the run first "
-                                    f"(rbve train ... --workdir {run_dir})")
+      raise errors.CheckpointNotFoundError(
+        f"{root}: no complete checkpoint yet; train the run first (rbve train ... --workdir {run_dir})"
+      )
     return found
   path = checkpointing.checkpoint_path(root, step)
   complete = checkpointing.list_checkpoints(root)
   if path not in complete:
-    steps = [int(p.name[len("ckpt_"):]) for p in complete]
-    raise errors.CheckpointNotFoundError(f"{root}: no complete checkpoint at step {step}; found steps "
-                                  f"{steps}")
+    steps = [int(p.name[len("ckpt_") :]) for p in complete]
+    raise errors.CheckpointNotFoundError(f"{root}: no complete checkpoint at step {step}; found steps {steps}")
   return path
 
 
-def restore_agent(run_dir_or_checkpoint: str | Path, step: int | None = None, *,
-                  updates_per_call: int | None = None,
-                  run_dir: str | Path | None = None) -> RestoredAgent:
+def restore_agent(
+  run_dir_or_checkpoint: str | Path,
+  step: int | None = None,
+  *,
+  updates_per_call: int | None = None,
+  run_dir: str | Path | None = None,
+) -> RestoredAgent:
   """Rebuilds the agent of a run from its record and restores a checkpoint's learner state.
 
   Args:
@@ -323,18 +357,28 @@ def restore_agent(run_dir_or_checkpoint: str | Path, step: int | None = None, *,
   made = program(agent, spec, k)
   seed = int(record["training"]["seed"])
   try:
-    restored = checkpointing.restore(checkpoint,
-                                     like={"learner": state_template(made.learner, seed)})
+    restored = checkpointing.restore(checkpoint, like={"learner": state_template(made.learner, seed)})
   except ValueError as e:
-    raise errors.RunRecordError(f"{checkpoint}: does not hold the learner state that {record_path(run_dir)} "
-                        f"describes ({e}); the checkpoint and the record come from different runs"
-                        ) from None
+    raise errors.RunRecordError(
+      f"{checkpoint}: does not hold the learner state that {record_path(run_dir)} "
+      f"describes ({e}); the checkpoint and the record come from different runs"
+    ) from None
   state = restored.tree["learner"]
   return RestoredAgent(
-      config=agent, spec=spec, builder=made.builder, networks=made.networks, learner=made.learner,
-      state=state, policy_params=made.learner.policy_params(state), step=int(restored.step),
-      record=record, run_dir=run_dir, checkpoint=Path(restored.path),
-      runner_state=dict(restored.state), policy=made.policy)
+    config=agent,
+    spec=spec,
+    builder=made.builder,
+    networks=made.networks,
+    learner=made.learner,
+    state=state,
+    policy_params=made.learner.policy_params(state),
+    step=int(restored.step),
+    record=record,
+    run_dir=run_dir,
+    checkpoint=Path(restored.path),
+    runner_state=dict(restored.state),
+    policy=made.policy,
+  )
 
 
 # ------------------------------------------------------------------------------------------------
@@ -346,16 +390,18 @@ def eval_backend(record: Mapping[str, Any]) -> str:
   return str(record["evaluation"].get("backend", "python"))
 
 
-def environment_factory(record: Mapping[str, Any],
-                        override: Callable[[int], Any] | None = None) -> Callable[[int], Any]:
+def environment_factory(
+  record: Mapping[str, Any], override: Callable[[int], Any] | None = None
+) -> Callable[[int], Any]:
   """seed -> the run's evaluation environment (its task and task options), or `override`."""
   evaluation = record["evaluation"]
   if override is not None:
     return override
   if evaluation.get("environment") == "factory":
     raise errors.ConfigError(
-        f"the run evaluated in an environment_factory of its own (task {evaluation['task']!r}), which "
-        f"a run record cannot hold: pass the same environment_factory to evaluate it")
+      f"the run evaluated in an environment_factory of its own (task {evaluation['task']!r}), which "
+      f"a run record cannot hold: pass the same environment_factory to evaluate it"
+    )
   return environments.environment_factory(evaluation["task"], **dict(evaluation.get("task_kwargs") or {}))
 
 
@@ -375,17 +421,23 @@ def greedy_action_fn(restored: RestoredAgent, seed: int = 0) -> Callable[[np.nda
   return act
 
 
-def checkpoint_policy(run_dir_or_checkpoint: str | Path, *, observation_shape: tuple[int, ...],
-                      num_actions: int, step: int | None = None,
-                      seed: int = 0) -> Callable[[np.ndarray], int]:
+def checkpoint_policy(
+  run_dir_or_checkpoint: str | Path,
+  *,
+  observation_shape: tuple[int, ...],
+  num_actions: int,
+  step: int | None = None,
+  seed: int = 0,
+) -> Callable[[np.ndarray], int]:
   """The greedy policy of a run as observation -> action, checked against the environment it will
   play (observation shape, action count): ConfigError naming both otherwise."""
   restored = restore_agent(run_dir_or_checkpoint, step)
   spec = restored.spec
   if tuple(spec.observation_shape) != tuple(observation_shape) or int(spec.num_actions) != int(num_actions):
     raise errors.ConfigError(
-        f"{restored.checkpoint}: agent {restored.config.name} was trained on observations "
-        f"{tuple(spec.observation_shape)} with {spec.num_actions} actions (task "
-        f"{restored.record['evaluation']['task']!r}); this environment gives "
-        f"{tuple(observation_shape)} with {num_actions} actions. Use a run trained on this game")
+      f"{restored.checkpoint}: agent {restored.config.name} was trained on observations "
+      f"{tuple(spec.observation_shape)} with {spec.num_actions} actions (task "
+      f"{restored.record['evaluation']['task']!r}); this environment gives "
+      f"{tuple(observation_shape)} with {num_actions} actions. Use a run trained on this game"
+    )
   return greedy_action_fn(restored, seed)
