@@ -1,8 +1,8 @@
 """rbve.agents: the paper's agents and baselines as loss compositions of one generic learner.
 
-  from rbve.agents import losses                      # pure loss functions
-  from rbve.agents import heads, backups, terms       # the parts a loss object composes
-  from rbve.agents import builder_for, agent_config   # configs, builders, learner
+from rbve.agents import losses                      # pure loss functions
+from rbve.agents import heads, backups, terms       # the parts a loss object composes
+from rbve.agents import builder_for, agent_config   # configs, builders, learner
 """
 
 from rbve.agents.builders import AgentBuilder, EnvironmentSpec, builder_for, builder_from_config
@@ -12,7 +12,20 @@ from rbve.agents.loss_fns import LossParams, SequenceLoss, TransitionLoss
 from rbve.agents.modules import AgentNetworks, NetworkOutput
 
 __all__ = [
-    'AGENTS', 'AgentBuilder', 'AgentConfig', 'AgentNetworks', 'EnvironmentSpec', 'Learner',
-    'LearnerState', 'LossParams', 'NetworkOutput', 'PolicyParams', 'SequenceLoss',
-    'TransitionLoss', 'agent_config', 'atari_config', 'builder_for', 'builder_from_config',
+  "AGENTS",
+  "AgentBuilder",
+  "AgentConfig",
+  "AgentNetworks",
+  "EnvironmentSpec",
+  "Learner",
+  "LearnerState",
+  "LossParams",
+  "NetworkOutput",
+  "PolicyParams",
+  "SequenceLoss",
+  "TransitionLoss",
+  "agent_config",
+  "atari_config",
+  "builder_for",
+  "builder_from_config",
 ]

@@ -84,15 +84,14 @@ class EvalResult:
   def summary(self) -> dict[str, float]:
     """Scalars for loggers (one CSV row per evaluation)."""
     return {
-        "mean_return": self.mean_return,
-        "std_return": float(np.std(self.episode_returns)) if self.num_episodes else float("nan"),
-        "overestimation_error": self.overestimation_error,
-        "value_error": self.value_error,
-        "squared_value_error": self.squared_value_error,
-        "mean_q": float(np.mean(self.predicted_q)) if self.predicted_q.size else float("nan"),
-        "episodes": float(self.num_episodes),
-        "episode_length": (float(np.mean(self.episode_lengths)) if self.num_episodes
-                           else float("nan")),
+      "mean_return": self.mean_return,
+      "std_return": float(np.std(self.episode_returns)) if self.num_episodes else float("nan"),
+      "overestimation_error": self.overestimation_error,
+      "value_error": self.value_error,
+      "squared_value_error": self.squared_value_error,
+      "mean_q": float(np.mean(self.predicted_q)) if self.predicted_q.size else float("nan"),
+      "episodes": float(self.num_episodes),
+      "episode_length": (float(np.mean(self.episode_lengths)) if self.num_episodes else float("nan")),
     }
 
 
@@ -142,13 +141,13 @@ class EvaluatorActor:
   """
 
   def __init__(
-      self,
-      policy: Policy,
-      environment: Union[dm_env.Environment, EnvironmentFactory],
-      *,
-      discount: float = 0.99,
-      seed: int = 0,
-      jit: bool = True,
+    self,
+    policy: Policy,
+    environment: Union[dm_env.Environment, EnvironmentFactory],
+    *,
+    discount: float = 0.99,
+    seed: int = 0,
+    jit: bool = True,
   ):
     if not 0.0 <= discount <= 1.0:
       raise ValueError(f"discount must lie in [0, 1], got {discount}")
@@ -163,8 +162,9 @@ class EvaluatorActor:
       self._environment = None
       self._factory = environment
     else:
-      raise TypeError(f"environment must be a dm_env.Environment or a seed -> environment factory, "
-                      f"got {type(environment).__name__}")
+      raise TypeError(
+        f"environment must be a dm_env.Environment or a seed -> environment factory, got {type(environment).__name__}"
+      )
 
     def act(params, key, episode, t, observation):
       step_key = jax.random.fold_in(jax.random.fold_in(key, episode), t)
@@ -179,13 +179,13 @@ class EvaluatorActor:
     return self._discount
 
   def run_episodes(
-      self,
-      policy_params: Any,
-      num_episodes: int,
-      *,
-      seed: int | None = None,
-      key: jax.Array | None = None,
-      num_envs: int = 1,
+    self,
+    policy_params: Any,
+    num_episodes: int,
+    *,
+    seed: int | None = None,
+    key: jax.Array | None = None,
+    num_envs: int = 1,
   ) -> EvalResult:
     """Plays `num_episodes` whole episodes greedily and returns what they measured.
 
@@ -203,8 +203,9 @@ class EvaluatorActor:
     if int(num_envs) != num_envs or num_envs < 1:
       raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
     if num_envs > 1 and self._factory is None:
-      raise ValueError("num_envs > 1 needs an environment factory (seed -> dm_env.Environment), "
-                       "not a single environment")
+      raise ValueError(
+        "num_envs > 1 needs an environment factory (seed -> dm_env.Environment), not a single environment"
+      )
     if seed is None:
       seed = self._seed + self._calls
     self._calls += 1
@@ -244,16 +245,17 @@ class EvaluatorActor:
       return np.concatenate(parts).astype(dtype) if parts else np.zeros((0,), dtype)
 
     return EvalResult(
-        episode_returns=np.asarray(returns, np.float64),
-        episode_lengths=np.asarray(lengths, np.int32),
-        predicted_q=cat(qs, np.float64),
-        realised_returns=cat(gs, np.float64),
-        step_episode=cat(owners, np.int32),
-        discount=self._discount,
+      episode_returns=np.asarray(returns, np.float64),
+      episode_lengths=np.asarray(lengths, np.int32),
+      predicted_q=cat(qs, np.float64),
+      realised_returns=cat(gs, np.float64),
+      step_episode=cat(owners, np.int32),
+      discount=self._discount,
     )
 
-  def _run_lockstep(self, policy_params: Any, num_episodes: int, seed: int, key: jax.Array,
-                    num_envs: int) -> EvalResult:
+  def _run_lockstep(
+    self, policy_params: Any, num_episodes: int, seed: int, key: jax.Array, num_envs: int
+  ) -> EvalResult:
     """`run_episodes` with N environments stepped together and one [N]-batched policy call per step.
 
     Finished slots are padded with another slot's observation (fixed batch shape: one compilation)
@@ -287,8 +289,13 @@ class EvaluatorActor:
         break
       rows = [i if i in active else active[0] for i in range(n)]
       obs = np.stack([np.asarray(timesteps[i].observation) for i in rows])
-      actions, qs = self._act_batch(policy_params, key, np.asarray([episode[i] for i in rows], np.int32),
-                                    np.asarray([t[i] for i in rows], np.int32), obs)
+      actions, qs = self._act_batch(
+        policy_params,
+        key,
+        np.asarray([episode[i] for i in rows], np.int32),
+        np.asarray([t[i] for i in rows], np.int32),
+        obs,
+      )
       actions, qs = jax.device_get((actions, qs))
       for i in active:
         q_values[i].append(float(qs[i]))
@@ -327,8 +334,9 @@ def random_policy(num_actions: int) -> Policy:
 # Acting and evaluation.
 
 
-def make_recurrent_policy(networks: Any, epsilon: float, value_rescaling: bool = True
-                          ) -> Callable[..., tuple[jax.Array, jax.Array, Any]]:
+def make_recurrent_policy(
+  networks: Any, epsilon: float, value_rescaling: bool = True
+) -> Callable[..., tuple[jax.Array, jax.Array, Any]]:
   """policy(params, key, observation, prev_action, prev_reward, is_first, state)
       -> (action int32[], Q(s, action) in return units float32[], next state).
 
@@ -340,8 +348,14 @@ def make_recurrent_policy(networks: Any, epsilon: float, value_rescaling: bool =
   num_actions = networks.num_actions
 
   def policy(params, key, observation, prev_action, prev_reward, is_first, state):
-    q, state = networks.step(params, jnp.asarray(observation)[None], jnp.asarray(prev_action)[None],
-                             jnp.asarray(prev_reward, jnp.float32)[None], jnp.asarray(is_first)[None], state)
+    q, state = networks.step(
+      params,
+      jnp.asarray(observation)[None],
+      jnp.asarray(prev_action)[None],
+      jnp.asarray(prev_reward, jnp.float32)[None],
+      jnp.asarray(is_first)[None],
+      state,
+    )
     q = q[0]
     k_explore, k_action = jax.random.split(key)
     greedy = jnp.argmax(q).astype(jnp.int32)
@@ -362,9 +376,17 @@ class RecurrentEvaluator:
   EvaluatorActor does), so that an evaluation depends only on (params, seed).
   """
 
-  def __init__(self, networks: Any, environment, *, epsilon: float = EVALUATION_EPSILON,
-               discount: float = 0.997, value_rescaling: bool = True, seed: int = 0,
-               policy: Optional[Callable[..., Any]] = None):
+  def __init__(
+    self,
+    networks: Any,
+    environment,
+    *,
+    epsilon: float = EVALUATION_EPSILON,
+    discount: float = 0.997,
+    value_rescaling: bool = True,
+    seed: int = 0,
+    policy: Optional[Callable[..., Any]] = None,
+  ):
     self._environment = environment
     self._discount = float(discount)
     self._seed = int(seed)
@@ -373,8 +395,9 @@ class RecurrentEvaluator:
     self._act = jax.jit(policy)
 
   @classmethod
-  def from_policy(cls, policy: Callable[..., Any], environment, *, discount: float = 0.997,
-                  seed: int = 0) -> 'RecurrentEvaluator':
+  def from_policy(
+    cls, policy: Callable[..., Any], environment, *, discount: float = 0.997, seed: int = 0
+  ) -> "RecurrentEvaluator":
     """The evaluator of a policy from make_recurrent_policy (AgentBuilder.make_actor)."""
     return cls(None, environment, discount=discount, seed=seed, policy=policy)
 
@@ -408,7 +431,11 @@ class RecurrentEvaluator:
       gs.append(discounted_returns(r, self._discount))
       owners.append(np.full((t,), episode, np.int32))
     cat = lambda parts, dtype: np.concatenate(parts).astype(dtype) if parts else np.zeros((0,), dtype)  # noqa: E731
-    return EvalResult(episode_returns=np.asarray(returns, np.float64),
-                      episode_lengths=np.asarray(lengths, np.int32), predicted_q=cat(qs, np.float64),
-                      realised_returns=cat(gs, np.float64), step_episode=cat(owners, np.int32),
-                      discount=self._discount)
+    return EvalResult(
+      episode_returns=np.asarray(returns, np.float64),
+      episode_lengths=np.asarray(lengths, np.int32),
+      predicted_q=cat(qs, np.float64),
+      realised_returns=cat(gs, np.float64),
+      step_episode=cat(owners, np.int32),
+      discount=self._discount,
+    )

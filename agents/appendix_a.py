@@ -50,47 +50,45 @@ def init_params(w: float = 1.0, u=(0.0, 0.0, 0.0)) -> Eq8Params:
 def q_value(w: jax.Array, u: jax.Array, s: jax.Array, a: jax.Array) -> jax.Array:
   """Eq. 8 for state features s [B] and one-hot actions a [B, 3] -> [B]."""
   relu = jax.nn.relu
-  return (w * relu(s) + u[0] * relu(a[:, 0] - 2 * s) + u[1] * relu(a[:, 1] - 2 * s)
-          + u[2] * relu(-2 * s - a[:, 2]))
+  return w * relu(s) + u[0] * relu(a[:, 0] - 2 * s) + u[1] * relu(a[:, 1] - 2 * s) + u[2] * relu(-2 * s - a[:, 2])
 
 
 def q_values(w: jax.Array, u: jax.Array, s: jax.Array) -> jax.Array:
   """Q(s, a_i) for the three actions a_i = e_i: s [B] -> [B, 3]."""
   eye = jnp.eye(NUM_ACTIONS, dtype=jnp.float32)
-  return jnp.stack([q_value(w, u, s, jnp.broadcast_to(eye[i], s.shape + (NUM_ACTIONS,)))
-                    for i in range(NUM_ACTIONS)], axis=-1)
+  return jnp.stack(
+    [q_value(w, u, s, jnp.broadcast_to(eye[i], s.shape + (NUM_ACTIONS,))) for i in range(NUM_ACTIONS)], axis=-1
+  )
 
 
 def state_features(beta: float = DEFAULT_BETA) -> dict[str, float]:
-  return {'s1': 0.0, 's2': 1.0, 's3': float(beta), 's4': 0.0}
+  return {"s1": 0.0, "s2": 1.0, "s3": float(beta), "s4": 0.0}
 
 
-def dataset(beta: float = DEFAULT_BETA, gamma: float = DEFAULT_GAMMA,
-            backup: str = 'max') -> Transitions:
+def dataset(beta: float = DEFAULT_BETA, gamma: float = DEFAULT_GAMMA, backup: str = "max") -> Transitions:
   """D as Transitions (observation [3, 1]); backup='sarsa' gives B's SARSA tuples (module doc).
 
   discount = gamma for a non-terminal next state, 0 into s4 (terminal) and, for 'sarsa', into s3.
   return_to_go = G^B: 1, 0, 0.
   """
   if beta <= 1.0 / gamma:
-    raise ValueError(f'appendix A needs beta > 1/gamma = {1 / gamma:.4f}, found beta={beta}')
+    raise ValueError(f"appendix A needs beta > 1/gamma = {1 / gamma:.4f}, found beta={beta}")
   f = state_features(beta)
-  third_discount = 0.0 if backup == 'sarsa' else gamma
+  third_discount = 0.0 if backup == "sarsa" else gamma
   return Transitions(
-      observation=np.array([[f['s1']], [f['s1']], [f['s2']]], np.float32),
-      action=np.array([0, 1, 2], np.int32),
-      reward=np.array([1.0, 0.0, 0.0], np.float32),
-      discount=np.array([0.0, gamma, third_discount], np.float32),
-      next_observation=np.array([[f['s4']], [f['s2']], [f['s3']]], np.float32),
-      # a' at s4: unused (discount 0); at s2: a2 (the dataset action there); at s3: none in D.
-      next_action=np.array([0, 2, 0], np.int32),
-      return_to_go=np.array([1.0, 0.0, 0.0], np.float32),
-      episode_return=np.array([1.0, 0.0, 0.0], np.float32),
+    observation=np.array([[f["s1"]], [f["s1"]], [f["s2"]]], np.float32),
+    action=np.array([0, 1, 2], np.int32),
+    reward=np.array([1.0, 0.0, 0.0], np.float32),
+    discount=np.array([0.0, gamma, third_discount], np.float32),
+    next_observation=np.array([[f["s4"]], [f["s2"]], [f["s3"]]], np.float32),
+    # a' at s4: unused (discount 0); at s2: a2 (the dataset action there); at s3: none in D.
+    next_action=np.array([0, 2, 0], np.int32),
+    return_to_go=np.array([1.0, 0.0, 0.0], np.float32),
+    episode_return=np.array([1.0, 0.0, 0.0], np.float32),
   )
 
 
-def td_errors(params: Eq8Params, target_params: Eq8Params, batch: Transitions,
-              backup: str) -> jax.Array:
+def td_errors(params: Eq8Params, target_params: Eq8Params, batch: Transitions, backup: str) -> jax.Array:
   """Per-transition TD errors with the repo's losses ('max': eq. 2/11, 'sarsa': eq. 3)."""
   s = jnp.asarray(batch.observation)[:, 0]
   s_next = jnp.asarray(batch.next_observation)[:, 0]
@@ -99,9 +97,9 @@ def td_errors(params: Eq8Params, target_params: Eq8Params, batch: Transitions,
   a = jnp.asarray(batch.action)
   r = jnp.asarray(batch.reward)
   d = jnp.asarray(batch.discount)
-  if backup == 'max':
+  if backup == "max":
     return losses.q_learning_td_error(q_tm1, a, r, d, q_t)
-  if backup == 'sarsa':
+  if backup == "sarsa":
     return losses.sarsa_td_error(q_tm1, a, r, d, q_t, jnp.asarray(batch.next_action))
   raise ValueError(f"backup must be 'max' or 'sarsa', found {backup!r}")
 
@@ -112,9 +110,14 @@ def loss(params: Eq8Params, batch: Transitions, backup: str) -> jax.Array:
   return jnp.sum(losses.td_loss(td_errors(params, target, batch, backup)))
 
 
-def gradient_descent(backup: str, steps: int, learning_rate: float = 0.1,
-                     beta: float = DEFAULT_BETA, gamma: float = DEFAULT_GAMMA,
-                     w0: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+def gradient_descent(
+  backup: str,
+  steps: int,
+  learning_rate: float = 0.1,
+  beta: float = DEFAULT_BETA,
+  gamma: float = DEFAULT_GAMMA,
+  w0: float = 1.0,
+) -> tuple[np.ndarray, np.ndarray]:
   """Batch gradient descent on eq. 11 (or B's loss): (w [steps + 1], u [steps + 1, 3])."""
   batch = jax.tree.map(jnp.asarray, dataset(beta, gamma, backup))
   grad = jax.grad(loss)
@@ -136,13 +139,17 @@ def networks(w0: float = 1.0) -> AgentNetworks:
 
   def fn(observation, taus=None):
     del taus
-    w = hk.get_parameter('w', [], init=hk.initializers.Constant(w0))
-    u = hk.get_parameter('u', [NUM_ACTIONS], init=jnp.zeros)
+    w = hk.get_parameter("w", [], init=hk.initializers.Constant(w0))
+    u = hk.get_parameter("u", [NUM_ACTIONS], init=jnp.zeros)
     return NetworkOutput(values=q_values(w, u, observation[:, 0].astype(jnp.float32)))
 
-  return AgentNetworks(transformed=hk.without_apply_rng(hk.transform(fn)), head='q',
-                       num_actions=NUM_ACTIONS, observation_shape=(1,),
-                       observation_dtype=np.dtype(np.float32))
+  return AgentNetworks(
+    transformed=hk.without_apply_rng(hk.transform(fn)),
+    head="q",
+    num_actions=NUM_ACTIONS,
+    observation_shape=(1,),
+    observation_dtype=np.dtype(np.float32),
+  )
 
 
 class FullBatchStore(NamedTuple):
@@ -153,6 +160,8 @@ class FullBatchStore(NamedTuple):
   def sample(self, key, batch_size: int) -> Transitions:
     del key
     if batch_size != self.data.action.shape[0]:
-      raise ValueError(f'FullBatchStore holds {self.data.action.shape[0]} transitions; use '
-                       f'batch_size={self.data.action.shape[0]}, found {batch_size}')
+      raise ValueError(
+        f"FullBatchStore holds {self.data.action.shape[0]} transitions; use "
+        f"batch_size={self.data.action.shape[0]}, found {batch_size}"
+      )
     return self.data

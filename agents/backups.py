@@ -26,7 +26,7 @@ from rbve.agents import losses
 class Backup:
   """One backup kind; instances are stateless (see the module docstring)."""
 
-  name = ''
+  name = ""
   has_td = True  # False: no TD term at all ('none')
   bootstraps = True  # needs the target network at s' (False for 'mc' and 'none')
   online_next = False  # needs the online network at s' too (a' chosen by it)
@@ -48,11 +48,11 @@ class Backup:
     return None
 
   def __repr__(self) -> str:
-    return f'Backup({self.name!r})'
+    return f"Backup({self.name!r})"
 
 
 class Sarsa(Backup):
-  name = 'sarsa'
+  name = "sarsa"
   on_dataset = True
 
   def td_error(self, q_tm1, a_tm1, r_t, d_t, q_t, q_t_online, a_t, g):
@@ -66,7 +66,7 @@ class Sarsa(Backup):
 
 
 class Max(Backup):
-  name = 'max'
+  name = "max"
 
   def selector(self, out_t, out_t_online):
     del out_t_online
@@ -78,7 +78,7 @@ class Max(Backup):
 
 
 class DoubleQ(Backup):
-  name = 'double_q'
+  name = "double_q"
   online_next = True
 
   def selector(self, out_t, out_t_online):
@@ -91,7 +91,7 @@ class DoubleQ(Backup):
 
 
 class MonteCarlo(Backup):
-  name = 'mc'
+  name = "mc"
   bootstraps = False
 
   def td_error(self, q_tm1, a_tm1, r_t, d_t, q_t, q_t_online, a_t, g):
@@ -100,7 +100,7 @@ class MonteCarlo(Backup):
 
 
 class NoBackup(Backup):
-  name = 'none'
+  name = "none"
   has_td = False
   bootstraps = False
 

@@ -32,10 +32,10 @@ def config_heads() -> tuple[str, ...]:
 
 
 HEADS = config_heads()
-TD_LOSSES = ('squared', 'huber')
+TD_LOSSES = ("squared", "huber")
 NETWORKS = heads_lib.NETWORKS  # feed-forward torsos, then recurrent cores
-ALPHA_FACTOR_MODES = ('step_size', 'gradient')
-FAMILY_PATTERN = re.compile(r'^[BQ]R?r?$')
+ALPHA_FACTOR_MODES = ("step_size", "gradient")
+FAMILY_PATTERN = re.compile(r"^[BQ]R?r?$")
 
 PAPER_RANKING_COEF = 0.05  # Appendix D: best ranking coefficient of the Atari grid.
 PAPER_CQL_COEF = 0.01  # Appendix D: tuned CQL alpha on Atari.
@@ -86,9 +86,9 @@ class AgentConfig:
       docs/decisions/0100-decoupled-discretised-q.md).
   """
 
-  name: str = 'B'
-  backup: str = 'sarsa'
-  head: str = 'q'
+  name: str = "B"
+  backup: str = "sarsa"
+  head: str = "q"
   reparametrized: bool = False
   refine_gates: bool = True
   ranking_coef: float = 0.0
@@ -97,7 +97,7 @@ class AgentConfig:
   alpha_reg_coef: float = 1.0
   alpha_batch_multiplier: int = 4
   alpha_lr_factor: float = 0.5
-  alpha_factor_mode: str = 'step_size'
+  alpha_factor_mode: str = "step_size"
   cql_coef: float = 0.0
   rem_heads: int = 200
   bcq_threshold: float = 0.3
@@ -115,9 +115,9 @@ class AgentConfig:
   max_grad_norm: Optional[float] = None
   batch_size: int = 128
   target_update_period: int = 2500
-  td_loss: str = 'squared'
+  td_loss: str = "squared"
   huber_delta: float = 1.0
-  network: str = 'mlp'
+  network: str = "mlp"
   hidden_sizes: tuple[int, ...] = (56, 56)
   updates_per_call: Optional[int] = None
   evaluation_epsilon: float = EVALUATION_EPSILON
@@ -137,7 +137,7 @@ class AgentConfig:
     out = {}
     for f in dataclasses.fields(self):
       value = getattr(self, f.name)
-      if f.name == 'extra_terms':
+      if f.name == "extra_terms":
         value = [[str(k), float(v)] for k, v in value]
       elif isinstance(value, tuple):
         value = list(value)
@@ -145,24 +145,26 @@ class AgentConfig:
     return out
 
   @classmethod
-  def from_dict(cls, d: Mapping[str, Any]) -> 'AgentConfig':
+  def from_dict(cls, d: Mapping[str, Any]) -> "AgentConfig":
     """The config a to_dict() record describes; every field must be present (ConfigError names
     missing and unknown fields)."""
     if not isinstance(d, Mapping):
-      raise ConfigError(f'AgentConfig.from_dict needs a mapping of fields, found {type(d).__name__}')
+      raise ConfigError(f"AgentConfig.from_dict needs a mapping of fields, found {type(d).__name__}")
     fields = [f.name for f in dataclasses.fields(cls)]
     missing = [f for f in fields if f not in d and f not in _LATER_FIELDS]
     unknown = sorted(set(d) - set(fields))
     if missing or unknown:
-      raise ConfigError(f'AgentConfig record (agent {d.get("name", "?")!r}): '
-                        + (f'missing field(s) {missing}' if missing else '')
-                        + ('; ' if missing and unknown else '')
-                        + (f'unknown field(s) {unknown}' if unknown else '')
-                        + '; a record lists every field of rbve.agents.config.AgentConfig '
-                        '(write it with config.to_dict())')
+      raise ConfigError(
+        f"AgentConfig record (agent {d.get('name', '?')!r}): "
+        + (f"missing field(s) {missing}" if missing else "")
+        + ("; " if missing and unknown else "")
+        + (f"unknown field(s) {unknown}" if unknown else "")
+        + "; a record lists every field of rbve.agents.config.AgentConfig "
+        "(write it with config.to_dict())"
+      )
     values = {**_LATER_FIELDS, **d}
-    values['hidden_sizes'] = tuple(int(h) for h in values['hidden_sizes'])
-    values['extra_terms'] = tuple((str(k), float(v)) for k, v in values['extra_terms'])
+    values["hidden_sizes"] = tuple(int(h) for h in values["hidden_sizes"])
+    values["extra_terms"] = tuple((str(k), float(v)) for k, v in values["extra_terms"])
     return cls(**values)
 
   # -- derived ----------------------------------------------------------------------------------
@@ -170,7 +172,7 @@ class AgentConfig:
   @property
   def network_head(self) -> str:
     """The registered head (rbve.agents.heads): 'tanh' for a reparametrised 'q' head, else `head`."""
-    return 'tanh' if self.reparametrized and self.head == 'q' else self.head
+    return "tanh" if self.reparametrized and self.head == "q" else self.head
 
   @property
   def recurrent(self) -> bool:
@@ -187,7 +189,7 @@ class AgentConfig:
     """Rows one update consumes: B2 for reparametrised agents (theta uses the first B1), else B1."""
     return self.alpha_batch_size if self.reparametrized else self.batch_size
 
-  def replace(self, **changes: Any) -> 'AgentConfig':
+  def replace(self, **changes: Any) -> "AgentConfig":
     return _replace(self, changes)
 
   # -- checks -----------------------------------------------------------------------------------
@@ -196,90 +198,108 @@ class AgentConfig:
     def choice(field, options):
       value = getattr(self, field)
       if value not in options:
-        raise ConfigError(f'AgentConfig {self.name}: {field} must be one of {options}, found '
-                          f'{value!r}')
+        raise ConfigError(f"AgentConfig {self.name}: {field} must be one of {options}, found {value!r}")
 
-    choice('backup', BACKUPS)
-    choice('head', config_heads())
-    choice('td_loss', TD_LOSSES)
-    choice('network', NETWORKS)
-    choice('alpha_factor_mode', ALPHA_FACTOR_MODES)
+    choice("backup", BACKUPS)
+    choice("head", config_heads())
+    choice("td_loss", TD_LOSSES)
+    choice("network", NETWORKS)
+    choice("alpha_factor_mode", ALPHA_FACTOR_MODES)
 
     def positive_int(field):
       value = getattr(self, field)
       if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ConfigError(f'AgentConfig {self.name}: {field} must be a positive integer, found '
-                          f'{value!r}')
+        raise ConfigError(f"AgentConfig {self.name}: {field} must be a positive integer, found {value!r}")
 
-    for field in ('batch_size', 'target_update_period', 'alpha_batch_multiplier', 'rem_heads',
-                  'iqn_num_online', 'iqn_num_target', 'iqn_num_policy', 'iqn_num_cosines', 'n_step',
-                  'frame_stack', 'action_bins'):
+    for field in (
+      "batch_size",
+      "target_update_period",
+      "alpha_batch_multiplier",
+      "rem_heads",
+      "iqn_num_online",
+      "iqn_num_target",
+      "iqn_num_policy",
+      "iqn_num_cosines",
+      "n_step",
+      "frame_stack",
+      "action_bins",
+    ):
       positive_int(field)
     if self.action_bins < 2:
-      raise ConfigError(f'AgentConfig {self.name}: action_bins must be >= 2 (bins per action '
-                        f'dimension), found {self.action_bins!r}')
+      raise ConfigError(
+        f"AgentConfig {self.name}: action_bins must be >= 2 (bins per action dimension), found {self.action_bins!r}"
+      )
     if self.updates_per_call is not None:
-      positive_int('updates_per_call')
+      positive_int("updates_per_call")
 
     def non_negative(field):
       value = getattr(self, field)
       if not isinstance(value, (int, float)) or isinstance(value, bool) or not value >= 0:
-        raise ConfigError(f'AgentConfig {self.name}: {field} must be a number >= 0, found '
-                          f'{value!r}')
+        raise ConfigError(f"AgentConfig {self.name}: {field} must be a number >= 0, found {value!r}")
 
-    for field in ('ranking_coef', 'ranking_margin', 'alpha_reg_coef', 'cql_coef', 'bc_coef',
-                  'iqn_kappa', 'adam_eps'):
+    for field in ("ranking_coef", "ranking_margin", "alpha_reg_coef", "cql_coef", "bc_coef", "iqn_kappa", "adam_eps"):
       non_negative(field)
     if self.lstm_size is not None:
-      positive_int('lstm_size')
+      positive_int("lstm_size")
     if isinstance(self.burn_in, bool) or not isinstance(self.burn_in, int) or self.burn_in < 0:
-      raise ConfigError(f'AgentConfig {self.name}: burn_in must be an integer >= 0, found '
-                        f'{self.burn_in!r}')
+      raise ConfigError(f"AgentConfig {self.name}: burn_in must be an integer >= 0, found {self.burn_in!r}")
     for entry in self.extra_terms:
-      if (not isinstance(entry, tuple) or len(entry) != 2 or entry[0] not in terms_lib.TERMS
-          or not isinstance(entry[1], (int, float)) or isinstance(entry[1], bool)):
-        raise ConfigError(f'AgentConfig {self.name}: extra_terms must be (key, coefficient) pairs '
-                          f'with a registered key ({", ".join(terms_lib.TERMS)}), found {entry!r}')
-    for field in ('learning_rate', 'ranking_beta', 'alpha_lr_factor', 'huber_delta'):
+      if (
+        not isinstance(entry, tuple)
+        or len(entry) != 2
+        or entry[0] not in terms_lib.TERMS
+        or not isinstance(entry[1], (int, float))
+        or isinstance(entry[1], bool)
+      ):
+        raise ConfigError(
+          f"AgentConfig {self.name}: extra_terms must be (key, coefficient) pairs "
+          f"with a registered key ({', '.join(terms_lib.TERMS)}), found {entry!r}"
+        )
+    for field in ("learning_rate", "ranking_beta", "alpha_lr_factor", "huber_delta"):
       non_negative(field)
       if getattr(self, field) == 0:
-        raise ConfigError(f'AgentConfig {self.name}: {field} must be > 0, found 0')
+        raise ConfigError(f"AgentConfig {self.name}: {field} must be > 0, found 0")
     if not 0.0 <= self.discount <= 1.0:
-      raise ConfigError(f'AgentConfig {self.name}: discount must lie in [0, 1], found '
-                        f'{self.discount!r}')
+      raise ConfigError(f"AgentConfig {self.name}: discount must lie in [0, 1], found {self.discount!r}")
     if not 0.0 <= self.bcq_threshold <= 1.0:
-      raise ConfigError(f'AgentConfig {self.name}: bcq_threshold must lie in [0, 1], found '
-                        f'{self.bcq_threshold!r}')
+      raise ConfigError(f"AgentConfig {self.name}: bcq_threshold must lie in [0, 1], found {self.bcq_threshold!r}")
     if not 0.0 <= self.evaluation_epsilon <= 1.0:
-      raise ConfigError(f'AgentConfig {self.name}: evaluation_epsilon must lie in [0, 1], found '
-                        f'{self.evaluation_epsilon!r}')
+      raise ConfigError(
+        f"AgentConfig {self.name}: evaluation_epsilon must lie in [0, 1], found {self.evaluation_epsilon!r}"
+      )
     if self.max_grad_norm is not None and not self.max_grad_norm > 0:
-      raise ConfigError(f'AgentConfig {self.name}: max_grad_norm must be > 0 or None, found '
-                        f'{self.max_grad_norm!r}')
+      raise ConfigError(f"AgentConfig {self.name}: max_grad_norm must be > 0 or None, found {self.max_grad_norm!r}")
     if not self.hidden_sizes or any(int(h) < 1 for h in self.hidden_sizes):
-      raise ConfigError(f'AgentConfig {self.name}: hidden_sizes must be positive layer widths, '
-                        f'found {self.hidden_sizes!r}')
+      raise ConfigError(
+        f"AgentConfig {self.name}: hidden_sizes must be positive layer widths, found {self.hidden_sizes!r}"
+      )
     # Combinations.
     head_cls = heads_lib.HEADS[self.head]
     if self.reparametrized and not head_cls.reparametrizable:
-      raise ConfigError(f"AgentConfig {self.name}: reparametrized=True needs head='q' (the tanh x "
-                        f"alpha head) or 'decoupled', found head={self.head!r}")
-    if not head_cls.has_values and (self.backup != 'none' or self.ranking_coef or self.cql_coef):
-      raise ConfigError(f"AgentConfig {self.name}: head='bc' has no action values: use "
-                        f"backup='none' and ranking_coef=cql_coef=0 (found backup={self.backup!r})")
+      raise ConfigError(
+        f"AgentConfig {self.name}: reparametrized=True needs head='q' (the tanh x "
+        f"alpha head) or 'decoupled', found head={self.head!r}"
+      )
+    if not head_cls.has_values and (self.backup != "none" or self.ranking_coef or self.cql_coef):
+      raise ConfigError(
+        f"AgentConfig {self.name}: head='bc' has no action values: use "
+        f"backup='none' and ranking_coef=cql_coef=0 (found backup={self.backup!r})"
+      )
     if not head_cls.has_values and self.bc_coef <= 0:
-      raise ConfigError(f'AgentConfig {self.name}: head=\'bc\' trains only the BC loss; bc_coef '
-                        f'must be > 0, found {self.bc_coef}')
-    if self.head == 'iqn' and self.backup not in ('sarsa', 'max', 'double_q'):
-      raise ConfigError(f"AgentConfig {self.name}: head='iqn' needs a bootstrapped backup "
-                        f"('sarsa', 'max' or 'double_q'), found {self.backup!r}")
-    if self.backup == 'none' and head_cls.has_values:
-      raise ConfigError(f"AgentConfig {self.name}: backup='none' (no TD term) is only for "
-                        f"head='bc'")
+      raise ConfigError(
+        f"AgentConfig {self.name}: head='bc' trains only the BC loss; bc_coef must be > 0, found {self.bc_coef}"
+      )
+    if self.head == "iqn" and self.backup not in ("sarsa", "max", "double_q"):
+      raise ConfigError(
+        f"AgentConfig {self.name}: head='iqn' needs a bootstrapped backup "
+        f"('sarsa', 'max' or 'double_q'), found {self.backup!r}"
+      )
+    if self.backup == "none" and head_cls.has_values:
+      raise ConfigError(f"AgentConfig {self.name}: backup='none' (no TD term) is only for head='bc'")
 
 
 # Fields added after records were first written: a record without one gets this value.
-_LATER_FIELDS: dict[str, Any] = {'action_bins': 3}
+_LATER_FIELDS: dict[str, Any] = {"action_bins": 3}
 
 
 def for_float_actions(config: AgentConfig) -> AgentConfig:
@@ -288,9 +308,11 @@ def for_float_actions(config: AgentConfig) -> AgentConfig:
   if heads_lib.HEADS[config.head].action_dims:
     return config
   if config.head not in heads_lib.FLOAT_ACTION_HEADS:
-    raise ConfigError(f'agent {config.name}: head {config.head!r} has no form for float (continuous) '
-                      f'actions; the agents with one use the heads '
-                      f'{", ".join(heads_lib.FLOAT_ACTION_HEADS)} (see docs/control.md)')
+    raise ConfigError(
+      f"agent {config.name}: head {config.head!r} has no form for float (continuous) "
+      f"actions; the agents with one use the heads "
+      f"{', '.join(heads_lib.FLOAT_ACTION_HEADS)} (see docs/control.md)"
+    )
   return config.replace(head=heads_lib.FLOAT_ACTION_HEADS[config.head])
 
 
@@ -298,12 +320,13 @@ def _replace(config: AgentConfig, changes: dict[str, Any]) -> AgentConfig:
   fields = {f.name for f in dataclasses.fields(AgentConfig)}
   unknown = sorted(set(changes) - fields)
   if unknown:
-    raise ConfigError(f'AgentConfig {config.name}: unknown field(s) {unknown}; valid fields: '
-                      f'{", ".join(sorted(fields))}')
-  if 'hidden_sizes' in changes:
-    changes = dict(changes, hidden_sizes=tuple(int(h) for h in changes['hidden_sizes']))
-  if 'extra_terms' in changes:
-    extra = changes['extra_terms']
+    raise ConfigError(
+      f"AgentConfig {config.name}: unknown field(s) {unknown}; valid fields: {', '.join(sorted(fields))}"
+    )
+  if "hidden_sizes" in changes:
+    changes = dict(changes, hidden_sizes=tuple(int(h) for h in changes["hidden_sizes"]))
+  if "extra_terms" in changes:
+    extra = changes["extra_terms"]
     extra = extra.items() if isinstance(extra, Mapping) else extra
     changes = dict(changes, extra_terms=tuple((str(k), float(v)) for k, v in extra))
   return dataclasses.replace(config, **changes)
@@ -311,22 +334,24 @@ def _replace(config: AgentConfig, changes: dict[str, Any]) -> AgentConfig:
 
 # One line per agent (besides the parsed ^[BQ]R?r?$ family).
 _BASELINES: dict[str, dict[str, Any]] = {
-    'DDQN': dict(backup='double_q'),
-    'MC': dict(backup='mc'),
-    'CQL': dict(backup='double_q', cql_coef=PAPER_CQL_COEF),
-    'REM': dict(backup='max', head='rem'),
-    'BCQ': dict(backup='double_q', head='bcq', bc_coef=1.0),
-    'BC': dict(backup='none', head='bc', bc_coef=1.0),
-    'IQN': dict(backup='max', head='iqn'),
+  "DDQN": dict(backup="double_q"),
+  "MC": dict(backup="mc"),
+  "CQL": dict(backup="double_q", cql_coef=PAPER_CQL_COEF),
+  "REM": dict(backup="max", head="rem"),
+  "BCQ": dict(backup="double_q", head="bcq", bc_coef=1.0),
+  "BC": dict(backup="none", head="bc", bc_coef=1.0),
+  "IQN": dict(backup="max", head="iqn"),
 }
 
-AGENTS: tuple[str, ...] = ('B', 'BR', 'BRr', 'Q', 'QR', 'QRr') + tuple(_BASELINES)
+AGENTS: tuple[str, ...] = ("B", "BR", "BRr", "Q", "QR", "QRr") + tuple(_BASELINES)
 
 
 def _family_fields(name: str) -> dict[str, Any]:
-  return dict(backup='sarsa' if name[0] == 'B' else 'max',
-              ranking_coef=PAPER_RANKING_COEF if 'R' in name else 0.0,
-              reparametrized=name.endswith('r'))
+  return dict(
+    backup="sarsa" if name[0] == "B" else "max",
+    ranking_coef=PAPER_RANKING_COEF if "R" in name else 0.0,
+    reparametrized=name.endswith("r"),
+  )
 
 
 def agent_config(name: str, **overrides: Any) -> AgentConfig:
@@ -336,23 +361,31 @@ def agent_config(name: str, **overrides: Any) -> AgentConfig:
   Raises ConfigError for an unknown name or field.
   """
   if not isinstance(name, str):
-    raise ConfigError(f'agent name must be a string, found {name!r}; valid: {", ".join(AGENTS)}')
+    raise ConfigError(f"agent name must be a string, found {name!r}; valid: {', '.join(AGENTS)}")
   if FAMILY_PATTERN.match(name):
     fields = _family_fields(name)
   elif name in _BASELINES:
     fields = dict(_BASELINES[name])
   else:
-    raise ConfigError(f'unknown agent {name!r}: valid names are {", ".join(AGENTS)} (and any '
-                      f'^[BQ]R?r?$ combination, e.g. Br, Qr); names are case-sensitive')
+    raise ConfigError(
+      f"unknown agent {name!r}: valid names are {', '.join(AGENTS)} (and any "
+      f"^[BQ]R?r?$ combination, e.g. Br, Qr); names are case-sensitive"
+    )
   base = AgentConfig(name=name, **fields)
   return _replace(base, overrides) if overrides else base
 
 
 # Table 5 (Atari): batch 256, Nature-DQN torso, target period 2500, lr 1e-4, discount 0.99; four
 # stacked frames; Huber TD loss as the RL Unplugged DQN baselines the table follows.
-ATARI_FIELDS: dict[str, Any] = dict(batch_size=256, network='nature_dqn', target_update_period=2500,
-                                    learning_rate=1e-4, discount=0.99, frame_stack=4,
-                                    td_loss='huber')
+ATARI_FIELDS: dict[str, Any] = dict(
+  batch_size=256,
+  network="nature_dqn",
+  target_update_period=2500,
+  learning_rate=1e-4,
+  discount=0.99,
+  frame_stack=4,
+  td_loss="huber",
+)
 
 
 def atari_config(name: str, **overrides: Any) -> AgentConfig:

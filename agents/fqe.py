@@ -51,8 +51,9 @@ def epsilon_greedy_probabilities(q: jax.Array, epsilon: float) -> jax.Array:
   return (1.0 - epsilon) * greedy + epsilon / num_actions
 
 
-def expected_td_error(q_tm1: jax.Array, a_tm1: jax.Array, r_t: jax.Array, d_t: jax.Array,
-                      q_t: jax.Array, pi_t: jax.Array) -> jax.Array:
+def expected_td_error(
+  q_tm1: jax.Array, a_tm1: jax.Array, r_t: jax.Array, d_t: jax.Array, q_t: jax.Array, pi_t: jax.Array
+) -> jax.Array:
   """td = r_t + d_t sum_a pi_t(a) q_t(a) - q_tm1(a_tm1); q [B, A], pi_t [B, A], a_tm1 [B] -> [B]."""
   q_a = jnp.take_along_axis(q_tm1, a_tm1[:, None], axis=-1)[:, 0]
   target = r_t + d_t * jnp.sum(pi_t * q_t, axis=-1)
@@ -65,14 +66,16 @@ class PolicyExpectation(backups_lib.Backup):
   In `td_error` the a_t slot carries pi(.|s') [B, A] (FQELoss passes it); a loss that passes the
   dataset's next actions instead gets a ConfigError."""
 
-  name = 'expected'
+  name = "expected"
 
   def td_error(self, q_tm1, a_tm1, r_t, d_t, q_t, q_t_online, a_t, g):
     del q_t_online, g
     if jnp.ndim(a_t) != 2:
-      raise ConfigError("backup 'expected' needs the target policy's probabilities pi(.|s') [B, A] "
-                        "in place of the next action; train it with rbve.agents.fqe.FQELoss (see "
-                        "docs/offline_evaluation.md)")
+      raise ConfigError(
+        "backup 'expected' needs the target policy's probabilities pi(.|s') [B, A] "
+        "in place of the next action; train it with rbve.agents.fqe.FQELoss (see "
+        "docs/offline_evaluation.md)"
+      )
     return expected_td_error(q_tm1, a_tm1, r_t, d_t, q_t, a_t)
 
 
@@ -80,18 +83,19 @@ EXPECTED = PolicyExpectation()
 backups_lib.BACKUPS.setdefault(EXPECTED.name, EXPECTED)  # the registry line
 
 
-def target_probabilities(networks: Any, policy_params: Any, epsilon: float
-                         ) -> Callable[[jax.Array], jax.Array]:
+def target_probabilities(networks: Any, policy_params: Any, epsilon: float) -> Callable[[jax.Array], jax.Array]:
   """observation [B, ...] -> pi(.|s) [B, A]: epsilon-greedy w.r.t. a trained agent's action values.
 
   `networks` (AgentNetworks with a head) and `policy_params` (PolicyParams) are frozen: the
   function closes over them, so no gradient reaches them. Each observation is scored alone, with
   the head's acting inputs (REM's uniform mixture, IQN's policy taus from a fixed key), as the
   agent's own policy scores it; greedy_actions (BCQ's filtered argmax) is honoured."""
-  head = getattr(networks, 'head', None)
-  if head is None or not hasattr(head, 'policy_inputs'):
-    raise ConfigError('fitted Q evaluation needs a feed-forward agent (networks with a head); '
-                      f'found {type(networks).__name__} (recurrent agents are not supported)')
+  head = getattr(networks, "head", None)
+  if head is None or not hasattr(head, "policy_inputs"):
+    raise ConfigError(
+      "fitted Q evaluation needs a feed-forward agent (networks with a head); "
+      f"found {type(networks).__name__} (recurrent agents are not supported)"
+    )
   inputs = head.policy_inputs(jax.random.PRNGKey(0))
   num_actions = int(networks.num_actions)
   alpha = jnp.exp(policy_params.log_alpha)
@@ -102,8 +106,7 @@ def target_probabilities(networks: Any, policy_params: Any, epsilon: float
     q = head.action_values(out, alpha, inputs)[0]
     greedy = head.greedy_actions(out)
     greedy = jnp.argmax(q) if greedy is None else greedy[0]
-    return ((1.0 - epsilon) * jax.nn.one_hot(greedy, num_actions, dtype=jnp.float32)
-            + epsilon / num_actions)
+    return (1.0 - epsilon) * jax.nn.one_hot(greedy, num_actions, dtype=jnp.float32) + epsilon / num_actions
 
   def probs(observation):
     return jax.lax.stop_gradient(jax.vmap(one)(observation))
@@ -131,28 +134,36 @@ class FQELoss(TransitionLoss):
     g = batch.return_to_go.astype(jnp.float32)
     alpha = jnp.ones((), jnp.float32)
     out = networks.apply(online.params, batch.observation, inputs.taus, inputs.head_weights)
-    out_t = networks.apply(target.params, batch.next_observation, inputs.taus_t,
-                           inputs.head_weights)
+    out_t = networks.apply(target.params, batch.next_observation, inputs.taus_t, inputs.head_weights)
     pi_t = self.target_probs(batch.next_observation)
-    td_term = jnp.mean(head.td_loss(self.backup, out, out_t, None, a_tm1, r_t, d_t, pi_t, g, alpha,
-                                    alpha, inputs, cfg))
+    td_term = jnp.mean(head.td_loss(self.backup, out, out_t, None, a_tm1, r_t, d_t, pi_t, g, alpha, alpha, inputs, cfg))
     q = jax.lax.stop_gradient(head.action_values(out, alpha, inputs))
-    metrics = {'td_loss': td_term, 'loss': td_term, 'q_mean': jnp.mean(q),
-               'alpha': jnp.ones((), jnp.float32)}
+    metrics = {"td_loss": td_term, "loss": td_term, "q_mean": jnp.mean(q), "alpha": jnp.ones((), jnp.float32)}
     return td_term, metrics
 
 
-def critic_config(*, network: str = 'mlp', hidden_sizes: Sequence[int] = (56, 56),
-                  discount: float = 0.99, learning_rate: float = DEFAULT_LEARNING_RATE,
-                  batch_size: int = DEFAULT_BATCH_SIZE,
-                  target_update_period: int = DEFAULT_TARGET_UPDATE_PERIOD,
-                  **overrides: Any) -> config_lib.AgentConfig:
+def critic_config(
+  *,
+  network: str = "mlp",
+  hidden_sizes: Sequence[int] = (56, 56),
+  discount: float = 0.99,
+  learning_rate: float = DEFAULT_LEARNING_RATE,
+  batch_size: int = DEFAULT_BATCH_SIZE,
+  target_update_period: int = DEFAULT_TARGET_UPDATE_PERIOD,
+  **overrides: Any,
+) -> config_lib.AgentConfig:
   """The AgentConfig of the FQE critic: a plain Q head ('B' without terms; its backup field is
   nominal, FQELoss uses the expected backup)."""
   return config_lib.agent_config(
-      'B', network=network, hidden_sizes=tuple(hidden_sizes), discount=float(discount),
-      learning_rate=float(learning_rate), batch_size=int(batch_size),
-      target_update_period=int(target_update_period), **overrides)
+    "B",
+    network=network,
+    hidden_sizes=tuple(hidden_sizes),
+    discount=float(discount),
+    learning_rate=float(learning_rate),
+    batch_size=int(batch_size),
+    target_update_period=int(target_update_period),
+    **overrides,
+  )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -170,15 +181,22 @@ class FQEResult:
   td_loss: float
 
   def to_dict(self) -> dict[str, Any]:
-    return {'estimate': self.estimate, 'low': self.low, 'high': self.high,
-            'confidence': self.confidence, 'num_episodes': self.num_episodes,
-            'num_seeds': self.num_seeds, 'num_steps': self.num_steps, 'td_loss': self.td_loss,
-            'seed_estimates': [float(v) for v in self.initial_values.mean(axis=1)]}
+    return {
+      "estimate": self.estimate,
+      "low": self.low,
+      "high": self.high,
+      "confidence": self.confidence,
+      "num_episodes": self.num_episodes,
+      "num_seeds": self.num_seeds,
+      "num_steps": self.num_steps,
+      "td_loss": self.td_loss,
+      "seed_estimates": [float(v) for v in self.initial_values.mean(axis=1)],
+    }
 
 
-def bootstrap_interval(values: np.ndarray, *, num_samples: int = DEFAULT_BOOTSTRAP,
-                       confidence: float = DEFAULT_CONFIDENCE, seed: int = 0
-                       ) -> tuple[float, float, float]:
+def bootstrap_interval(
+  values: np.ndarray, *, num_samples: int = DEFAULT_BOOTSTRAP, confidence: float = DEFAULT_CONFIDENCE, seed: int = 0
+) -> tuple[float, float, float]:
   """(mean, low, high) of values [S, E]: percentile interval of the mean over resampled episodes
   (columns) and, when S > 1, resampled seeds (rows), both with replacement."""
   values = np.asarray(values, np.float64)
@@ -198,8 +216,10 @@ def initial_observations(store) -> np.ndarray:
   """The first observation of each episode of a TransitionStore (rows with step_index 0)."""
   index = np.nonzero(np.asarray(store.step_index) == 0)[0]
   if index.size == 0:
-    raise ConfigError(f'{store.source}: no episode starts in this dataset (no transition has '
-                      f'step_index 0, e.g. a transition-subsampled store); load whole episodes')
+    raise ConfigError(
+      f"{store.source}: no episode starts in this dataset (no transition has "
+      f"step_index 0, e.g. a transition-subsampled store); load whole episodes"
+    )
   return np.asarray(store.gather(index).observation)
 
 
@@ -209,18 +229,24 @@ def _updates_per_call(num_steps: int, requested: Optional[int]) -> int:
   return math.gcd(int(num_steps), 1000)
 
 
-def fitted_q_evaluation(target_probs: Callable[[jax.Array], jax.Array], store, spec: Any, *,
-                        config: Optional[config_lib.AgentConfig] = None,
-                        num_steps: int = DEFAULT_STEPS, seeds: Sequence[int] = (0,),
-                        updates_per_call: Optional[int] = None,
-                        bootstrap: int = DEFAULT_BOOTSTRAP,
-                        confidence: float = DEFAULT_CONFIDENCE) -> FQEResult:
+def fitted_q_evaluation(
+  target_probs: Callable[[jax.Array], jax.Array],
+  store,
+  spec: Any,
+  *,
+  config: Optional[config_lib.AgentConfig] = None,
+  num_steps: int = DEFAULT_STEPS,
+  seeds: Sequence[int] = (0,),
+  updates_per_call: Optional[int] = None,
+  bootstrap: int = DEFAULT_BOOTSTRAP,
+  confidence: float = DEFAULT_CONFIDENCE,
+) -> FQEResult:
   """Trains the FQE critic on `store` (a TransitionStore whose discounts hold gamma^n) for
   `num_steps` updates per seed (all seeds in one vmapped program) and estimates V^pi."""
   if num_steps < 1:
-    raise ConfigError(f'fitted Q evaluation: num_steps must be >= 1, found {num_steps}')
+    raise ConfigError(f"fitted Q evaluation: num_steps must be >= 1, found {num_steps}")
   config = config or critic_config()
-  head = heads_lib.make('q')
+  head = heads_lib.make("q")
   networks = head.make_networks(config, spec)
   loss = FQELoss(config, head, target_probs)
   k = _updates_per_call(num_steps, updates_per_call)
@@ -238,9 +264,15 @@ def fitted_q_evaluation(target_probs: Callable[[jax.Array], jax.Array], store, s
     return jnp.sum(pi0 * q, axis=-1)
 
   v0 = np.asarray(jax.vmap(values)(states.params))  # [S, E]
-  mean, low, high = bootstrap_interval(v0, num_samples=bootstrap, confidence=confidence,
-                                       seed=int(seeds[0]))
-  return FQEResult(estimate=mean, low=low, high=high, confidence=float(confidence),
-                   initial_values=v0, num_episodes=int(v0.shape[1]), num_seeds=len(seeds),
-                   num_steps=-(-int(num_steps) // k) * k,
-                   td_loss=float(np.mean(metrics.get('td_loss', np.nan))))
+  mean, low, high = bootstrap_interval(v0, num_samples=bootstrap, confidence=confidence, seed=int(seeds[0]))
+  return FQEResult(
+    estimate=mean,
+    low=low,
+    high=high,
+    confidence=float(confidence),
+    initial_values=v0,
+    num_episodes=int(v0.shape[1]),
+    num_seeds=len(seeds),
+    num_steps=-(-int(num_steps) // k) * k,
+    td_loss=float(np.mean(metrics.get("td_loss", np.nan))),
+  )

@@ -24,7 +24,7 @@ PRNGKey(episode_seed(s, 0)) and the same initial states (those bsuite's environm
 episode_seed(s, 1 + i) start their episodes from, `evaluator_initial_states`), returning an
 `EvalResult` whose G is recomputed on the host in float64 as the Python evaluator does. Where the
 environments are equal (catch exactly; cartpole and mountain_car within float32) the numbers are equal
-(tests/test_ingraph_eval.py). See docs/decisions/0090-jax-bsuite-environments.md.
+(tests/agents/test_ingraph_eval.py). See docs/decisions/0090-jax-bsuite-environments.md.
 """
 
 from __future__ import annotations
@@ -61,19 +61,20 @@ class InGraphEvaluation(NamedTuple):
     errors = (self.predicted_q - self.realised_returns) * mask
     per_step = lambda x: jnp.sum(x * mask) / count
     return {
-        "mean_return": jnp.mean(self.episode_returns),
-        "std_return": jnp.std(self.episode_returns),
-        "overestimation_error": per_step(jnp.maximum(errors, 0.0) ** 2),
-        "value_error": per_step(errors),
-        "squared_value_error": per_step(errors**2),
-        "mean_q": per_step(self.predicted_q),
-        "episodes": jnp.float32(self.episode_returns.shape[0]),
-        "episode_length": jnp.mean(lengths.astype(jnp.float32)),
+      "mean_return": jnp.mean(self.episode_returns),
+      "std_return": jnp.std(self.episode_returns),
+      "overestimation_error": per_step(jnp.maximum(errors, 0.0) ** 2),
+      "value_error": per_step(errors),
+      "squared_value_error": per_step(errors**2),
+      "mean_q": per_step(self.predicted_q),
+      "episodes": jnp.float32(self.episode_returns.shape[0]),
+      "episode_length": jnp.mean(lengths.astype(jnp.float32)),
     }
 
 
 def discounted_returns(rewards: jax.Array, discount: float) -> jax.Array:
   """G_t = r_t + gamma G_{t+1} along the last axis of rewards [E, T], G_T = 0."""
+
   def back(g, r):
     g = r + discount * g
     return g, g
@@ -83,16 +84,16 @@ def discounted_returns(rewards: jax.Array, discount: float) -> jax.Array:
 
 
 def evaluate(
-    policy: Policy,
-    policy_params: Any,
-    key: jax.Array,
-    *,
-    env: jax_bsuite.JaxEnvironment,
-    discount: float,
-    initial_states: Optional[jax.Array] = None,
-    reset_key: Optional[jax.Array] = None,
-    num_episodes: Optional[int] = None,
-    max_steps: Optional[int] = None,
+  policy: Policy,
+  policy_params: Any,
+  key: jax.Array,
+  *,
+  env: jax_bsuite.JaxEnvironment,
+  discount: float,
+  initial_states: Optional[jax.Array] = None,
+  reset_key: Optional[jax.Array] = None,
+  num_episodes: Optional[int] = None,
+  max_steps: Optional[int] = None,
 ) -> InGraphEvaluation:
   """Plays E episodes of `env` together with `policy` (vmapped) and returns what they measured.
 
@@ -111,8 +112,9 @@ def evaluate(
     max_steps: the step cap T (static); default env.max_episode_steps, which no episode exceeds.
   """
   if (initial_states is None) == (reset_key is None):
-    raise ConfigError("evaluate: pass exactly one of initial_states (e.g. evaluator_initial_states) "
-                      "or reset_key (with num_episodes)")
+    raise ConfigError(
+      "evaluate: pass exactly one of initial_states (e.g. evaluator_initial_states) or reset_key (with num_episodes)"
+    )
   if initial_states is None:
     if num_episodes is None or num_episodes < 1:
       raise ConfigError(f"evaluate: reset_key needs num_episodes >= 1, got {num_episodes!r}")
@@ -154,12 +156,12 @@ def evaluate(
   carry = (jnp.int32(0), state, timestep, timestep.last(), zeros, zeros, jnp.zeros((e,), jnp.int32))
   _, _, _, done, rewards, qs, lengths = jax.lax.while_loop(cond, body, carry)
   return InGraphEvaluation(
-      episode_returns=jnp.sum(rewards, axis=1),
-      episode_lengths=lengths,
-      rewards=rewards,
-      predicted_q=qs,
-      realised_returns=discounted_returns(rewards, float(discount)),
-      truncated=~done,
+    episode_returns=jnp.sum(rewards, axis=1),
+    episode_lengths=lengths,
+    rewards=rewards,
+    predicted_q=qs,
+    realised_returns=discounted_returns(rewards, float(discount)),
+    truncated=~done,
   )
 
 
@@ -180,12 +182,12 @@ def to_eval_result(evaluation: InGraphEvaluation, discount: float) -> actors.Eva
     returns[:, t] = g
   episodes = np.broadcast_to(np.arange(lengths.shape[0], dtype=np.int32)[:, None], mask.shape)
   return actors.EvalResult(
-      episode_returns=np.asarray([np.sum(r[m]) for r, m in zip(rewards, mask)], np.float64),
-      episode_lengths=lengths,
-      predicted_q=np.asarray(evaluation.predicted_q, np.float64)[:, :t_used][mask],
-      realised_returns=returns[mask],
-      step_episode=episodes[mask].astype(np.int32),
-      discount=float(discount),
+    episode_returns=np.asarray([np.sum(r[m]) for r, m in zip(rewards, mask)], np.float64),
+    episode_lengths=lengths,
+    predicted_q=np.asarray(evaluation.predicted_q, np.float64)[:, :t_used][mask],
+    realised_returns=returns[mask],
+    step_episode=episodes[mask].astype(np.int32),
+    discount=float(discount),
   )
 
 
@@ -208,8 +210,15 @@ class InGraphEvaluator:
   The same seeding as the Python evaluator (module doc); compiles once per number of episodes.
   """
 
-  def __init__(self, policy: Policy, task: Union[str, jax_bsuite.JaxEnvironment], *,
-               discount: float = 0.99, seed: int = 0, max_steps: Optional[int] = None):
+  def __init__(
+    self,
+    policy: Policy,
+    task: Union[str, jax_bsuite.JaxEnvironment],
+    *,
+    discount: float = 0.99,
+    seed: int = 0,
+    max_steps: Optional[int] = None,
+  ):
     if not 0.0 <= discount <= 1.0:
       raise ValueError(f"discount must lie in [0, 1], got {discount}")
     self._env = jax_bsuite.make_environment(task) if isinstance(task, str) else task
@@ -219,8 +228,15 @@ class InGraphEvaluator:
 
     def run(policy_params, key_seed, initial_states):
       # PRNGKey(seed) in-graph: the same key as on the host, without a dispatch of its own.
-      return evaluate(policy, policy_params, jax.random.PRNGKey(key_seed), env=self._env,
-                      discount=self._discount, initial_states=initial_states, max_steps=max_steps)
+      return evaluate(
+        policy,
+        policy_params,
+        jax.random.PRNGKey(key_seed),
+        env=self._env,
+        discount=self._discount,
+        initial_states=initial_states,
+        max_steps=max_steps,
+      )
 
     self._run = jax.jit(run)
 
@@ -232,8 +248,9 @@ class InGraphEvaluator:
   def environment(self) -> jax_bsuite.JaxEnvironment:
     return self._env
 
-  def evaluate(self, policy_params: Any, num_episodes: int, *, seed: Optional[int] = None,
-               num_envs: int = 1) -> InGraphEvaluation:
+  def evaluate(
+    self, policy_params: Any, num_episodes: int, *, seed: Optional[int] = None, num_envs: int = 1
+  ) -> InGraphEvaluation:
     """The in-graph evaluation of `run_episodes` (arrays on the device; no host transfer)."""
     if num_episodes < 1:
       raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
@@ -244,8 +261,8 @@ class InGraphEvaluator:
     initial = evaluator_initial_states(self._env.name, seed, num_episodes, num_envs)
     return self._run(policy_params, key_seed, initial)
 
-  def run_episodes(self, policy_params: Any, num_episodes: int, *, seed: Optional[int] = None,
-                   num_envs: int = 1) -> actors.EvalResult:
+  def run_episodes(
+    self, policy_params: Any, num_episodes: int, *, seed: Optional[int] = None, num_envs: int = 1
+  ) -> actors.EvalResult:
     """As `EvaluatorActor.run_episodes(policy_params, num_episodes, seed=seed, num_envs=num_envs)`."""
-    return to_eval_result(self.evaluate(policy_params, num_episodes, seed=seed, num_envs=num_envs),
-                          self._discount)
+    return to_eval_result(self.evaluate(policy_params, num_episodes, seed=seed, num_envs=num_envs), self._discount)

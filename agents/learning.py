@@ -49,8 +49,7 @@ from rbve.agents.loss_fns import LossParams
 from rbve.errors import ConfigError, NonFiniteLossError
 
 # The paper's loss terms (a loss object names those it checks for finiteness: `term_names`).
-LOSS_TERMS = ('loss', 'td_loss', 'ranking_loss', 'cql_loss', 'bc_loss', 'alpha_loss',
-              'alpha_reg_loss')
+LOSS_TERMS = ("loss", "td_loss", "ranking_loss", "cql_loss", "bc_loss", "alpha_loss", "alpha_reg_loss")
 
 
 class LearnerState(NamedTuple):
@@ -80,8 +79,8 @@ def default_updates_per_call(network: str, backend: Optional[str] = None) -> int
   torso: 1 on CPU (a conv backward pass inside lax.scan ran 6-10x slower on XLA:CPU), 100 elsewhere.
   """
   backend = backend or jax.default_backend()
-  if network == 'nature_dqn':
-    return 1 if backend == 'cpu' else 100
+  if network == "nature_dqn":
+    return 1 if backend == "cpu" else 100
   return 1000
 
 
@@ -106,48 +105,58 @@ class Learner:
   `loss`: a loss object (rbve.agents.loss_fns); default `networks.head.make_loss(config)`.
   """
 
-  def __init__(self, networks: Any, config: AgentConfig, *, loss: Any = None,
-               updates_per_call: Optional[int] = None, traced: Sequence[str] = ()):
+  def __init__(
+    self,
+    networks: Any,
+    config: AgentConfig,
+    *,
+    loss: Any = None,
+    updates_per_call: Optional[int] = None,
+    traced: Sequence[str] = (),
+  ):
     self._networks = networks
     self._config = config
     if loss is None:
-      head = getattr(networks, 'head', None)
+      head = getattr(networks, "head", None)
       if head is None:
-        raise ConfigError(f'agent {config.name}: these networks carry no head to make the loss '
-                          f'from; build them with AgentBuilder(config).make_networks or pass loss=')
+        raise ConfigError(
+          f"agent {config.name}: these networks carry no head to make the loss "
+          f"from; build them with AgentBuilder(config).make_networks or pass loss="
+        )
       loss = head.make_loss(config)
     loss.check_networks(networks)
     self._loss_fn = loss
     k = updates_per_call or config.updates_per_call or default_updates_per_call(config.network)
     if k < 1:
-      raise ConfigError(f'updates_per_call must be >= 1, found {k}')
+      raise ConfigError(f"updates_per_call must be >= 1, found {k}")
     self._k = int(k)
     self._traced = tuple(traced)
-    coefficients = tuple(getattr(loss, 'coefficients', ()))
-    unknown = [n for n in self._traced if n != 'learning_rate' and n not in coefficients]
+    coefficients = tuple(getattr(loss, "coefficients", ()))
+    unknown = [n for n in self._traced if n != "learning_rate" and n not in coefficients]
     if unknown:
-      raise ConfigError(f'agent {config.name}: traced hyperparameters {unknown} are not among '
-                        f'learning_rate and the coefficients of its loss terms {list(coefficients)} '
-                        f'(a term with a zero coefficient is left out of the loss: give it a '
-                        f'positive one)')
-    self._traced_coefs = tuple(n for n in self._traced if n != 'learning_rate')
+      raise ConfigError(
+        f"agent {config.name}: traced hyperparameters {unknown} are not among "
+        f"learning_rate and the coefficients of its loss terms {list(coefficients)} "
+        f"(a term with a zero coefficient is left out of the loss: give it a "
+        f"positive one)"
+      )
+    self._traced_coefs = tuple(n for n in self._traced if n != "learning_rate")
     b1, b2 = config.batch_size, config.alpha_batch_size
     self._alpha_grad_scale = 1.0
     self._alpha_lr_scale = config.alpha_lr_factor
-    if config.alpha_factor_mode == 'step_size':
+    if config.alpha_factor_mode == "step_size":
       self._alpha_lr_scale *= math.sqrt(b1 / b2)
     else:
       self._alpha_grad_scale = math.sqrt(b1 / b2)
     if self._traced:
       coefs = {n: float(getattr(config, n)) for n in self._traced_coefs}
-      self._optimizer = optax.inject_hyperparams(self._make_optimizer)(
-          learning_rate=config.learning_rate, **coefs)
-      self._alpha_optimizer = optax.inject_hyperparams(optax.adam, static_args=('eps',))(
-          learning_rate=self._alpha_lr(config.learning_rate), eps=config.adam_eps)
+      self._optimizer = optax.inject_hyperparams(self._make_optimizer)(learning_rate=config.learning_rate, **coefs)
+      self._alpha_optimizer = optax.inject_hyperparams(optax.adam, static_args=("eps",))(
+        learning_rate=self._alpha_lr(config.learning_rate), eps=config.adam_eps
+      )
     else:
       self._optimizer = self._make_optimizer(config.learning_rate)
-      self._alpha_optimizer = optax.adam(self._alpha_lr(config.learning_rate),
-                                         eps=config.adam_eps)
+      self._alpha_optimizer = optax.adam(self._alpha_lr(config.learning_rate), eps=config.adam_eps)
 
     self._update_jit = jax.jit(self._update_many)
     self._update_batches_jit = jax.jit(self._update_batches_many)
@@ -160,9 +169,15 @@ class Learner:
   def _alpha_lr(self, learning_rate):
     """eta2 = eta1 * alpha_lr_factor (* sqrt(B1 / B2) in 'step_size' mode)."""
     if isinstance(learning_rate, (int, float)):
-      return learning_rate * self._config.alpha_lr_factor * (
+      return (
+        learning_rate
+        * self._config.alpha_lr_factor
+        * (
           math.sqrt(self._config.batch_size / self._config.alpha_batch_size)
-          if self._config.alpha_factor_mode == 'step_size' else 1.0)
+          if self._config.alpha_factor_mode == "step_size"
+          else 1.0
+        )
+      )
     return learning_rate * self._alpha_lr_scale
 
   def _make_optimizer(self, learning_rate: float, **coefficients) -> optax.GradientTransformation:
@@ -197,21 +212,21 @@ class Learner:
     eta2 = eta1 * alpha_lr_factor (* sqrt(B1 / B2))); pure, vmappable. Host floats are rounded to
     float32 once, as a compiled-in constant is."""
     if not self._traced:
-      raise ConfigError(f'agent {self._config.name}: this Learner has no traced hyperparameters; '
-                        f'build it with traced=(...)')
+      raise ConfigError(
+        f"agent {self._config.name}: this Learner has no traced hyperparameters; build it with traced=(...)"
+      )
     unknown = sorted(set(values) - set(self._traced))
     if unknown:
-      raise ConfigError(f'with_hyperparams: {unknown} are not traced (traced: {list(self._traced)})')
+      raise ConfigError(f"with_hyperparams: {unknown} are not traced (traced: {list(self._traced)})")
     as32 = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
     hyper = dict(state.opt_state.hyperparams)
     hyper.update({n: as32(v) for n, v in values.items()})
     alpha_state = state.alpha_opt_state
-    if 'learning_rate' in values:
+    if "learning_rate" in values:
       alpha_hyper = dict(alpha_state.hyperparams)
-      alpha_hyper['learning_rate'] = as32(self._alpha_lr(values['learning_rate']))
+      alpha_hyper["learning_rate"] = as32(self._alpha_lr(values["learning_rate"]))
       alpha_state = alpha_state._replace(hyperparams=alpha_hyper)
-    return state._replace(opt_state=state.opt_state._replace(hyperparams=hyper),
-                          alpha_opt_state=alpha_state)
+    return state._replace(opt_state=state.opt_state._replace(hyperparams=hyper), alpha_opt_state=alpha_state)
 
   def hyperparams(self, state: LearnerState) -> dict[str, Any]:
     """The traced hyperparameters of `state` ({} without traced)."""
@@ -239,10 +254,15 @@ class Learner:
     params = self._networks.init(k_params)
     log_alpha = jnp.zeros((), jnp.float32)
     return LearnerState(
-        params=params, target_params=params, opt_state=self._optimizer.init(params),
-        log_alpha=log_alpha, target_log_alpha=log_alpha,
-        alpha_opt_state=self._alpha_optimizer.init(log_alpha),
-        step=jnp.zeros((), jnp.int32), rng=k_rng)
+      params=params,
+      target_params=params,
+      opt_state=self._optimizer.init(params),
+      log_alpha=log_alpha,
+      target_log_alpha=log_alpha,
+      alpha_opt_state=self._alpha_optimizer.init(log_alpha),
+      step=jnp.zeros((), jnp.int32),
+      rng=k_rng,
+    )
 
   def init(self, key: jax.Array) -> LearnerState:
     return self._init_jit(key)
@@ -256,13 +276,13 @@ class Learner:
 
   # -- the loss -----------------------------------------------------------------------------------
 
-  def _loss(self, params, log_alpha, target_params, target_log_alpha, batch, key: jax.Array,
-            weights=None):
+  def _loss(self, params, log_alpha, target_params, target_log_alpha, batch, key: jax.Array, weights=None):
     """The loss object on (params, log_alpha) and their targets -> (loss, metrics); `weights`
     (traced term coefficients) only where the learner traces some."""
-    extra = {} if weights is None else {'weights': weights}
-    return self._loss_fn(self._networks, LossParams(params, log_alpha),
-                         LossParams(target_params, target_log_alpha), batch, key, **extra)
+    extra = {} if weights is None else {"weights": weights}
+    return self._loss_fn(
+      self._networks, LossParams(params, log_alpha), LossParams(target_params, target_log_alpha), batch, key, **extra
+    )
 
   # -- one update and K of them -------------------------------------------------------------------
 
@@ -270,24 +290,25 @@ class Learner:
     """One update of algorithm 1 on `batch` (sample_batch_size rows) -> (state, metrics)."""
     cfg = self._config
     grad_fn = jax.grad(self._loss, argnums=(0, 1), has_aux=True)
-    weights = ({n: state.opt_state.hyperparams[n] for n in self._traced_coefs}
-               if self._traced_coefs else None)
-    (g_params, g_rho), metrics = grad_fn(state.params, state.log_alpha, state.target_params,
-                                         state.target_log_alpha, batch, key, weights)
+    weights = {n: state.opt_state.hyperparams[n] for n in self._traced_coefs} if self._traced_coefs else None
+    (g_params, g_rho), metrics = grad_fn(
+      state.params, state.log_alpha, state.target_params, state.target_log_alpha, batch, key, weights
+    )
     updates, opt_state = self._optimizer.update(g_params, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     log_alpha, alpha_opt_state = state.log_alpha, state.alpha_opt_state
     if self._loss_fn.trains_alpha:
       a_updates, alpha_opt_state = self._alpha_optimizer.update(
-          g_rho * self._alpha_grad_scale, state.alpha_opt_state, state.log_alpha)
+        g_rho * self._alpha_grad_scale, state.alpha_opt_state, state.log_alpha
+      )
       log_alpha = optax.apply_updates(state.log_alpha, a_updates)
     step = state.step + 1
     refresh = (step % cfg.target_update_period) == 0
-    target_params = jax.tree.map(lambda new, old: jnp.where(refresh, new, old), params,
-                                 state.target_params)
+    target_params = jax.tree.map(lambda new, old: jnp.where(refresh, new, old), params, state.target_params)
     target_log_alpha = jnp.where(refresh, log_alpha, state.target_log_alpha)
-    new_state = LearnerState(params, target_params, opt_state, log_alpha, target_log_alpha,
-                             alpha_opt_state, step, state.rng)
+    new_state = LearnerState(
+      params, target_params, opt_state, log_alpha, target_log_alpha, alpha_opt_state, step, state.rng
+    )
     return new_state, metrics
 
   def _sampled_step(self, state: LearnerState, store) -> tuple[LearnerState, dict]:
@@ -333,15 +354,15 @@ class Learner:
     new_state, means, first_bad = self._update_jit(state, store)
     return new_state, self._host_metrics(state, means, first_bad)
 
-  def update_batches(self, state: LearnerState,
-                     batches: Any) -> tuple[LearnerState, dict[str, float]]:
+  def update_batches(self, state: LearnerState, batches: Any) -> tuple[LearnerState, dict[str, float]]:
     """One update per leading index of `batches` (the loss's batch kind stacked [K, B, ...])."""
     self._check_batches(batches, seeds=False)
     new_state, means, first_bad = self._update_batches_jit(state, batches)
     return new_state, self._host_metrics(state, means, first_bad)
 
-  def update_seeds(self, states: LearnerState, store, *,
-                   stacked_store: bool = False) -> tuple[LearnerState, dict[str, np.ndarray]]:
+  def update_seeds(
+    self, states: LearnerState, store, *, stacked_store: bool = False
+  ) -> tuple[LearnerState, dict[str, np.ndarray]]:
     """K updates for each of S seeds (states from init_seeds) as one vmapped program.
 
     All seeds sample from `store`; with stacked_store=True every leaf of `store` has a leading seed
@@ -352,8 +373,7 @@ class Learner:
     new_states, means, first_bad = fn(states, store)
     return new_states, self._host_metrics(states, means, first_bad, seeds=True)
 
-  def update_seeds_batches(self, states: LearnerState,
-                           batches: Any) -> tuple[LearnerState, dict[str, np.ndarray]]:
+  def update_seeds_batches(self, states: LearnerState, batches: Any) -> tuple[LearnerState, dict[str, np.ndarray]]:
     """update_batches for S seeds: batches [S, K, sample_batch_size, ...]."""
     self._check_batches(batches, seeds=True)
     new_states, means, first_bad = self._update_seeds_batches_jit(states, batches)
@@ -364,8 +384,10 @@ class Learner:
     """Stacks equally shaped stores (pytrees) on a new leading seed axis, for stacked_store=True."""
     shapes = {tuple(np.shape(x) for x in jax.tree.leaves(st)) for st in stores}
     if len(shapes) != 1:
-      raise ConfigError('stack_stores: the stores differ in shape (dataset sizes); stack only '
-                        'equally sized stores, or train those seeds in separate update_seeds calls')
+      raise ConfigError(
+        "stack_stores: the stores differ in shape (dataset sizes); stack only "
+        "equally sized stores, or train those seeds in separate update_seeds calls"
+      )
     return jax.tree.map(lambda *xs: jnp.stack(xs), *stores)
 
   def _check_batches(self, batches: Any, seeds: bool) -> None:
@@ -385,20 +407,23 @@ class Learner:
     num_seeds = int(np.size(step0)) if seeds else 1
     reports = []
     for s in range(num_seeds):
-      pick = (lambda v: np.asarray(v).reshape(-1)[s])
+      pick = lambda v: np.asarray(v).reshape(-1)[s]
       found = {k: int(pick(first_bad[k])) for k in bad_terms if int(pick(first_bad[k])) >= 0}
       if not found:
         continue
       index = min(found.values())
       terms = [k for k, i in found.items() if i == index]
       # Name the innermost term first ('loss' is their sum).
-      terms.sort(key=lambda k: (k == 'loss', k))
+      terms.sort(key=lambda k: (k == "loss", k))
       step = int(pick(step0)) + index + 1
-      where = f'seed index {s}, ' if seeds else ''
-      reports.append(f'{where}update step {step}: {", ".join(terms)} = '
-                     f'{", ".join(str(float(np.asarray(means[k]).reshape(-1)[s])) for k in terms)}'
-                     ' (mean over the call)')
+      where = f"seed index {s}, " if seeds else ""
+      reports.append(
+        f"{where}update step {step}: {', '.join(terms)} = "
+        f"{', '.join(str(float(np.asarray(means[k]).reshape(-1)[s])) for k in terms)}"
+        " (mean over the call)"
+      )
     raise NonFiniteLossError(
-        f'agent {self._config.name}: non-finite loss at ' + '; '.join(reports) + '. The run stops '
-        'before writing the new state; check the dataset for inf/NaN rewards or returns, lower '
-        'learning_rate, or use td_loss="huber".')
+      f"agent {self._config.name}: non-finite loss at " + "; ".join(reports) + ". The run stops "
+      "before writing the new state; check the dataset for inf/NaN rewards or returns, lower "
+      'learning_rate, or use td_loss="huber".'
+    )

@@ -29,8 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rbve.agents import backups as backups_lib
-from rbve.agents import losses
-from rbve.agents import sequence_losses
+from rbve.agents import losses, sequence_losses
 from rbve.agents import terms as terms_lib
 from rbve.agents.recurrent_networks import unroll_sequences
 from rbve.agents.terms.alpha import weighted_mean
@@ -61,25 +60,31 @@ class TransitionLoss:
   @property
   def term_names(self) -> tuple[str, ...]:
     """The metric keys of the loss and its terms (checked for non-finite values)."""
-    return ('loss', 'td_loss') + tuple(t.name for t in self.terms)
+    return ("loss", "td_loss") + tuple(t.name for t in self.terms)
 
   def check_networks(self, networks) -> None:
-    if type(getattr(networks, 'head', None)) is not type(self.head):
-      raise ConfigError(f'agent {self.config.name} needs a {self.head.name!r} head, the networks '
-                        f'have {getattr(networks.head, "name", networks.head)!r}; build them with '
-                        f'AgentBuilder(config).make_networks')
+    if type(getattr(networks, "head", None)) is not type(self.head):
+      raise ConfigError(
+        f"agent {self.config.name} needs a {self.head.name!r} head, the networks "
+        f"have {getattr(networks.head, 'name', networks.head)!r}; build them with "
+        f"AgentBuilder(config).make_networks"
+      )
 
   def check_batches(self, batches, seeds: bool, rows: int) -> None:
     shape = np.shape(batches.action)
     extra = int(self.head.action_dims)  # float action vectors: one more trailing dimension
     rank = (3 if seeds else 2) + extra
     if len(shape) != rank or shape[rank - 1 - extra] != rows:
-      lead = '[S, K, B]' if seeds else '[K, B]'
-      raise ConfigError(f'agent {self.config.name}: batches.action must have shape {lead} with '
-                        f'B = sample_batch_size = {rows}, found {tuple(shape)}'
-                        + (' (reparametrised agents need alpha_batch_multiplier x batch_size '
-                           'rows; theta uses the first batch_size)'
-                           if self.config.reparametrized else ''))
+      lead = "[S, K, B]" if seeds else "[K, B]"
+      raise ConfigError(
+        f"agent {self.config.name}: batches.action must have shape {lead} with "
+        f"B = sample_batch_size = {rows}, found {tuple(shape)}"
+        + (
+          " (reparametrised agents need alpha_batch_multiplier x batch_size rows; theta uses the first batch_size)"
+          if self.config.reparametrized
+          else ""
+        )
+      )
 
   @property
   def coefficients(self) -> tuple[str, ...]:
@@ -115,40 +120,66 @@ class TransitionLoss:
     if backup.bootstraps:
       out_t_all = networks.apply(target.params, next_obs, inputs.taus_t, inputs.head_weights)
       if backup.online_next:
-        out_t_online_all = networks.apply(sg(online.params), next_obs, inputs.taus_sel,
-                                          inputs.head_weights)
+        out_t_online_all = networks.apply(sg(online.params), next_obs, inputs.taus_sel, inputs.head_weights)
     if not backup.has_td:
       td_term = jnp.zeros((), jnp.float32)
     else:
       first = lambda o: None if o is None else jax.tree.map(lambda x: x[rows], o)  # noqa: E731
       td_term = weighted_mean(
-          head.td_loss(backup, out, first(out_t_all), first(out_t_online_all), a_tm1[rows],
-                       r_t[rows], d_t[rows], a_t[rows], g[rows], alpha_fixed, alpha_target,
-                       inputs, cfg),
-          None if has_target is None else has_target[rows])
-    metrics['td_loss'] = td_term
+        head.td_loss(
+          backup,
+          out,
+          first(out_t_all),
+          first(out_t_online_all),
+          a_tm1[rows],
+          r_t[rows],
+          d_t[rows],
+          a_t[rows],
+          g[rows],
+          alpha_fixed,
+          alpha_target,
+          inputs,
+          cfg,
+        ),
+        None if has_target is None else has_target[rows],
+      )
+    metrics["td_loss"] = td_term
     total = td_term
     ctx = terms_lib.LossContext(
-        config=cfg, networks=networks, head=head, backup=backup, online=online, target=target,
-        batch=batch, inputs=inputs, out=out, q=q1, a_tm1=a_tm1[rows], r_t=r_t[rows],
-        d_t=d_t[rows], a_t=a_t[rows], g=g[rows], out_t=out_t_all, out_t_online=out_t_online_all,
-        has_target=has_target)
+      config=cfg,
+      networks=networks,
+      head=head,
+      backup=backup,
+      online=online,
+      target=target,
+      batch=batch,
+      inputs=inputs,
+      out=out,
+      q=q1,
+      a_tm1=a_tm1[rows],
+      r_t=r_t[rows],
+      d_t=d_t[rows],
+      a_t=a_t[rows],
+      g=g[rows],
+      out_t=out_t_all,
+      out_t_online=out_t_online_all,
+      has_target=has_target,
+    )
     ctx = head.term_view(ctx)
     for term in self.terms:
       value = term(ctx)
       metrics[term.name] = value
       weight = term.weight if weights is None else weights.get(term.coef, term.weight)
       total = total + (value if weight is None else weight * value)
-    metrics['loss'] = total
+    metrics["loss"] = total
 
     if head.has_values:
       q_sg = sg(ctx.q)
-      metrics['q_mean'] = jnp.mean(q_sg)
-      metrics['q_max'] = jnp.max(q_sg)
-      metrics['action_gap'] = jnp.mean(losses.action_gap(q_sg))
-      metrics['ranking_violations'] = jnp.mean(
-          losses.ranking_violations(q_sg, ctx.a_tm1, cfg.ranking_margin))
-    metrics['alpha'] = jnp.exp(sg(online.log_alpha))
+      metrics["q_mean"] = jnp.mean(q_sg)
+      metrics["q_max"] = jnp.max(q_sg)
+      metrics["action_gap"] = jnp.mean(losses.action_gap(q_sg))
+      metrics["ranking_violations"] = jnp.mean(losses.ranking_violations(q_sg, ctx.a_tm1, cfg.ranking_margin))
+    metrics["alpha"] = jnp.exp(sg(online.log_alpha))
     return total, metrics
 
 
@@ -170,21 +201,25 @@ class SequenceLoss:
 
   @property
   def term_names(self) -> tuple[str, ...]:
-    return ('loss', 'td_loss', 'ranking_loss', 'cql_loss', 'bc_loss')
+    return ("loss", "td_loss", "ranking_loss", "cql_loss", "bc_loss")
 
   def check_networks(self, networks) -> None:
-    if not hasattr(networks, 'unroll'):
-      raise ConfigError(f'agent {self.config.name}: a sequence loss needs recurrent networks '
-                        f'(rbve.agents.recurrent_networks.RecurrentNetworks), found '
-                        f'{type(networks).__name__}')
+    if not hasattr(networks, "unroll"):
+      raise ConfigError(
+        f"agent {self.config.name}: a sequence loss needs recurrent networks "
+        f"(rbve.agents.recurrent_networks.RecurrentNetworks), found "
+        f"{type(networks).__name__}"
+      )
 
   def check_batches(self, batches, seeds: bool, rows: int) -> None:
     shape = np.shape(batches.action)
     rank = 4 if seeds else 3
     if len(shape) != rank or shape[-2] != rows:
-      lead = '[S, K, B, T]' if seeds else '[K, B, T]'
-      raise ConfigError(f'agent {self.config.name}: sequence batches.action must have shape '
-                        f'{lead} with B = {rows}, found {tuple(shape)}')
+      lead = "[S, K, B, T]" if seeds else "[K, B, T]"
+      raise ConfigError(
+        f"agent {self.config.name}: sequence batches.action must have shape "
+        f"{lead} with B = {rows}, found {tuple(shape)}"
+      )
 
   def __call__(self, networks, online: LossParams, target: LossParams, batch, key):
     del key
@@ -196,5 +231,5 @@ class SequenceLoss:
     else:
       q_target, _ = unroll_sequences(networks, target.params, batch, burn_in=self.burn_in)
     loss, metrics = sequence_losses.sequence_loss(q_online, q_target, batch, self.loss_config)
-    metrics['alpha'] = jnp.exp(jax.lax.stop_gradient(online.log_alpha))
+    metrics["alpha"] = jnp.exp(jax.lax.stop_gradient(online.log_alpha))
     return loss, metrics

@@ -42,16 +42,15 @@ def _check_batch(arrays, ranks) -> None:
   chex.assert_equal_shape_prefix(arrays, 1)
 
 
-def _check_concrete(name: str, value, low: float, high: float = float('inf'),
-                    low_open: bool = False) -> None:
+def _check_concrete(name: str, value, low: float, high: float = float("inf"), low_open: bool = False) -> None:
   """Validates a hyperparameter when it is a Python number (traced values are left alone)."""
   if isinstance(value, numbers.Real) and not isinstance(value, bool):
     too_low = value <= low if low_open else value < low
     if too_low or value > high:
-      bound = f'> {low}' if low_open else f'>= {low}'
-      if high != float('inf'):
-        bound += f' and <= {high}'
-      raise ConfigError(f'losses: {name} must be {bound}, found {value}; fix the agent config.')
+      bound = f"> {low}" if low_open else f">= {low}"
+      if high != float("inf"):
+        bound += f" and <= {high}"
+      raise ConfigError(f"losses: {name} must be {bound}, found {value}; fix the agent config.")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -70,11 +69,13 @@ def _backup(bootstrap: Callable[..., Array], stop_target_gradients: bool) -> Cal
   indexings then sum into a Q shared with other loss terms (CQL's) in rlax's order, which keeps
   whole training runs bitwise unchanged (a batched take_along_axis does not).
   """
+
   def one(q_tm1, a_tm1, r_t, discount_t, *args):
     target = r_t + discount_t * bootstrap(*args)
     if stop_target_gradients:
       target = jax.lax.stop_gradient(target)
     return target - q_tm1[a_tm1]
+
   return jax.vmap(one)
 
 
@@ -96,8 +97,7 @@ def huber_loss(x: Array, delta: float = 1.0) -> Array:
   return 0.5 * inner**2 + delta * (magnitude - inner)
 
 
-def quantile_regression_loss(dist_src: Array, tau_src: Array, dist_target: Array,
-                             huber_param: float = 0.0) -> Array:
+def quantile_regression_loss(dist_src: Array, tau_src: Array, dist_target: Array, huber_param: float = 0.0) -> Array:
   """Quantile regression loss, per example: sum_i mean_j |tau_i - 1{delta_ij < 0}| * rho(delta_ij).
 
   delta_ij = dist_target[j] - dist_src[i]; rho = huber_loss(., huber_param) for huber_param > 0,
@@ -140,8 +140,9 @@ def select(q: Array, a: Array) -> Array:
 # TD backups.
 
 
-def sarsa_td_error(q_tm1: Array, a_tm1: Array, r_t: Array, discount_t: Array, q_t: Array,
-                   a_t: Array, stop_target_gradients: bool = True) -> Array:
+def sarsa_td_error(
+  q_tm1: Array, a_tm1: Array, r_t: Array, discount_t: Array, q_t: Array, a_t: Array, stop_target_gradients: bool = True
+) -> Array:
   """Behaviour value estimation (eq. 3): r_t + discount_t * Q'(s', a') - Q(s, a).
 
   a_t is the dataset's next action (`Transitions.next_action`), so only dataset pairs are evaluated.
@@ -152,8 +153,9 @@ def sarsa_td_error(q_tm1: Array, a_tm1: Array, r_t: Array, discount_t: Array, q_
   return _backup(lambda q, a: q[a], stop_target_gradients)(q_tm1, a_tm1, r_t, discount_t, q_t, a_t)
 
 
-def q_learning_td_error(q_tm1: Array, a_tm1: Array, r_t: Array, discount_t: Array, q_t: Array,
-                        stop_target_gradients: bool = True) -> Array:
+def q_learning_td_error(
+  q_tm1: Array, a_tm1: Array, r_t: Array, discount_t: Array, q_t: Array, stop_target_gradients: bool = True
+) -> Array:
   """Q-learning (eq. 2): r_t + discount_t * max_a' Q'(s', a') - Q(s, a).
 
   Shapes: q_tm1, q_t [B, A]; a_tm1 [B] int; r_t, discount_t [B] -> [B].
@@ -163,9 +165,15 @@ def q_learning_td_error(q_tm1: Array, a_tm1: Array, r_t: Array, discount_t: Arra
   return _backup(jnp.max, stop_target_gradients)(q_tm1, a_tm1, r_t, discount_t, q_t)
 
 
-def double_q_learning_td_error(q_tm1: Array, a_tm1: Array, r_t: Array, discount_t: Array,
-                               q_t_target: Array, q_t_online: Array,
-                               stop_target_gradients: bool = True) -> Array:
+def double_q_learning_td_error(
+  q_tm1: Array,
+  a_tm1: Array,
+  r_t: Array,
+  discount_t: Array,
+  q_t_target: Array,
+  q_t_online: Array,
+  stop_target_gradients: bool = True,
+) -> Array:
   """Double Q-learning (van Hasselt et al., 2016).
 
   td = r_t + discount_t * Q_target(s', argmax_a' Q_online(s', a')) - Q(s, a).
@@ -174,7 +182,8 @@ def double_q_learning_td_error(q_tm1: Array, a_tm1: Array, r_t: Array, discount_
   _check_batch([q_tm1, a_tm1, r_t, discount_t, q_t_target, q_t_online], [2, 1, 1, 1, 2, 2])
   chex.assert_type(a_tm1, int)
   return _backup(lambda q, q_selector: q[jnp.argmax(q_selector)], stop_target_gradients)(
-      q_tm1, a_tm1, r_t, discount_t, q_t_target, q_t_online)
+    q_tm1, a_tm1, r_t, discount_t, q_t_target, q_t_online
+  )
 
 
 def monte_carlo_error(q_tm1: Array, a_tm1: Array, return_to_go: Array) -> Array:
@@ -186,9 +195,16 @@ def monte_carlo_error(q_tm1: Array, a_tm1: Array, return_to_go: Array) -> Array:
   return jax.lax.stop_gradient(return_to_go) - select(q_tm1, a_tm1)
 
 
-def reparametrized_td_error(qhat_tm1: Array, a_tm1: Array, r_t: Array, discount_t: Array,
-                            qhat_t: Array, alpha: Numeric, alpha_target: Numeric,
-                            a_t: Optional[Array] = None) -> Array:
+def reparametrized_td_error(
+  qhat_tm1: Array,
+  a_tm1: Array,
+  r_t: Array,
+  discount_t: Array,
+  qhat_t: Array,
+  alpha: Numeric,
+  alpha_target: Numeric,
+  a_t: Optional[Array] = None,
+) -> Array:
   """TD error of the reparametrised critic Q = alpha * Qhat (eq. 6).
 
   td = r_t + discount_t * alpha' * max_a' Qhat'(s', a') - alpha * Qhat(s, a)      (a_t is None: QRr)
@@ -211,7 +227,7 @@ def reparametrized_td_error(qhat_tm1: Array, a_tm1: Array, r_t: Array, discount_
   return target - alpha * select(qhat_tm1, a_tm1)
 
 
-def td_loss(td_error: Array, kind: str = 'squared', huber_delta: float = 1.0) -> Array:
+def td_loss(td_error: Array, kind: str = "squared", huber_delta: float = 1.0) -> Array:
   """Per-example TD loss: 'squared' 0.5 * td^2 (the paper's eqs. 2, 3, 6) or 'huber' L_delta(td).
 
   Huber (`huber_loss`) equals 0.5 * td^2 for |td| <= delta and delta * (|td| - delta / 2) beyond.
@@ -219,21 +235,21 @@ def td_loss(td_error: Array, kind: str = 'squared', huber_delta: float = 1.0) ->
   whose protocol the Atari configs follow, train with Huber (delta = 1). Shape [B] -> [B].
   """
   chex.assert_rank(td_error, 1)
-  if kind == 'squared':
+  if kind == "squared":
     return l2_loss(td_error)
-  if kind == 'huber':
-    _check_concrete('huber_delta', huber_delta, 0.0, low_open=True)
+  if kind == "huber":
+    _check_concrete("huber_delta", huber_delta, 0.0, low_open=True)
     return huber_loss(td_error, huber_delta)
-  raise ConfigError(f"losses.td_loss: kind must be 'squared' or 'huber', found {kind!r}; fix the "
-                    'agent config (td_loss field).')
+  raise ConfigError(
+    f"losses.td_loss: kind must be 'squared' or 'huber', found {kind!r}; fix the agent config (td_loss field)."
+  )
 
 
 # ------------------------------------------------------------------------------------------------
 # Regularisers of the paper (sections 2.2, 2.3).
 
 
-def ranking_regularizer(q_tm1: Array, a_tm1: Array, weights: Optional[Array] = None,
-                        margin: float = 0.05) -> Array:
+def ranking_regularizer(q_tm1: Array, a_tm1: Array, weights: Optional[Array] = None, margin: float = 0.05) -> Array:
   """Ranking regulariser (eq. 4; eq. 5 with `weights = return_weights(G)`).
 
   C = w * sum_{i != a} max(Q(s, a_i) - Q(s, a) + nu, 0)^2, with nu = `margin` (the paper's 5e-2).
@@ -252,8 +268,12 @@ def ranking_regularizer(q_tm1: Array, a_tm1: Array, weights: Optional[Array] = N
   return jax.lax.stop_gradient(weights) * penalty
 
 
-def return_weights(return_to_go: Array, beta: float = 0.5, mask: Optional[Array] = None,
-                   max_exponent: Optional[float] = DEFAULT_MAX_EXPONENT) -> Array:
+def return_weights(
+  return_to_go: Array,
+  beta: float = 0.5,
+  mask: Optional[Array] = None,
+  max_exponent: Optional[float] = DEFAULT_MAX_EXPONENT,
+) -> Array:
   """Ranking weights of eq. 5: exp(min((G - mean_batch G) / beta, max_exponent)), gradient stopped.
 
   The batch mean estimates E_{s~D}[G^B(s)] as the paper says. Without the guard, exp overflows
@@ -267,7 +287,7 @@ def return_weights(return_to_go: Array, beta: float = 0.5, mask: Optional[Array]
   Shapes: return_to_go [B] -> [B].
   """
   chex.assert_rank(return_to_go, 1)
-  _check_concrete('beta', beta, 0.0, low_open=True)
+  _check_concrete("beta", beta, 0.0, low_open=True)
   g = jax.lax.stop_gradient(return_to_go)
   valid = jnp.ones(g.shape, bool) if mask is None else mask.astype(bool)
   if mask is not None:
@@ -313,8 +333,10 @@ def cql_regularizer(q_tm1: Array, a_tm1: Array) -> Array:
 def random_convex_weights(key: chex.PRNGKey, num_heads: int) -> Array:
   """REM's mixing weights (Agarwal et al., 2020): u_k ~ U(0, 1), w_k = u_k / sum_j u_j.  -> [H]."""
   if not isinstance(num_heads, numbers.Integral) or num_heads < 1:
-    raise ConfigError(f'losses.random_convex_weights: num_heads must be a positive int, found '
-                      f'{num_heads!r}; fix the agent config (num_heads).')
+    raise ConfigError(
+      f"losses.random_convex_weights: num_heads must be a positive int, found "
+      f"{num_heads!r}; fix the agent config (num_heads)."
+    )
   # A floor of 1e-6 on u keeps the normaliser away from 0 (a 1-head draw of exactly 0) at no visible
   # cost to the distribution.
   u = jax.random.uniform(key, (int(num_heads),), minval=1e-6, maxval=1.0)
@@ -328,7 +350,7 @@ def rem_mixture(q_heads: Array, weights: Array) -> Array:
   """
   chex.assert_rank([q_heads, weights], [3, 1])
   chex.assert_axis_dimension(q_heads, 1, weights.shape[0])
-  return jnp.einsum('bha,h->ba', q_heads, weights)
+  return jnp.einsum("bha,h->ba", q_heads, weights)
 
 
 def bcq_filter_mask(bc_logits: Array, threshold: float = 0.3) -> Array:
@@ -338,7 +360,7 @@ def bcq_filter_mask(bc_logits: Array, threshold: float = 0.3) -> Array:
   BC-argmax action always passes for threshold <= 1. Shapes: bc_logits [B, A] -> bool [B, A].
   """
   chex.assert_rank(bc_logits, 2)
-  _check_concrete('bcq threshold', threshold, 0.0, 1.0)
+  _check_concrete("bcq threshold", threshold, 0.0, 1.0)
   log_ratio = bc_logits - jnp.max(bc_logits, axis=-1, keepdims=True)
   return log_ratio >= jnp.log(threshold)
 
@@ -362,8 +384,7 @@ def bc_cross_entropy(logits: Array, a_tm1: Array) -> Array:
   return -select(jax.nn.log_softmax(logits, axis=-1), a_tm1)
 
 
-def quantile_huber_loss(dist_tm1: Array, tau_tm1: Array, dist_target: Array,
-                        kappa: float = 1.0) -> Array:
+def quantile_huber_loss(dist_tm1: Array, tau_tm1: Array, dist_target: Array, kappa: float = 1.0) -> Array:
   """IQN's quantile Huber loss (Dabney et al., 2018, eq. 3).
 
   loss = sum_{i<N} (1/N') sum_{j<N'} |tau_i - 1{delta_ij < 0}| * L_kappa(delta_ij) / kappa,
@@ -374,13 +395,12 @@ def quantile_huber_loss(dist_tm1: Array, tau_tm1: Array, dist_target: Array,
   """
   _check_batch([dist_tm1, tau_tm1, dist_target], [2, 2, 2])
   chex.assert_equal_shape([dist_tm1, tau_tm1])
-  _check_concrete('kappa', kappa, 0.0)
+  _check_concrete("kappa", kappa, 0.0)
   loss = quantile_regression_loss(dist_tm1, tau_tm1, jax.lax.stop_gradient(dist_target), float(kappa))
   return loss / kappa if kappa > 0 else loss
 
 
-def quantile_double_q_target(r_t: Array, discount_t: Array, dist_t_target: Array,
-                             q_t_selector: Array) -> Array:
+def quantile_double_q_target(r_t: Array, discount_t: Array, dist_t_target: Array, q_t_selector: Array) -> Array:
   """IQN's double-Q target samples: r_t + discount_t * Z'_j(s', argmax_a' q_selector(s', a')).
 
   q_t_selector is the online network's mean over quantiles at s' [B, A]; dist_t_target [B, N', A]

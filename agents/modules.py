@@ -26,7 +26,7 @@ import numpy as np
 from rbve.agents import losses
 from rbve.errors import ConfigError
 
-TORSOS = ('mlp', 'nature_dqn')
+TORSOS = ("mlp", "nature_dqn")
 
 BSUITE_HIDDEN_SIZES = (56, 56)  # Table 4: hidden units 56, 56, num_actions.
 NATURE_CHANNELS = (32, 64, 64)  # Table 5.
@@ -59,13 +59,12 @@ def preprocess(observation: jax.Array) -> jax.Array:
 class BsuiteMLP(hk.Module):
   """The bsuite torso: flatten, then relu(Linear(56)) twice (table 4). [B, *obs] -> [B, 56]."""
 
-  def __init__(self, hidden_sizes: Sequence[int] = BSUITE_HIDDEN_SIZES, name: str = 'bsuite_mlp'):
+  def __init__(self, hidden_sizes: Sequence[int] = BSUITE_HIDDEN_SIZES, name: str = "bsuite_mlp"):
     super().__init__(name=name)
     if not hidden_sizes:
-      raise ConfigError('BsuiteMLP: hidden_sizes must name at least one layer, found ()')
+      raise ConfigError("BsuiteMLP: hidden_sizes must name at least one layer, found ()")
     self._hidden_sizes = tuple(int(h) for h in hidden_sizes)
-    self._layers = [hk.Linear(size, name=f'linear_{i}')
-                    for i, size in enumerate(self._hidden_sizes)]
+    self._layers = [hk.Linear(size, name=f"linear_{i}") for i, size in enumerate(self._hidden_sizes)]
 
   @property
   def output_size(self) -> int:
@@ -88,12 +87,13 @@ class NatureDQNTorso(hk.Module):
   """Mnih et al. (2015) torso (table 5): conv 32 8x8/4, 64 4x4/2, 64 3x3/1 (VALID, relu), flatten,
   relu(Linear(512)).  [B, 84, 84, C] uint8 -> [B, 512]."""
 
-  def __init__(self, name: str = 'nature_dqn_torso'):
+  def __init__(self, name: str = "nature_dqn_torso"):
     super().__init__(name=name)
-    self._convs = [hk.Conv2D(c, kernel_shape=k, stride=s, padding='VALID', name=f'conv_{i}')
-                   for i, (c, k, s) in enumerate(zip(NATURE_CHANNELS, NATURE_KERNELS,
-                                                     NATURE_STRIDES))]
-    self._linear = hk.Linear(NATURE_HIDDEN, name='linear')
+    self._convs = [
+      hk.Conv2D(c, kernel_shape=k, stride=s, padding="VALID", name=f"conv_{i}")
+      for i, (c, k, s) in enumerate(zip(NATURE_CHANNELS, NATURE_KERNELS, NATURE_STRIDES))
+    ]
+    self._linear = hk.Linear(NATURE_HIDDEN, name="linear")
 
   @property
   def output_size(self) -> int:
@@ -102,8 +102,10 @@ class NatureDQNTorso(hk.Module):
   def trunk(self, observation: jax.Array) -> jax.Array:
     x = preprocess(observation)
     if x.ndim != 4:
-      raise ConfigError(f'NatureDQNTorso: observations must be [B, H, W, C] frames, found shape '
-                        f'{tuple(x.shape)}; use network="mlp" for vector observations.')
+      raise ConfigError(
+        f"NatureDQNTorso: observations must be [B, H, W, C] frames, found shape "
+        f'{tuple(x.shape)}; use network="mlp" for vector observations.'
+      )
     for conv in self._convs:
       x = jax.nn.relu(conv(x))
     return hk.Flatten()(x)
@@ -117,11 +119,11 @@ class NatureDQNTorso(hk.Module):
 
 def make_torso(network: str, hidden_sizes: Sequence[int] = BSUITE_HIDDEN_SIZES) -> hk.Module:
   """'mlp' -> BsuiteMLP(hidden_sizes); 'nature_dqn' -> NatureDQNTorso() (inside hk.transform)."""
-  if network == 'mlp':
+  if network == "mlp":
     return BsuiteMLP(hidden_sizes)
-  if network == 'nature_dqn':
+  if network == "nature_dqn":
     return NatureDQNTorso()
-  raise ConfigError(f'network must be one of {TORSOS}, found {network!r}')
+  raise ConfigError(f"network must be one of {TORSOS}, found {network!r}")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -131,16 +133,16 @@ def make_torso(network: str, hidden_sizes: Sequence[int] = BSUITE_HIDDEN_SIZES) 
 class TanhHead(hk.Module):
   """Qhat(s, a) in [-1, 1]: tanh(Linear(A)(h)), or its refine-gated form (module docstring)."""
 
-  def __init__(self, num_actions: int, refine_gates: bool = True, name: str = 'tanh_head'):
+  def __init__(self, num_actions: int, refine_gates: bool = True, name: str = "tanh_head"):
     super().__init__(name=name)
     self._num_actions = num_actions
     self._refine_gates = refine_gates
 
   def __call__(self, h: jax.Array) -> jax.Array:
-    z = hk.Linear(self._num_actions, name='value')(h)
+    z = hk.Linear(self._num_actions, name="value")(h)
     if not self._refine_gates:
       return jnp.tanh(z)
-    return refined_tanh(z, hk.Linear(self._num_actions, name='refine')(h))
+    return refined_tanh(z, hk.Linear(self._num_actions, name="refine")(h))
 
 
 def refined_tanh(z: jax.Array, z_r: jax.Array) -> jax.Array:
@@ -162,7 +164,7 @@ class MultiHeadLinear(hk.Module):
   linear in h), so one update costs one A-output matmul instead of an H A-output one.
   """
 
-  def __init__(self, num_heads: int, num_actions: int, name: str = 'heads'):
+  def __init__(self, num_heads: int, num_actions: int, name: str = "heads"):
     super().__init__(name=name)
     self._num_heads = num_heads
     self._num_actions = num_actions
@@ -170,9 +172,8 @@ class MultiHeadLinear(hk.Module):
   def __call__(self, h: jax.Array, head_weights: Optional[jax.Array] = None) -> jax.Array:
     d = h.shape[-1]
     size = self._num_heads * self._num_actions
-    w = hk.get_parameter('w', [d, size], h.dtype,
-                         init=hk.initializers.TruncatedNormal(1.0 / np.sqrt(d)))
-    b = hk.get_parameter('b', [size], h.dtype, init=jnp.zeros)
+    w = hk.get_parameter("w", [d, size], h.dtype, init=hk.initializers.TruncatedNormal(1.0 / np.sqrt(d)))
+    b = hk.get_parameter("b", [size], h.dtype, init=jnp.zeros)
     if head_weights is None:
       q = h @ w + b
       return q.reshape(q.shape[:-1] + (self._num_heads, self._num_actions))
@@ -185,8 +186,6 @@ def cosine_embedding(taus: jax.Array, num_cosines: int = IQN_NUM_COSINES) -> jax
   """IQN's tau features cos(pi i tau), i = 0..num_cosines-1.  taus [B, N] -> [B, N, num_cosines]."""
   i = jnp.arange(num_cosines, dtype=jnp.float32)
   return jnp.cos(jnp.pi * taus[..., None] * i)
-
-
 
 
 # ------------------------------------------------------------------------------------------------
@@ -218,7 +217,7 @@ class AgentNetworks:
 
   def __post_init__(self):
     if isinstance(self.head, str):
-      object.__setattr__(self, 'head', _head_resolver(self.head))
+      object.__setattr__(self, "head", _head_resolver(self.head))
 
   def dummy_observation(self, batch_size: int = 1) -> jax.Array:
     return jnp.zeros((batch_size,) + tuple(self.observation_shape), self.observation_dtype)
@@ -226,8 +225,13 @@ class AgentNetworks:
   def init(self, key: jax.Array) -> hk.Params:
     return self.transformed.init(key, self.dummy_observation(1), self.head.init_taus())
 
-  def apply(self, params: hk.Params, observation: jax.Array, taus: Optional[jax.Array] = None,
-            head_weights: Optional[jax.Array] = None) -> NetworkOutput:
+  def apply(
+    self,
+    params: hk.Params,
+    observation: jax.Array,
+    taus: Optional[jax.Array] = None,
+    head_weights: Optional[jax.Array] = None,
+  ) -> NetworkOutput:
     if head_weights is None:
       return self.transformed.apply(params, observation, taus)
     return self.transformed.apply(params, observation, taus, head_weights)

@@ -29,11 +29,25 @@ import numpy as np
 
 from rbve.agents import heads as heads_lib
 from rbve.agents.config import AgentConfig
-from rbve.agents.modules import (BSUITE_HIDDEN_SIZES, IQN_NUM_COSINES, NATURE_CHANNELS,  # noqa: F401
-                                 NATURE_HIDDEN, NATURE_KERNELS, NATURE_STRIDES, TORSOS,
-                                 AgentNetworks, BsuiteMLP, MultiHeadLinear, NatureDQNTorso,
-                                 NetworkOutput, TanhHead, cosine_embedding, make_torso, preprocess,
-                                 refined_tanh)
+from rbve.agents.modules import (  # noqa: F401
+  BSUITE_HIDDEN_SIZES,
+  IQN_NUM_COSINES,
+  NATURE_CHANNELS,
+  NATURE_HIDDEN,
+  NATURE_KERNELS,
+  NATURE_STRIDES,
+  TORSOS,
+  AgentNetworks,
+  BsuiteMLP,
+  MultiHeadLinear,
+  NatureDQNTorso,
+  NetworkOutput,
+  TanhHead,
+  cosine_embedding,
+  make_torso,
+  preprocess,
+  refined_tanh,
+)
 from rbve.errors import ConfigError
 
 HEADS = heads_lib.names()  # the registry's head names (rbve.agents.heads.HEADS)
@@ -41,36 +55,47 @@ HEADS = heads_lib.names()  # the registry's head names (rbve.agents.heads.HEADS)
 
 def _head(head: str, refine_gates: bool, num_heads: int, num_cosines: int) -> heads_lib.Head:
   if head not in heads_lib.HEADS:
-    raise ConfigError(f'head must be one of {heads_lib.names()}, found {head!r}')
-  options = AgentConfig(refine_gates=refine_gates, rem_heads=int(num_heads),
-                        iqn_num_cosines=int(num_cosines))
+    raise ConfigError(f"head must be one of {heads_lib.names()}, found {head!r}")
+  options = AgentConfig(refine_gates=refine_gates, rem_heads=int(num_heads), iqn_num_cosines=int(num_cosines))
   return heads_lib.HEADS[head].from_config(options)
 
 
-def network_fn(head: str, num_actions: int, *, network: str = 'mlp',
-               hidden_sizes: Sequence[int] = BSUITE_HIDDEN_SIZES, refine_gates: bool = True,
-               num_heads: int = 1, num_cosines: int = IQN_NUM_COSINES
-               ) -> Callable[..., NetworkOutput]:
+def network_fn(
+  head: str,
+  num_actions: int,
+  *,
+  network: str = "mlp",
+  hidden_sizes: Sequence[int] = BSUITE_HIDDEN_SIZES,
+  refine_gates: bool = True,
+  num_heads: int = 1,
+  num_cosines: int = IQN_NUM_COSINES,
+) -> Callable[..., NetworkOutput]:
   """The forward function `fn(observation, taus=None, head_weights=None) -> NetworkOutput` of head
   `head` (a registered name) to hk.transform; see each head's module for its network."""
   if num_actions < 1:
-    raise ConfigError(f'num_actions must be >= 1, found {num_actions}')
-  return _head(head, refine_gates, num_heads, num_cosines).network_fn(num_actions, network,
-                                                                      hidden_sizes)
+    raise ConfigError(f"num_actions must be >= 1, found {num_actions}")
+  return _head(head, refine_gates, num_heads, num_cosines).network_fn(num_actions, network, hidden_sizes)
 
 
-def make_networks(head: str, num_actions: int, observation_shape: Sequence[int],
-                  observation_dtype: Any = np.float32, *, network: str = 'mlp',
-                  hidden_sizes: Sequence[int] = BSUITE_HIDDEN_SIZES, refine_gates: bool = True,
-                  num_heads: int = 1, num_cosines: int = IQN_NUM_COSINES) -> AgentNetworks:
+def make_networks(
+  head: str,
+  num_actions: int,
+  observation_shape: Sequence[int],
+  observation_dtype: Any = np.float32,
+  *,
+  network: str = "mlp",
+  hidden_sizes: Sequence[int] = BSUITE_HIDDEN_SIZES,
+  refine_gates: bool = True,
+  num_heads: int = 1,
+  num_cosines: int = IQN_NUM_COSINES,
+) -> AgentNetworks:
   """AgentNetworks of head `head` (a registered name) on torso `network`."""
   if num_actions < 1:
-    raise ConfigError(f'num_actions must be >= 1, found {num_actions}')
+    raise ConfigError(f"num_actions must be >= 1, found {num_actions}")
   if network not in TORSOS:
-    raise ConfigError(f'network must be one of {TORSOS}, found {network!r}')
+    raise ConfigError(f"network must be one of {TORSOS}, found {network!r}")
   obj = _head(head, refine_gates, num_heads, num_cosines)
-  spec = _Spec(tuple(int(d) for d in observation_shape), np.dtype(observation_dtype),
-               int(num_actions))
+  spec = _Spec(tuple(int(d) for d in observation_shape), np.dtype(observation_dtype), int(num_actions))
   options = AgentConfig(network=network, hidden_sizes=tuple(hidden_sizes))
   return obj.make_networks(options, spec)
 

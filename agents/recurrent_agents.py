@@ -28,8 +28,7 @@ from rbve.errors import ConfigError
 
 RECURRENT_AGENTS = ("R2D2", "B", "BR", "CQL", "BC")
 # Table 6, offline column, and the canonical R2D2 network.
-DMLAB_FIELDS: dict[str, Any] = dict(discount=0.997, target_update_period=400, batch_size=8, n_step=5,
-                                    network="r2d2")
+DMLAB_FIELDS: dict[str, Any] = dict(discount=0.997, target_update_period=400, batch_size=8, n_step=5, network="r2d2")
 
 
 def recurrent_config(name: str, **overrides: Any) -> AgentConfig:
@@ -40,9 +39,14 @@ def recurrent_config(name: str, **overrides: Any) -> AgentConfig:
   return base.replace(**{**DMLAB_FIELDS, "name": name, **overrides})
 
 
-def SequenceLearner(networks: RecurrentNetworks, config: AgentConfig, *,  # noqa: N802
-                    updates_per_call: Optional[int] = None, value_rescaling: bool = True,
-                    burn_in: int = 0) -> Learner:
+def SequenceLearner(
+  networks: RecurrentNetworks,
+  config: AgentConfig,
+  *,  # noqa: N802
+  updates_per_call: Optional[int] = None,
+  value_rescaling: bool = True,
+  burn_in: int = 0,
+) -> Learner:
   """The generic Learner with a SequenceLoss on `networks` (RecurrentNetworks): store a
   DeviceSequenceStore, update_batches' batches Sequences [K, B, T, ...]. value_rescaling and
   burn_in are written into the config, whose other fields define the loss and optimiser."""

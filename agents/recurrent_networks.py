@@ -50,8 +50,9 @@ class ImpalaTorso(hk.Module):
   x + conv(relu(conv(relu(x)))); after the sections relu, flatten, relu(Linear(256)).
   """
 
-  def __init__(self, channels: Sequence[int] = IMPALA_CHANNELS, hidden: int = IMPALA_HIDDEN,
-               name: str = "impala_torso"):
+  def __init__(
+    self, channels: Sequence[int] = IMPALA_CHANNELS, hidden: int = IMPALA_HIDDEN, name: str = "impala_torso"
+  ):
     super().__init__(name=name)
     self._channels = tuple(channels)
     self._hidden = hidden
@@ -59,8 +60,10 @@ class ImpalaTorso(hk.Module):
   def __call__(self, observation: jax.Array) -> jax.Array:
     x = preprocess(observation)
     if x.ndim != 4:
-      raise ConfigError(f"ImpalaTorso: observations must be [B, H, W, C] frames, found shape "
-                        f"{tuple(x.shape)}; use torso='mlp' for vector observations")
+      raise ConfigError(
+        f"ImpalaTorso: observations must be [B, H, W, C] frames, found shape "
+        f"{tuple(x.shape)}; use torso='mlp' for vector observations"
+      )
     for i, c in enumerate(self._channels):
       x = hk.Conv2D(c, 3, 1, padding="SAME", name=f"section_{i}_conv")(x)
       x = hk.max_pool(x, window_shape=(1, 3, 3, 1), strides=(1, 2, 2, 1), padding="SAME")
@@ -89,8 +92,16 @@ class DuelingHead(hk.Module):
 class RecurrentQNetwork(hk.Module):
   """torso ++ one_hot(prev_action) ++ tanh(prev_reward) -> LSTM (reset at is_first) -> head."""
 
-  def __init__(self, num_actions: int, torso: Callable[[], hk.Module], *, lstm_size: int,
-               head_hidden: int, dueling: bool = True, name: str = "recurrent_q_network"):
+  def __init__(
+    self,
+    num_actions: int,
+    torso: Callable[[], hk.Module],
+    *,
+    lstm_size: int,
+    head_hidden: int,
+    dueling: bool = True,
+    name: str = "recurrent_q_network",
+  ):
     super().__init__(name=name)
     if num_actions < 1:
       raise ConfigError(f"recurrent network: num_actions must be >= 1, found {num_actions}")
@@ -98,8 +109,9 @@ class RecurrentQNetwork(hk.Module):
     self._torso = torso()
     self._core = hk.ResetCore(hk.LSTM(lstm_size, name="lstm"))
     self._lstm_size = lstm_size
-    self._head = (DuelingHead(num_actions, head_hidden) if dueling
-                  else hk.nets.MLP([head_hidden, num_actions], name="head"))
+    self._head = (
+      DuelingHead(num_actions, head_hidden) if dueling else hk.nets.MLP([head_hidden, num_actions], name="head")
+    )
 
   @property
   def num_actions(self) -> int:
@@ -114,15 +126,17 @@ class RecurrentQNetwork(hk.Module):
     reward = jnp.tanh(jnp.asarray(prev_reward, features.dtype))[..., None]
     return jnp.concatenate([features, action, reward], axis=-1)
 
-  def __call__(self, observation, prev_action, prev_reward, is_first, state: RecurrentState
-               ) -> tuple[jax.Array, RecurrentState]:
+  def __call__(
+    self, observation, prev_action, prev_reward, is_first, state: RecurrentState
+  ) -> tuple[jax.Array, RecurrentState]:
     """One step: [B, ...] inputs -> (q [B, A], next state)."""
     x = self._embed(observation, prev_action, prev_reward)
     h, state = self._core((x, jnp.asarray(is_first, bool)), state)
     return self._head(h), state
 
-  def unroll(self, observation, prev_action, prev_reward, is_first, state: RecurrentState
-             ) -> tuple[jax.Array, RecurrentState]:
+  def unroll(
+    self, observation, prev_action, prev_reward, is_first, state: RecurrentState
+  ) -> tuple[jax.Array, RecurrentState]:
     """[B, T, ...] inputs -> (q [B, T, A], final state); torso and head are applied to all B*T at once."""
     b, t = prev_action.shape[:2]
     flat = lambda x: jnp.reshape(x, (b * t,) + tuple(x.shape[2:]))  # noqa: E731
@@ -134,8 +148,14 @@ class RecurrentQNetwork(hk.Module):
     return jnp.reshape(q, (b, t, self._num_actions)), state
 
 
-def r2d2_network(num_actions: int, *, torso: str = "nature", lstm_size: int = R2D2_LSTM_SIZE,
-                 head_hidden: int = R2D2_HEAD_HIDDEN, name: str = "r2d2_network") -> RecurrentQNetwork:
+def r2d2_network(
+  num_actions: int,
+  *,
+  torso: str = "nature",
+  lstm_size: int = R2D2_LSTM_SIZE,
+  head_hidden: int = R2D2_HEAD_HIDDEN,
+  name: str = "r2d2_network",
+) -> RecurrentQNetwork:
   """The canonical R2D2 network ('nature' torso) or its IMPALA-ResNet variant ('impala')."""
   if torso == "nature":
     make = NatureDQNTorso
@@ -146,12 +166,24 @@ def r2d2_network(num_actions: int, *, torso: str = "nature", lstm_size: int = R2
   return RecurrentQNetwork(num_actions, make, lstm_size=lstm_size, head_hidden=head_hidden, name=name)
 
 
-def mlp_lstm_network(num_actions: int, *, hidden_sizes: Sequence[int] = MLP_LSTM_HIDDEN_SIZES,
-                     lstm_size: int = MLP_LSTM_SIZE, head_hidden: int | None = None,
-                     dueling: bool = True, name: str = "mlp_lstm_network") -> RecurrentQNetwork:
+def mlp_lstm_network(
+  num_actions: int,
+  *,
+  hidden_sizes: Sequence[int] = MLP_LSTM_HIDDEN_SIZES,
+  lstm_size: int = MLP_LSTM_SIZE,
+  head_hidden: int | None = None,
+  dueling: bool = True,
+  name: str = "mlp_lstm_network",
+) -> RecurrentQNetwork:
   """Vector observations: the bsuite MLP torso, an LSTM and a dueling head (hidden = lstm_size)."""
-  return RecurrentQNetwork(num_actions, lambda: BsuiteMLP(hidden_sizes), lstm_size=lstm_size,
-                           head_hidden=head_hidden or lstm_size, dueling=dueling, name=name)
+  return RecurrentQNetwork(
+    num_actions,
+    lambda: BsuiteMLP(hidden_sizes),
+    lstm_size=lstm_size,
+    head_hidden=head_hidden or lstm_size,
+    dueling=dueling,
+    name=name,
+  )
 
 
 def network_factory(kind: str, num_actions: int, **kwargs) -> Callable[[], RecurrentQNetwork]:
@@ -186,9 +218,12 @@ class RecurrentNetworks(NamedTuple):
   head: Any = None  # the rbve.agents.heads.RecurrentCore it was built for (None: built directly)
 
 
-def make_recurrent_networks(make_network: Callable[[], RecurrentQNetwork], num_actions: int,
-                            observation_shape: Sequence[int], observation_dtype: Any = np.float32
-                            ) -> RecurrentNetworks:
+def make_recurrent_networks(
+  make_network: Callable[[], RecurrentQNetwork],
+  num_actions: int,
+  observation_shape: Sequence[int],
+  observation_dtype: Any = np.float32,
+) -> RecurrentNetworks:
   """Transforms `make_network` (e.g. network_factory('r2d2', 15)) into `RecurrentNetworks`."""
   observation_shape = tuple(int(d) for d in observation_shape)
   observation_dtype = np.dtype(observation_dtype)
@@ -212,16 +247,16 @@ def make_recurrent_networks(make_network: Callable[[], RecurrentQNetwork], num_a
   def init(key) -> hk.Params:
     obs = jnp.zeros((1, 1) + observation_shape, observation_dtype)
     zeros_i = jnp.zeros((1, 1), jnp.int32)
-    return unroll_t.init(key, obs, zeros_i, jnp.zeros((1, 1), jnp.float32), jnp.ones((1, 1), bool),
-                         initial_state(1))
+    return unroll_t.init(key, obs, zeros_i, jnp.zeros((1, 1), jnp.float32), jnp.ones((1, 1), bool), initial_state(1))
 
-  return RecurrentNetworks(init, unroll_t.apply, step_t.apply, initial_state, int(num_actions),
-                           observation_shape, observation_dtype)
+  return RecurrentNetworks(
+    init, unroll_t.apply, step_t.apply, initial_state, int(num_actions), observation_shape, observation_dtype
+  )
 
 
-def unroll_sequences(networks: RecurrentNetworks, params: hk.Params, batch: Any,
-                     state: RecurrentState | None = None, burn_in: int = 0
-                     ) -> tuple[jax.Array, RecurrentState]:
+def unroll_sequences(
+  networks: RecurrentNetworks, params: hk.Params, batch: Any, state: RecurrentState | None = None, burn_in: int = 0
+) -> tuple[jax.Array, RecurrentState]:
   """Unrolls over a `Sequences` batch from `state` (default: zeros). -> (q [B, T, A], final state).
 
   burn_in > 0 (static): the first `burn_in` steps are unrolled first and the state they leave has its

@@ -45,8 +45,9 @@ def inverse_value_rescale(x: Array, eps: float = RESCALING_EPS) -> Array:
   return losses.signed_parabolic(x, eps)
 
 
-def sequence_n_step_components(reward: Array, discount: Array, valid: Array, n: int, gamma: float
-                               ) -> tuple[Array, Array, Array]:
+def sequence_n_step_components(
+  reward: Array, discount: Array, valid: Array, n: int, gamma: float
+) -> tuple[Array, Array, Array]:
   """(R_t, Gamma_t, bootstrap step t + m) inside jit from [B, T] rows whose valid steps come first.
 
   Same numbers as the data pipeline's fields (rbve.datasets.sequences.n_step_components); `last` is
@@ -67,16 +68,23 @@ def at_steps(x: Array, index: Array) -> Array:
   return jnp.take_along_axis(x, expand, axis=1)
 
 
-def sequence_td_targets(q_target: Array, q_selector: Array, action: Array, n_step_return: Array,
-                        n_step_discount: Array, bootstrap_index: Array, backup: str = "double_q",
-                        value_rescaling: bool = True, eps: float = RESCALING_EPS) -> Array:
+def sequence_td_targets(
+  q_target: Array,
+  q_selector: Array,
+  action: Array,
+  n_step_return: Array,
+  n_step_discount: Array,
+  bootstrap_index: Array,
+  backup: str = "double_q",
+  value_rescaling: bool = True,
+  eps: float = RESCALING_EPS,
+) -> Array:
   """n-step targets y_t [B, T] (gradient stopped); see the module docstring.
 
   q_target: target network's outputs [B, T, A]; q_selector: online outputs [B, T, A] (used by
   'double_q' only); action [B, T] int (used by 'sarsa'); n-step components [B, T] from the batch.
   """
-  chex.assert_rank([q_target, q_selector, action, n_step_return, n_step_discount, bootstrap_index],
-                   [3, 3, 2, 2, 2, 2])
+  chex.assert_rank([q_target, q_selector, action, n_step_return, n_step_discount, bootstrap_index], [3, 3, 2, 2, 2, 2])
   chex.assert_equal_shape([q_target, q_selector])
   chex.assert_equal_shape([action, n_step_return, n_step_discount, bootstrap_index])
   q_boot = at_steps(q_target, bootstrap_index)  # Q'(s_j, .) [B, T, A]
@@ -87,8 +95,7 @@ def sequence_td_targets(q_target: Array, q_selector: Array, action: Array, n_ste
   elif backup == "max":
     a_star = jnp.argmax(q_boot, axis=-1)
   else:
-    raise ConfigError(f"sequence_td_targets: backup must be 'double_q', 'sarsa' or 'max', found "
-                      f"{backup!r}")
+    raise ConfigError(f"sequence_td_targets: backup must be 'double_q', 'sarsa' or 'max', found {backup!r}")
   v = jnp.take_along_axis(q_boot, a_star[..., None].astype(jnp.int32), axis=-1)[..., 0]
   if value_rescaling:
     y = value_rescale(n_step_return + n_step_discount * inverse_value_rescale(v, eps), eps)
@@ -122,28 +129,39 @@ class SequenceLossConfig:
 
   def __post_init__(self):
     if self.backup not in SEQUENCE_BACKUPS:
-      raise ConfigError(f"SequenceLossConfig: backup must be one of {SEQUENCE_BACKUPS}, found "
-                        f"{self.backup!r}")
+      raise ConfigError(f"SequenceLossConfig: backup must be one of {SEQUENCE_BACKUPS}, found {self.backup!r}")
     if self.bc != (self.backup == "none"):
-      raise ConfigError("SequenceLossConfig: BC (bc=True) has no TD term: use backup='none' with it, "
-                        f"and only with it (found backup={self.backup!r}, bc={self.bc})")
+      raise ConfigError(
+        "SequenceLossConfig: BC (bc=True) has no TD term: use backup='none' with it, "
+        f"and only with it (found backup={self.backup!r}, bc={self.bc})"
+      )
 
 
 def from_agent_config(config: Any, value_rescaling: bool = True) -> SequenceLossConfig:
   """The sequence-loss fields of an AgentConfig (agents whose head is 'q' or 'bc', not reparametrised)."""
   if getattr(config, "reparametrized", False) or getattr(config, "head", "q") not in ("q", "bc"):
-    raise ConfigError(f"recurrent agents support the plain 'q' head and 'bc' (found {config.name}: "
-                      f"head={config.head!r}, reparametrized={config.reparametrized}); the sequence "
-                      "path has no tanh x alpha, REM, IQN or BCQ head")
+    raise ConfigError(
+      f"recurrent agents support the plain 'q' head and 'bc' (found {config.name}: "
+      f"head={config.head!r}, reparametrized={config.reparametrized}); the sequence "
+      "path has no tanh x alpha, REM, IQN or BCQ head"
+    )
   return SequenceLossConfig(
-      backup=config.backup, bc=config.head == "bc", ranking_coef=float(config.ranking_coef),
-      ranking_margin=float(config.ranking_margin), ranking_beta=float(config.ranking_beta),
-      cql_coef=float(config.cql_coef), bc_coef=float(config.bc_coef), td_loss=config.td_loss,
-      huber_delta=float(config.huber_delta), value_rescaling=value_rescaling)
+    backup=config.backup,
+    bc=config.head == "bc",
+    ranking_coef=float(config.ranking_coef),
+    ranking_margin=float(config.ranking_margin),
+    ranking_beta=float(config.ranking_beta),
+    cql_coef=float(config.cql_coef),
+    bc_coef=float(config.bc_coef),
+    td_loss=config.td_loss,
+    huber_delta=float(config.huber_delta),
+    value_rescaling=value_rescaling,
+  )
 
 
-def sequence_loss(q_online: Array, q_target: Array, batch: Any, config: SequenceLossConfig
-                  ) -> tuple[Array, dict[str, Array]]:
+def sequence_loss(
+  q_online: Array, q_target: Array, batch: Any, config: SequenceLossConfig
+) -> tuple[Array, dict[str, Array]]:
   """Scalar loss and metrics of one sequence batch.
 
   q_online [B, T, A]: the online network unrolled over the batch (gradient flows); q_target [B, T, A]:
@@ -165,12 +183,21 @@ def sequence_loss(q_online: Array, q_target: Array, batch: Any, config: Sequence
   else:
     if config.backup == "mc":
       g = batch.return_to_go
-      y = flat(jax.lax.stop_gradient(value_rescale(g, config.rescaling_eps) if config.value_rescaling
-                                     else g))
+      y = flat(jax.lax.stop_gradient(value_rescale(g, config.rescaling_eps) if config.value_rescaling else g))
     else:
-      y = flat(sequence_td_targets(q_target, jax.lax.stop_gradient(q_online), batch.action,
-                                   batch.n_step_return, batch.n_step_discount, batch.bootstrap_index,
-                                   config.backup, config.value_rescaling, config.rescaling_eps))
+      y = flat(
+        sequence_td_targets(
+          q_target,
+          jax.lax.stop_gradient(q_online),
+          batch.action,
+          batch.n_step_return,
+          batch.n_step_discount,
+          batch.bootstrap_index,
+          config.backup,
+          config.value_rescaling,
+          config.rescaling_eps,
+        )
+      )
     q_a = losses.select(q_tm1, a_tm1)
     td = y - q_a
     td_term = losses.td_loss(td, config.td_loss, config.huber_delta)

@@ -40,8 +40,9 @@ def export_tree(rev: str, out: Path) -> Path:
 
 def run_once(tree: Path, script: Path, args: list[str]) -> dict[str, float]:
   env = {**_base_env(), "PYTHONPATH": str(tree), "PATH": "/usr/bin:/bin"}
-  done = subprocess.run([sys.executable, "-u", str(script), *args], cwd=str(tree), env=env,
-                        capture_output=True, text=True)
+  done = subprocess.run(
+    [sys.executable, "-u", str(script), *args], cwd=str(tree), env=env, capture_output=True, text=True
+  )
   if done.returncode != 0:
     raise SystemExit(f"{script.name} failed on {tree}:\n{done.stderr[-3000:]}")
   values = {}

@@ -28,13 +28,17 @@ def make_episodes(num_episodes: int, length: int, seed: int = 0):
   for e in range(num_episodes):
     n = length + 1
     terminal = e % 3 != 0
-    yield {"steps": {
+    yield {
+      "steps": {
         "observation": rng.normal(size=(n, 6)).astype(np.float32),
         "action": rng.integers(0, 3, size=n).astype(np.int64),
         "reward": rng.normal(size=n).astype(np.float32),
         "discount": np.where(np.arange(n) == n - 2, 0.0 if terminal else 1.0, 1.0).astype(np.float32),
-        "is_first": np.arange(n) == 0, "is_last": np.arange(n) == n - 1,
-        "is_terminal": (np.arange(n) == n - 1) & terminal}}
+        "is_first": np.arange(n) == 0,
+        "is_last": np.arange(n) == n - 1,
+        "is_terminal": (np.arange(n) == n - 1) & terminal,
+      }
+    }
 
 
 def window_transitions(builder):
@@ -45,11 +49,19 @@ def window_transitions(builder):
     windows = ep["steps"].window(2, shift=1, drop_remainder=True)
 
     def to_transition(w):
-      zipped = tf.data.Dataset.zip({k: w[k].batch(2) for k in ("observation", "action", "reward", "discount",
-                                                                  "is_terminal")})
-      return zipped.map(lambda s: {"observation": s["observation"][0], "action": s["action"][0],
-                                   "reward": s["reward"][0], "discount": 0.99 * s["discount"][0],
-                                   "next_observation": s["observation"][1], "next_action": s["action"][1]})
+      zipped = tf.data.Dataset.zip(
+        {k: w[k].batch(2) for k in ("observation", "action", "reward", "discount", "is_terminal")}
+      )
+      return zipped.map(
+        lambda s: {
+          "observation": s["observation"][0],
+          "action": s["action"][0],
+          "reward": s["reward"][0],
+          "discount": 0.99 * s["discount"][0],
+          "next_observation": s["observation"][1],
+          "next_action": s["action"][1],
+        }
+      )
 
     return windows.flat_map(to_transition)
 
@@ -83,8 +95,9 @@ def main(argv=None) -> int:
   parser.add_argument("--episodes", type=int, default=1000)
   parser.add_argument("--length", type=int, default=100, help="transitions per episode")
   parser.add_argument("--batch", type=int, default=128)
-  parser.add_argument("--baseline-episodes", type=int, default=200,
-                      help="episodes the slow window path reads when timing its load rate")
+  parser.add_argument(
+    "--baseline-episodes", type=int, default=200, help="episodes the slow window path reads when timing its load rate"
+  )
   parser.add_argument("--baseline-batches", type=int, default=60)
   args = parser.parse_args(argv)
 
@@ -101,8 +114,10 @@ def main(argv=None) -> int:
     episodes = make_episodes(args.episodes, args.length)
     _, t_write = timed(write_rlds, path, episodes, observation=((6,), np.float32))
     n_transitions = args.episodes * args.length
-    print(f"dataset: {args.episodes} episodes x {args.length} transitions = {n_transitions} transitions, "
-          f"6-float observations (written in {t_write:.1f} s)")
+    print(
+      f"dataset: {args.episodes} episodes x {args.length} transitions = {n_transitions} transitions, "
+      f"6-float observations (written in {t_write:.1f} s)"
+    )
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}, {os.cpu_count()} CPUs")
 
     # Baseline: per-step window path.
@@ -120,8 +135,13 @@ def main(argv=None) -> int:
     t_load = best_time(lambda: load_transitions(path), 3)
     rows.append(("load_transitions (transitions/s)", n_transitions / t_load, base_load))
     rows.append(("load_transitions, first call (transitions/s)", n_transitions / t_first, base_load))
-    rows.append(("load_store + device_store (transitions/s)",
-                 n_transitions / best_time(lambda: device_store(load_store(path)), 3), base_load))
+    rows.append(
+      (
+        "load_store + device_store (transitions/s)",
+        n_transitions / best_time(lambda: device_store(load_store(path)), 3),
+        base_load,
+      )
+    )
 
     store = device_store(load_store(path))
     it = store.iterator(args.batch, seed=0)
@@ -143,12 +163,19 @@ def main(argv=None) -> int:
     rows.append((f"DeviceStore: {k} samples in one jitted lax.scan (batches/s)", k / t_scan, base_batches))
 
     stream = streaming_iterator(path, args.batch, shuffle_buffer=10_000, seed=0)
-    rows.append(("streaming_iterator, shuffle 10k (batches/s)",
-                 batches_per_second(lambda: next(stream), 500, warmup=100), base_batches))
+    rows.append(
+      (
+        "streaming_iterator, shuffle 10k (batches/s)",
+        batches_per_second(lambda: next(stream), 500, warmup=100),
+        base_batches,
+      )
+    )
 
-  print(f"\nbaseline, window(2, shift=1) + flat_map per step: {base_load:,.0f} transitions/s loading "
-        f"({args.baseline_episodes} episodes), {base_batches:,.1f} batches/s "
-        f"(shuffle 10k, batch {args.batch})\n")
+  print(
+    f"\nbaseline, window(2, shift=1) + flat_map per step: {base_load:,.0f} transitions/s loading "
+    f"({args.baseline_episodes} episodes), {base_batches:,.1f} batches/s "
+    f"(shuffle 10k, batch {args.batch})\n"
+  )
   width = max(len(r[0]) for r in rows)
   print(f"{'path':<{width}}  {'rate':>12}  {'x window':>9}")
   for name, rate, base in rows:

@@ -28,8 +28,8 @@ def main() -> None:
 
   import jax
 
-  from rbve.agents import builders
   from rbve import environments
+  from rbve.agents import builders
 
   factory = environments.environment_factory(f"atari/{args.game}", max_frames=args.max_frames)
   builder = builders.builder_for(args.agent, atari=True)
@@ -38,8 +38,10 @@ def main() -> None:
   learner = builder.make_learner(networks, spec, updates_per_call=1)
   params = learner.policy_params(learner.init(jax.random.PRNGKey(0)))
   actor = builder.make_actor(builder.make_policy(networks, evaluation=True), factory)
-  print(f"{args.game}, {args.agent} (untrained, table 5), {args.episodes} episodes of at most "
-        f"{args.max_frames} frames, backend {jax.default_backend()}")
+  print(
+    f"{args.game}, {args.agent} (untrained, table 5), {args.episodes} episodes of at most "
+    f"{args.max_frames} frames, backend {jax.default_backend()}"
+  )
   base = None
   for n in args.envs:
     actor.run_episodes(params, min(n, args.episodes), seed=0, num_envs=n)  # compiles for batch n
@@ -48,9 +50,11 @@ def main() -> None:
     seconds = time.perf_counter() - t0
     rate = float(result.episode_lengths.sum()) / seconds
     base = rate if base is None else base
-    print(f"num_envs {n:3d}: {int(result.episode_lengths.sum()):7d} steps in {seconds:7.2f} s = "
-          f"{rate:8.0f} agent steps/s ({rate / base:.2f}x num_envs {args.envs[0]}), "
-          f"mean score {result.mean_return:.2f}")
+    print(
+      f"num_envs {n:3d}: {int(result.episode_lengths.sum()):7d} steps in {seconds:7.2f} s = "
+      f"{rate:8.0f} agent steps/s ({rate / base:.2f}x num_envs {args.envs[0]}), "
+      f"mean score {result.mean_return:.2f}"
+    )
 
 
 if __name__ == "__main__":

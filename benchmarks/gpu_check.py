@@ -27,7 +27,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-
 REPO = Path(__file__).resolve().parents[1]
 _SUBPACKAGES = {"agents": "agents", "datasets": "datasets", "experiments": "experiments", "launch": "launch"}
 
@@ -38,12 +37,14 @@ def _bootstrap_package() -> None:
 
   try:
     import rbve.datasets  # noqa: F401  installed (pip install -e .)
+
     return
   except ImportError:
     pass
   if "rbve" not in sys.modules:  # the top package is core/ (pyproject package-dir)
-    top = importlib.util.spec_from_file_location("rbve", REPO / "core" / "__init__.py",
-                                                 submodule_search_locations=[str(REPO / "core")])
+    top = importlib.util.spec_from_file_location(
+      "rbve", REPO / "core" / "__init__.py", submodule_search_locations=[str(REPO / "core")]
+    )
     module = importlib.util.module_from_spec(top)
     sys.modules["rbve"] = module
     top.loader.exec_module(module)
@@ -54,8 +55,9 @@ def _bootstrap_package() -> None:
     full = f"rbve.{name}"
     if full in sys.modules:
       continue
-    spec = importlib.util.spec_from_file_location(full, REPO / folder / "__init__.py",
-                                                  submodule_search_locations=[str(REPO / folder)])
+    spec = importlib.util.spec_from_file_location(
+      full, REPO / folder / "__init__.py", submodule_search_locations=[str(REPO / folder)]
+    )
     module = importlib.util.module_from_spec(spec)
     sys.modules[full] = module
     setattr(rbve, name, module)
@@ -71,6 +73,7 @@ def _log(msg: str) -> None:
 def _has_tfds() -> bool:
   try:
     import tensorflow_datasets  # noqa: F401
+
     return True
   except Exception:  # noqa: BLE001 - missing, or a broken TensorFlow
     return False
@@ -78,7 +81,8 @@ def _has_tfds() -> bool:
 
 def make_store(game: str, episodes: int, max_frames: int, seed: int, use_tfds: bool, workdir: Path):
   """(TransitionStore, facts) of `episodes` random-policy episodes of `game`."""
-  from rbve.datasets import atari_generation as gen, rlu_atari
+  from rbve.datasets import atari_generation as gen
+  from rbve.datasets import rlu_atari
   from rbve.environments import atari_envs
 
   facts: dict[str, Any] = {"game": game, "episodes": episodes, "max_frames": max_frames}
@@ -99,8 +103,7 @@ def make_store(game: str, episodes: int, max_frames: int, seed: int, use_tfds: b
     eps = [gen.play_episode(env, policy, episode_id=i, checkpoint_id=0)[0] for i in range(episodes)]
     facts["generate_s"] = time.perf_counter() - t0
     t1 = time.perf_counter()
-    store = TransitionStore.from_episodes(Episodes.concatenate(game, eps), frame_stack=4,
-                                          num_actions=env.num_actions)
+    store = TransitionStore.from_episodes(Episodes.concatenate(game, eps), frame_stack=4, num_actions=env.num_actions)
     facts["load_s"] = time.perf_counter() - t1
     facts["data_path"] = "in-process (RLDS write/read skipped: no tensorflow-datasets, or --no-tfds)"
   facts["transitions"] = len(store)
@@ -123,9 +126,15 @@ def time_learner(learner, state, store, seconds: float, min_calls: int = 3):
   jax.block_until_ready(state)
   elapsed = time.perf_counter() - t1
   k = learner.updates_per_call
-  return state, {"updates_per_call": k, "batch_size": learner.batch_size, "first_call_s": compile_s,
-                 "calls": calls, "updates": calls * k, "updates_per_s": calls * k / elapsed,
-                 "loss": float(metrics.get("loss", float("nan")))}
+  return state, {
+    "updates_per_call": k,
+    "batch_size": learner.batch_size,
+    "first_call_s": compile_s,
+    "calls": calls,
+    "updates": calls * k,
+    "updates_per_s": calls * k / elapsed,
+    "loss": float(metrics.get("loss", float("nan"))),
+  }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -149,8 +158,12 @@ def main(argv: list[str] | None = None) -> int:
   from rbve.datasets import device_store
   from rbve.environments import atari_envs
 
-  summary: dict[str, Any] = {"jax": jax.__version__, "backend": jax.default_backend(),
-                             "devices": [str(d) for d in jax.devices()], "tiny": args.tiny}
+  summary: dict[str, Any] = {
+    "jax": jax.__version__,
+    "backend": jax.default_backend(),
+    "devices": [str(d) for d in jax.devices()],
+    "tiny": args.tiny,
+  }
   _log(f"jax {jax.__version__} on {summary['devices']}")
   if jax.default_backend() == "cpu" and not args.tiny:
     _log("warning: no accelerator; the full sizes take long on CPU (use --tiny for a smoke test)")
@@ -164,12 +177,13 @@ def main(argv: list[str] | None = None) -> int:
 
   t_start = time.perf_counter()
   with tempfile.TemporaryDirectory() as tmp:
-    store, data = make_store(args.game, episodes, max_frames, args.seed,
-                             _has_tfds() and not args.no_tfds, Path(tmp))
+    store, data = make_store(args.game, episodes, max_frames, args.seed, _has_tfds() and not args.no_tfds, Path(tmp))
   summary["data"] = data
-  _log(f"data: {data['transitions']} transitions of {data['game']} ({data['data_path']}), "
-       f"{data['env_steps_per_s']:.0f} env steps/s, store {data['store_mb']:.1f} MiB, "
-       f"load {data['load_s']:.1f}s")
+  _log(
+    f"data: {data['transitions']} transitions of {data['game']} ({data['data_path']}), "
+    f"{data['env_steps_per_s']:.0f} env steps/s, store {data['store_mb']:.1f} MiB, "
+    f"load {data['load_s']:.1f}s"
+  )
   t0 = time.perf_counter()
   ds = device_store(store)
   jax.block_until_ready(ds)
@@ -185,9 +199,11 @@ def main(argv: list[str] | None = None) -> int:
     state = learner.init(jax.random.PRNGKey(args.seed))
     state, facts = time_learner(learner, state, ds, seconds)
     summary["agents"][name] = facts
-    _log(f"{name}: batch {facts['batch_size']}, K={facts['updates_per_call']}: first call (compile) "
-         f"{facts['first_call_s']:.1f}s, {facts['updates_per_s']:.0f} updates/s over {facts['updates']} "
-         f"updates, loss {facts['loss']:.4g}")
+    _log(
+      f"{name}: batch {facts['batch_size']}, K={facts['updates_per_call']}: first call (compile) "
+      f"{facts['first_call_s']:.1f}s, {facts['updates_per_s']:.0f} updates/s over {facts['updates']} "
+      f"updates, loss {facts['loss']:.4g}"
+    )
     if first is None:
       first = (name, builder, networks, learner, state)
       if not args.no_k1:
@@ -203,10 +219,18 @@ def main(argv: list[str] | None = None) -> int:
   result = actor.run_episodes(learner.policy_params(state), 1)
   eval_s = time.perf_counter() - t0
   steps = int(result.episode_lengths[0])
-  summary["evaluation"] = {"agent": name, "return": float(result.episode_returns[0]), "steps": steps,
-                           "frame_cap": eval_frames, "seconds": eval_s, "steps_per_s": steps / eval_s}
-  _log(f"evaluation ({name}): return {result.episode_returns[0]:g} in {steps} steps "
-       f"(cap {eval_frames} frames), {steps / eval_s:.0f} steps/s including the policy's compile")
+  summary["evaluation"] = {
+    "agent": name,
+    "return": float(result.episode_returns[0]),
+    "steps": steps,
+    "frame_cap": eval_frames,
+    "seconds": eval_s,
+    "steps_per_s": steps / eval_s,
+  }
+  _log(
+    f"evaluation ({name}): return {result.episode_returns[0]:g} in {steps} steps "
+    f"(cap {eval_frames} frames), {steps / eval_s:.0f} steps/s including the policy's compile"
+  )
   summary["total_s"] = time.perf_counter() - t_start
   _log(f"total {summary['total_s']:.0f}s")
   if args.out:

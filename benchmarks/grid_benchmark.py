@@ -13,8 +13,9 @@ directory; seed s trains on the dataset of behaviour seed s):
   grid     rbve.launch.grid.run_grid: the whole cell as one vmapped program, in-graph evaluation
 Each way runs twice: 'cold' after forgetting every compiled program and loaded dataset (today's
 path compiles one program per setting, the grid one per cell), 'warm' again with them kept; the
-ratios python/jax and python/grid are measured in the same run. --tiny: catch, BR, 2 seeds x 2 learning rates x 2 coefficients, 1,000 updates,
-evaluation every 500 updates with 10 episodes (about two minutes on 2 CPU cores).
+ratios python/jax and python/grid are measured in the same run. --tiny: catch, BR, 2 seeds x 2 learning
+rates x 2 coefficients, 1,000 updates, evaluation every 500 updates with 10 episodes (about two minutes on
+2 CPU cores).
 """
 
 from __future__ import annotations
@@ -49,11 +50,19 @@ def write_random_dataset(path: Path, task: str, episodes: int, seed: int) -> str
       rewards.append(float(ts.reward))
       discounts.append(float(ts.discount))
     out.append(episode_from_steps(obs, actions, rewards, discounts, episode_id=np.int64(e)))
-  return str(write_rlds(path, out, observation=(obs[0].shape, np.float32), action=np.int64,
-                        reward=np.float32, discount=np.float32,
-                        episode_metadata={"episode_id": np.int64, "episode_return": np.float32},
-                        metadata={"task": task, "num_actions": num_actions,
-                                  "behaviour": "uniform"}, name=f"bench_{task}"))
+  return str(
+    write_rlds(
+      path,
+      out,
+      observation=(obs[0].shape, np.float32),
+      action=np.int64,
+      reward=np.float32,
+      discount=np.float32,
+      episode_metadata={"episode_id": np.int64, "episode_return": np.float32},
+      metadata={"task": task, "num_actions": num_actions, "behaviour": "uniform"},
+      name=f"bench_{task}",
+    )
+  )
 
 
 def main() -> None:
@@ -75,11 +84,10 @@ def main() -> None:
 
   import jax
 
-  from rbve.experiments import sweeps
+  from rbve.experiments import restore, sweeps
+  from rbve.experiments import run as run_lib
   from rbve.experiments.config import ExperimentConfig
   from rbve.experiments.run import run_experiment
-  from rbve.experiments import restore
-  from rbve.experiments import run as run_lib
   from rbve.launch import grid
 
   def forget() -> None:
@@ -89,15 +97,17 @@ def main() -> None:
     grid._CACHE.clear()
     jax.clear_caches()
 
-  print(f"backend {jax.default_backend()}; {args.steps} updates per run, evaluation every "
-        f"{args.eval_every} ({args.eval_episodes} episodes); {args.seeds} seeds x "
-        f"{len(args.learning_rates)} learning rates (x {len(args.coefficients)} coefficients)")
-  print(f"{'cell':24s} {'runs':>4s} {'python s':>9s} {'jax s':>8s} {'grid s':>8s} "
-        f"{'python/jax':>10s} {'python/grid':>11s}")
+  print(
+    f"backend {jax.default_backend()}; {args.steps} updates per run, evaluation every "
+    f"{args.eval_every} ({args.eval_episodes} episodes); {args.seeds} seeds x "
+    f"{len(args.learning_rates)} learning rates (x {len(args.coefficients)} coefficients)"
+  )
+  print(
+    f"{'cell':24s} {'runs':>4s} {'python s':>9s} {'jax s':>8s} {'grid s':>8s} {'python/jax':>10s} {'python/grid':>11s}"
+  )
   with tempfile.TemporaryDirectory() as tmp:
     for task in args.tasks:
-      data = {s: write_random_dataset(Path(tmp) / f"{task}_{s}", task, args.episodes, s)
-              for s in range(args.seeds)}
+      data = {s: write_random_dataset(Path(tmp) / f"{task}_{s}", task, args.episodes, s) for s in range(args.seeds)}
       for method in args.methods:
         field = sweeps.COEFFICIENT_FIELD.get(method)
         coefs = args.coefficients if field else [None]
@@ -110,11 +120,22 @@ def main() -> None:
                 overrides = {"learning_rate": lr, "updates_per_call": 500}
                 if c is not None:
                   overrides[field] = c
-                out.append(ExperimentConfig(
-                    agent=method, dataset=data[s], task=task, num_steps=args.steps,
-                    eval_every=args.eval_every, eval_episodes=args.eval_episodes, seed=s,
-                    agent_overrides=overrides, progress=False, print_evaluations=False,
-                    tensorboard=False, eval_backend=backend))
+                out.append(
+                  ExperimentConfig(
+                    agent=method,
+                    dataset=data[s],
+                    task=task,
+                    num_steps=args.steps,
+                    eval_every=args.eval_every,
+                    eval_episodes=args.eval_episodes,
+                    seed=s,
+                    agent_overrides=overrides,
+                    progress=False,
+                    print_evaluations=False,
+                    tensorboard=False,
+                    eval_backend=backend,
+                  )
+                )
           return out
 
         def run(way: str) -> float:
@@ -133,9 +154,12 @@ def main() -> None:
         n = len(configs("python"))
         for i, label in enumerate(("cold", "warm")):
           t = {w: v[i] for w, v in times.items()}
-          print(f"{method + ' ' + task + ' ' + label:24s} {n:4d} {t['python']:9.1f} "
-                f"{t['jax']:8.1f} {t['grid']:8.1f} {t['python'] / t['jax']:10.2f} "
-                f"{t['python'] / t['grid']:11.2f}", flush=True)
+          print(
+            f"{method + ' ' + task + ' ' + label:24s} {n:4d} {t['python']:9.1f} "
+            f"{t['jax']:8.1f} {t['grid']:8.1f} {t['python'] / t['jax']:10.2f} "
+            f"{t['python'] / t['grid']:11.2f}",
+            flush=True,
+          )
 
 
 if __name__ == "__main__":

@@ -43,8 +43,10 @@ def main() -> None:
   from rbve import environments
   from rbve.agents import actors, builders, ingraph_eval
 
-  print(f"agent {args.agent} (untrained), evaluation epsilon {actors.EVALUATION_EPSILON:.3g}, "
-        f"backend {jax.default_backend()}, {args.repeats} timed evaluations each")
+  print(
+    f"agent {args.agent} (untrained), evaluation epsilon {actors.EVALUATION_EPSILON:.3g}, "
+    f"backend {jax.default_backend()}, {args.repeats} timed evaluations each"
+  )
   for task in args.tasks:
     builder = builders.builder_for(args.agent)
     factory = environments.environment_factory(task)
@@ -73,11 +75,14 @@ def main() -> None:
       ig_rate, ig_steps = _rate(run_ingraph, args.repeats)
       cc_rate, cc_steps = _rate(run_compiled, args.repeats)
       if not py_steps == ig_steps == cc_steps:
-        raise SystemExit(f"{task}: the evaluations played different steps: python {py_steps}, "
-                         f"in-graph {ig_steps}, evaluate {cc_steps}")
-      print(f"{task:12s} E={e:4d}: {py_steps / (args.repeats * e):7.1f} steps/episode | python "
-            f"{py_rate:9.0f} steps/s | in-graph {ig_rate:10.0f} steps/s ({ig_rate / py_rate:6.1f}x) | "
-            f"evaluate {cc_rate:10.0f} steps/s ({cc_rate / py_rate:6.1f}x)")
+        raise SystemExit(
+          f"{task}: the evaluations played different steps: python {py_steps}, in-graph {ig_steps}, evaluate {cc_steps}"
+        )
+      print(
+        f"{task:12s} E={e:4d}: {py_steps / (args.repeats * e):7.1f} steps/episode | python "
+        f"{py_rate:9.0f} steps/s | in-graph {ig_rate:10.0f} steps/s ({ig_rate / py_rate:6.1f}x) | "
+        f"evaluate {cc_rate:10.0f} steps/s ({cc_rate / py_rate:6.1f}x)"
+      )
 
 
 if __name__ == "__main__":

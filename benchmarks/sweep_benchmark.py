@@ -23,12 +23,11 @@ import time
 from pathlib import Path
 
 from rbve.experiments import sweeps
-from rbve.studies import bsuite_study
 from rbve.experiments.sweeps import RunSpec
+from rbve.studies import bsuite_study
 
 
-def time_cell(specs: list[RunSpec], work: Path,
-              data_root: str | None) -> tuple[float, float, list, list]:
+def time_cell(specs: list[RunSpec], work: Path, data_root: str | None) -> tuple[float, float, list, list]:
   """(sequential seconds, vmapped seconds, sequential scores, vmapped scores) for one cell."""
   seq_dir, vm_dir = work / "seq", work / "vmap"
   for d in (seq_dir, vm_dir):
@@ -46,6 +45,7 @@ def update_throughput(method: str, dataset: str, seeds: int, calls: int = 3) -> 
   """Updates/s of one seed and of `seeds` vmapped seeds (every seed's updates counted), K = 1000."""
   import jax
   import jax.numpy as jnp
+
   from rbve.agents import builders
   from rbve.launch import local
 
@@ -77,8 +77,9 @@ def update_throughput(method: str, dataset: str, seeds: int, calls: int = 3) -> 
 def eval_step_cost(method: str, task: str, episodes: int = 3) -> float:
   """Seconds per environment step of the evaluator actor (jitted greedy policy, untrained)."""
   import jax
-  from rbve.agents import builders
+
   from rbve import environments
+  from rbve.agents import builders
 
   builder = builders.builder_for(method)
   factory = environments.environment_factory(task)
@@ -97,8 +98,7 @@ PAPER_EPISODE_LENGTH = {"cartpole": 700, "catch": 9, "mountain_car": 300}  # tab
 
 
 def main(argv: list[str] | None = None) -> int:
-  p = argparse.ArgumentParser(description=__doc__,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--methods", nargs="+", default=["DDQN", "BRr", "CQL"])
   p.add_argument("--tasks", nargs="+", default=["catch", "cartpole"])
   p.add_argument("--seeds", nargs="+", type=int, default=list(sweeps.REDUCED.seeds))
@@ -111,23 +111,26 @@ def main(argv: list[str] | None = None) -> int:
 
   work = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="rbve-sweep-bench-"))
   preset = sweeps.REDUCED
-  print(f"device {jax.default_backend()}, {os.cpu_count()} CPUs; reduced preset: "
-        f"{preset.num_steps} updates, eval every {preset.eval_every} x {preset.eval_episodes} "
-        f"episodes, "
-        f"seeds {args.seeds}; work dir {work}", flush=True)
+  print(
+    f"device {jax.default_backend()}, {os.cpu_count()} CPUs; reduced preset: "
+    f"{preset.num_steps} updates, eval every {preset.eval_every} x {preset.eval_episodes} "
+    f"episodes, "
+    f"seeds {args.seeds}; work dir {work}",
+    flush=True,
+  )
   cells = []
   for task in args.tasks:
     for method in args.methods:
-      specs = sweeps.make_runs(preset, tasks=[task], methods=[method], epsilons=[0.0],
-                               seeds=args.seeds)
-      specs = [s for s in specs if s.learning_rate == specs[0].learning_rate
-               and s.coefficient == specs[0].coefficient]
-      bsuite_study.prepare_datasets(specs, launcher="local", data_root=args.data_root,
-                                    progress=False)
+      specs = sweeps.make_runs(preset, tasks=[task], methods=[method], epsilons=[0.0], seeds=args.seeds)
+      specs = [s for s in specs if s.learning_rate == specs[0].learning_rate and s.coefficient == specs[0].coefficient]
+      bsuite_study.prepare_datasets(specs, launcher="local", data_root=args.data_root, progress=False)
       t_seq, t_vm, s_seq, s_vm = time_cell(specs, work / f"{method}_{task}", args.data_root)
       cells.append((method, task, t_seq, t_vm))
-      print(f"cell {method:5s} {task:12s}: sequential {t_seq:7.1f} s, vmapped {t_vm:7.1f} s "
-            f"({t_seq / t_vm:4.2f}x); scores seq {s_seq} vmapped {s_vm}", flush=True)
+      print(
+        f"cell {method:5s} {task:12s}: sequential {t_seq:7.1f} s, vmapped {t_vm:7.1f} s "
+        f"({t_seq / t_vm:4.2f}x); scores seq {s_seq} vmapped {s_vm}",
+        flush=True,
+      )
 
   print("\n| method | task | seeds | sequential s | vmapped s | speed-up |")
   print("|---|---|---|---|---|---|")
@@ -141,14 +144,18 @@ def main(argv: list[str] | None = None) -> int:
       times = [c[col] for c in cells if c[1] == t]
       per_task[t] = sum(times) / max(1, len(times))
     total = sum(per_task.values()) / len(per_task) * len(preset.tasks) * n_eps * len(preset.methods)
-    print(f"reduced preset estimate ({mode}, one core, {len(preset.methods)} methods x "
-          f"{len(preset.tasks)} tasks x {n_eps} epsilons): {total / 60:.0f} min")
+    print(
+      f"reduced preset estimate ({mode}, one core, {len(preset.methods)} methods x "
+      f"{len(preset.tasks)} tasks x {n_eps} epsilons): {total / 60:.0f} min"
+    )
 
   print("\npaper preset (2M updates, 20k-update evaluation cadence x 10 episodes), per method:")
-  print("| method | updates/s 1 seed | updates/s vmapped | train h/run | eval h/run (cartpole) |"
-        "\n|---|---|---|---|---|")
-  first = sweeps.make_runs(preset, tasks=[args.tasks[0]], methods=[args.methods[0]], epsilons=[0.0],
-                           seeds=[args.seeds[0]])[0]
+  print(
+    "| method | updates/s 1 seed | updates/s vmapped | train h/run | eval h/run (cartpole) |\n|---|---|---|---|---|"
+  )
+  first = sweeps.make_runs(
+    preset, tasks=[args.tasks[0]], methods=[args.methods[0]], epsilons=[0.0], seeds=[args.seeds[0]]
+  )[0]
   dataset = bsuite_study.ensure_study_dataset(bsuite_study.dataset_key(first), args.data_root)
   paper = sweeps.PAPER
   total_h_seq = total_h_vm = 0.0
@@ -159,15 +166,16 @@ def main(argv: list[str] | None = None) -> int:
     step_s = eval_step_cost(method, "cartpole")
     eval_h = evals * paper.eval_episodes * PAPER_EPISODE_LENGTH["cartpole"] * step_s / 3600
     print(f"| {method} | {one:,.0f} | {many:,.0f} | {train_h:.2f} | {eval_h:.2f} |", flush=True)
-    runs = (len(sweeps.method_grid(method, paper)) * len(paper.tasks) * len(paper.epsilons)
-            * len(paper.seeds))
+    runs = len(sweeps.method_grid(method, paper)) * len(paper.tasks) * len(paper.epsilons) * len(paper.seeds)
     total_h_seq += runs * (train_h + eval_h)
     total_h_vm += runs * (paper.num_steps / many / 3600 + eval_h)
   scale = len(paper.methods) / len(args.methods)
-  print(f"paper grid ({len(sweeps.make_runs(paper))} runs), extrapolated from these methods to all "
-        f"{len(paper.methods)}: sequential {total_h_seq * scale:,.0f} core-hours, seeds vmapped "
-        f"{total_h_vm * scale:,.0f} core-hours on this machine (evaluation at cartpole's length, "
-        f"an upper bound for catch and mountain_car)")
+  print(
+    f"paper grid ({len(sweeps.make_runs(paper))} runs), extrapolated from these methods to all "
+    f"{len(paper.methods)}: sequential {total_h_seq * scale:,.0f} core-hours, seeds vmapped "
+    f"{total_h_vm * scale:,.0f} core-hours on this machine (evaluation at cartpole's length, "
+    f"an upper bound for catch and mountain_car)"
+  )
   if not args.out:
     shutil.rmtree(work, ignore_errors=True)
   return 0

@@ -15,25 +15,33 @@ from rbve import errors
 
 # (command words) -> (module, one-line help)
 COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
-    ("demo",): ("rbve.studies.demo", "main job: train the paper's agents on the default bsuite dataset"),
-    ("train",): ("rbve.commands.train", "train one agent on an RLDS dataset"),
-    ("dataset", "stats"): ("rbve.datasets.stats", "print table-2 statistics of an RLDS dataset"),
-    ("dataset", "verify"): ("rbve.commands.dataset_verify",
-                          "read every record of an RLDS dataset; list each bad shard (exit 1 if any)"),
-    ("dataset", "bsuite"): ("rbve.commands.dataset_bsuite", "generate one bsuite dataset (appendix C.1)"),
-    ("dataset", "bsuite-grid"): ("rbve.commands.dataset_bsuite_grid", "generate the whole bsuite grid, resumable"),
-    ("dataset", "atari"): ("rbve.commands.dataset_atari", "play ALE and write an RLDS dataset of the RLU schema"),
-    ("dataset", "control"): ("rbve.commands.dataset_control",
-                           "play dm-control and write a dataset of the rlu_control_suite schema"),
-    ("experiment", "bsuite"): ("rbve.studies.bsuite_study", "the paper's bsuite study (appendix D.1)"),
-    ("experiment", "analysis"): ("rbve.studies.analyses", "the paper's analyses (appendix A, figs 6, 8, 11, 12)"),
-    ("experiment", "memory-coverage"): ("rbve.studies.memory_coverage",
-                                        "coverage study (fig. 8) on the partially observable memory testbed"),
-    ("experiment", "atari"): ("rbve.studies.atari_table", "the RL Unplugged Atari table"),
-    ("experiment", "control"): ("rbve.studies.control_study", "the paper's agents on generated control-suite data"),
-    ("evaluator",): ("rbve.commands.evaluator", "evaluate a learner's checkpoints as they appear"),
-    ("evaluate-offline",): ("rbve.commands.evaluate_offline",
-                            "estimate a run's policy value from a dataset (fitted Q evaluation)"),
+  ("demo",): ("rbve.studies.demo", "main job: train the paper's agents on the default bsuite dataset"),
+  ("train",): ("rbve.commands.train", "train one agent on an RLDS dataset"),
+  ("dataset", "stats"): ("rbve.datasets.stats", "print table-2 statistics of an RLDS dataset"),
+  ("dataset", "verify"): (
+    "rbve.commands.dataset_verify",
+    "read every record of an RLDS dataset; list each bad shard (exit 1 if any)",
+  ),
+  ("dataset", "bsuite"): ("rbve.commands.dataset_bsuite", "generate one bsuite dataset (appendix C.1)"),
+  ("dataset", "bsuite-grid"): ("rbve.commands.dataset_bsuite_grid", "generate the whole bsuite grid, resumable"),
+  ("dataset", "atari"): ("rbve.commands.dataset_atari", "play ALE and write an RLDS dataset of the RLU schema"),
+  ("dataset", "control"): (
+    "rbve.commands.dataset_control",
+    "play dm-control and write a dataset of the rlu_control_suite schema",
+  ),
+  ("experiment", "bsuite"): ("rbve.studies.bsuite_study", "the paper's bsuite study (appendix D.1)"),
+  ("experiment", "analysis"): ("rbve.studies.analyses", "the paper's analyses (appendix A, figs 6, 8, 11, 12)"),
+  ("experiment", "memory-coverage"): (
+    "rbve.studies.memory_coverage",
+    "coverage study (fig. 8) on the partially observable memory testbed",
+  ),
+  ("experiment", "atari"): ("rbve.studies.atari_table", "the RL Unplugged Atari table"),
+  ("experiment", "control"): ("rbve.studies.control_study", "the paper's agents on generated control-suite data"),
+  ("evaluator",): ("rbve.commands.evaluator", "evaluate a learner's checkpoints as they appear"),
+  ("evaluate-offline",): (
+    "rbve.commands.evaluate_offline",
+    "estimate a run's policy value from a dataset (fitted Q evaluation)",
+  ),
 }
 
 

@@ -33,8 +33,7 @@ def parse_overrides(items: Iterable[str] | None) -> dict[str, Any]:
   out: dict[str, Any] = {}
   for item in items or []:
     if "=" not in item:
-      raise ConfigError(f"--set {item!r}: expected FIELD=VALUE (an AgentConfig field, e.g. "
-                        f"--set ranking_coef=0.1)")
+      raise ConfigError(f"--set {item!r}: expected FIELD=VALUE (an AgentConfig field, e.g. --set ranking_coef=0.1)")
     key, value = item.split("=", 1)
     key = key.strip().replace("-", "_")
     if not key:

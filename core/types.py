@@ -43,8 +43,17 @@ def transition_dtypes(observation_dtype) -> list:
   """The dtype of each `Transitions` field, in field order, for observations of `observation_dtype`
   (what a streaming pipeline declares for its tf.numpy_function outputs)."""
   obs = np.dtype(observation_dtype)
-  return [obs, np.dtype(np.int32), np.dtype(np.float32), np.dtype(np.float32), obs, np.dtype(np.int32),
-          np.dtype(np.float32), np.dtype(np.float32), np.dtype(bool)]
+  return [
+    obs,
+    np.dtype(np.int32),
+    np.dtype(np.float32),
+    np.dtype(np.float32),
+    obs,
+    np.dtype(np.int32),
+    np.dtype(np.float32),
+    np.dtype(np.float32),
+    np.dtype(bool),
+  ]
 
 
 # `__len__` counts transitions, not fields, so NamedTuple's `_make` (used by `_replace`) length check

@@ -59,17 +59,26 @@ def binning_error(actions: Any, values: Any, xp: Any = np) -> dict[str, Any]:
   actions = xp.asarray(actions, xp.float32).reshape(-1, values.shape[0])
   e = actions - bin_actions(nearest_bins(actions, values, xp), values, xp)
   absolute = xp.abs(e)
-  return {"mean_abs_per_dim": absolute.mean(axis=0), "max_abs_per_dim": absolute.max(axis=0),
-          "mean_abs": absolute.mean(), "rms": xp.sqrt(xp.mean(e * e)), "max_abs": absolute.max()}
+  return {
+    "mean_abs_per_dim": absolute.mean(axis=0),
+    "max_abs_per_dim": absolute.max(axis=0),
+    "mean_abs": absolute.mean(),
+    "rms": xp.sqrt(xp.mean(e * e)),
+    "max_abs": absolute.max(),
+  }
 
 
-def action_bounds(source: str | os.PathLike, metadata: dict, actions: np.ndarray, config: str | None = None
-                  ) -> tuple[np.ndarray, np.ndarray, str]:
+def action_bounds(
+  source: str | os.PathLike, metadata: dict, actions: np.ndarray, config: str | None = None
+) -> tuple[np.ndarray, np.ndarray, str]:
   """(minimum, maximum, where they came from): the dataset's metadata (rbve's own data), else the
   control-suite task of the TFDS config (when dm_control is installed), else the actions' own range."""
   if metadata.get("action_minimum") is not None and metadata.get("action_maximum") is not None:
-    return (np.asarray(metadata["action_minimum"], np.float32), np.asarray(metadata["action_maximum"], np.float32),
-            "metadata")
+    return (
+      np.asarray(metadata["action_minimum"], np.float32),
+      np.asarray(metadata["action_maximum"], np.float32),
+      "metadata",
+    )
   if config:
     try:
       spec = control_envs.make_environment(config).action_spec()
@@ -79,8 +88,13 @@ def action_bounds(source: str | os.PathLike, metadata: dict, actions: np.ndarray
   return actions.min(axis=0), actions.max(axis=0), "the actions' own range"
 
 
-def dataset_binning(source: str | os.PathLike, *, data_dir: str | os.PathLike | None = None,
-                    split: str = "train", bins: Sequence[int] = REPORTED_BINS) -> dict[str, Any] | None:
+def dataset_binning(
+  source: str | os.PathLike,
+  *,
+  data_dir: str | os.PathLike | None = None,
+  split: str = "train",
+  bins: Sequence[int] = REPORTED_BINS,
+) -> dict[str, Any] | None:
   """The binning error of a dataset's float actions for each K in `bins` (None for discrete actions).
 
   Reads only the action and is_last fields; the final step of each episode (padding) is left out.
@@ -90,20 +104,38 @@ def dataset_binning(source: str | os.PathLike, *, data_dir: str | os.PathLike | 
   dtype = getattr(feature, "np_dtype", None)
   if feature is None or hasattr(feature, "keys") or dtype is None or np.dtype(dtype).kind != "f":
     return None
-  episodes = read_episodes(source, data_dir=data_dir, split=split, step_fields=("action", "is_last"),
-                           episode_fields=(), required=("is_last",), validate=False)
+  episodes = read_episodes(
+    source,
+    data_dir=data_dir,
+    split=split,
+    step_fields=("action", "is_last"),
+    episode_fields=(),
+    required=("is_last",),
+    validate=False,
+  )
   actions = np.asarray(episodes.steps["action"], np.float32)
   actions = actions.reshape(len(actions), -1)[~episodes.steps["is_last"].astype(bool)]
   if not len(actions):
     return None
-  minimum, maximum, where = action_bounds(source, episodes.metadata, actions,
-                                          getattr(opened.builder.info, "config_name", None) or
-                                          episodes.metadata.get("config"))
-  out: dict[str, Any] = {"action_size": int(actions.shape[1]), "minimum": np.asarray(minimum).tolist(),
-                         "maximum": np.asarray(maximum).tolist(), "bounds_from": where, "bins": {}}
+  minimum, maximum, where = action_bounds(
+    source,
+    episodes.metadata,
+    actions,
+    getattr(opened.builder.info, "config_name", None) or episodes.metadata.get("config"),
+  )
+  out: dict[str, Any] = {
+    "action_size": int(actions.shape[1]),
+    "minimum": np.asarray(minimum).tolist(),
+    "maximum": np.asarray(maximum).tolist(),
+    "bounds_from": where,
+    "bins": {},
+  }
   for k in bins:
     err = binning_error(actions, bin_values(minimum, maximum, k))
-    out["bins"][str(int(k))] = {"mean_abs": float(err["mean_abs"]), "rms": float(err["rms"]),
-                                "max_abs": float(err["max_abs"]),
-                                "mean_abs_per_dim": [float(x) for x in err["mean_abs_per_dim"]]}
+    out["bins"][str(int(k))] = {
+      "mean_abs": float(err["mean_abs"]),
+      "rms": float(err["rms"]),
+      "max_abs": float(err["max_abs"]),
+      "mean_abs_per_dim": [float(x) for x in err["mean_abs_per_dim"]],
+    }
   return out

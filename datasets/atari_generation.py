@@ -32,11 +32,10 @@ from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from rbve.environments import atari_envs
 from rbve.datasets import rlds_writer
+from rbve.datasets.rlds_writer import METADATA_FILE, write_rlds
+from rbve.environments import atari_envs
 from rbve.errors import ConfigError, DatasetError
-from rbve.datasets.rlds_writer import write_rlds
-from rbve.datasets.rlds_writer import METADATA_FILE
 
 # uint8 [84, 84, 4] stack -> action; a trained agent's greedy policy is
 # rbve.experiments.restore.checkpoint_policy(RUN, ...), which `rbve dataset atari --policy checkpoint RUN`
@@ -45,9 +44,9 @@ Policy = Callable[[np.ndarray], int]
 
 # TFDS builder versions in tensorflow-datasets 4.9 (tensorflow_datasets/rl_unplugged/rlu_atari*).
 VERSIONS: dict[str, str] = {
-    "rlu_atari": "1.3.0",
-    "rlu_atari_checkpoints": "1.1.0",
-    "rlu_atari_checkpoints_ordered": "1.1.0",
+  "rlu_atari": "1.3.0",
+  "rlu_atari_checkpoints": "1.1.0",
+  "rlu_atari_checkpoints_ordered": "1.1.0",
 }
 
 
@@ -100,7 +99,11 @@ def epsilon_greedy(policy: Policy, num_actions: int, epsilon: float, seed: int =
 
 
 def play_episode(
-    env: atari_envs.AtariEnvironment, policy: Policy, *, episode_id: int, checkpoint_id: int,
+  env: atari_envs.AtariEnvironment,
+  policy: Policy,
+  *,
+  episode_id: int,
+  checkpoint_id: int,
 ) -> tuple[dict[str, Any], float]:
   """One episode as an RLU-schema RLDS episode dict, and its unclipped score."""
   ts = env.reset()
@@ -113,9 +116,15 @@ def play_episode(
     actions.append(a)
     rewards.append(float(np.clip(ts.reward, -1.0, 1.0)))
     discounts.append(float(ts.discount))
-  episode = rlds_writer.episode_from_steps(frames, actions, rewards, discounts, observation_dtype=np.uint8,
-                                           episode_id=np.int64(episode_id),
-                                           checkpoint_id=np.int64(checkpoint_id))
+  episode = rlds_writer.episode_from_steps(
+    frames,
+    actions,
+    rewards,
+    discounts,
+    observation_dtype=np.uint8,
+    episode_id=np.int64(episode_id),
+    checkpoint_id=np.int64(checkpoint_id),
+  )
   return episode, env.episode_score
 
 
@@ -124,30 +133,30 @@ def rlu_features() -> dict[str, Any]:
   import tensorflow_datasets as tfds
 
   return dict(
-      observation=tfds.features.Image(shape=(84, 84, 1), dtype=np.uint8, encoding_format="png"),
-      action=np.int64,
-      reward=np.float32,
-      discount=np.float32,
-      episode_metadata={"episode_id": np.int64, "episode_return": np.float32, "checkpoint_id": np.int64},
+    observation=tfds.features.Image(shape=(84, 84, 1), dtype=np.uint8, encoding_format="png"),
+    action=np.int64,
+    reward=np.float32,
+    discount=np.float32,
+    episode_metadata={"episode_id": np.int64, "episode_return": np.float32, "checkpoint_id": np.int64},
   )
 
 
 def generate_dataset(
-    game: str,
-    out: str | os.PathLike,
-    *,
-    episodes: int,
-    policy: Policy | Mapping[int, Policy] | None = None,
-    epsilon: float = 0.0,
-    seed: int = 0,
-    run: int = 1,
-    checkpoint_ids: Sequence[int] = (0,),
-    variant: str = "rlu_atari",
-    max_frames: int = 108_000,
-    action_set: str = "minimal",
-    overwrite: bool = False,
-    progress: Callable[[str], None] | None = None,
-    metadata: Mapping[str, Any] | None = None,
+  game: str,
+  out: str | os.PathLike,
+  *,
+  episodes: int,
+  policy: Policy | Mapping[int, Policy] | None = None,
+  epsilon: float = 0.0,
+  seed: int = 0,
+  run: int = 1,
+  checkpoint_ids: Sequence[int] = (0,),
+  variant: str = "rlu_atari",
+  max_frames: int = 108_000,
+  action_set: str = "minimal",
+  overwrite: bool = False,
+  progress: Callable[[str], None] | None = None,
+  metadata: Mapping[str, Any] | None = None,
 ) -> Path:
   """Plays `episodes` episodes per checkpoint and writes them at `dataset_dir(out, game, run, variant)`.
 
@@ -184,48 +193,65 @@ def generate_dataset(
     base = policy.get(cid) if isinstance(policy, Mapping) else policy
     if isinstance(policy, Mapping) and base is None:
       raise ConfigError(f"no policy for checkpoint_id {cid}; given for {sorted(policy)}")
-    behaviour = random_policy(n_act, seed + 1000 * cid) if base is None else epsilon_greedy(
-        base, n_act, epsilon, seed + 1000 * cid)
+    behaviour = (
+      random_policy(n_act, seed + 1000 * cid)
+      if base is None
+      else epsilon_greedy(base, n_act, epsilon, seed + 1000 * cid)
+    )
     for i in range(episodes):
       ep, score = play_episode(env, behaviour, episode_id=i, checkpoint_id=cid)
       scores.setdefault(cid, []).append(score)
       clipped.setdefault(cid, []).append(float(ep["episode_return"]))
       lengths.setdefault(cid, []).append(len(ep["steps"]["action"]) - 1)
       if progress:
-        progress(f"{game} checkpoint {cid} episode {i + 1}/{episodes}: score {score:g}, "
-                 f"{lengths[cid][-1]} steps, {time.time() - start:.0f}s")
+        progress(
+          f"{game} checkpoint {cid} episode {i + 1}/{episodes}: score {score:g}, "
+          f"{lengths[cid][-1]} steps, {time.time() - start:.0f}s"
+        )
       yield ep
 
   meta = {
-      "source": "rbve.datasets.atari_generation", "game": game, "rom": atari_envs.rom_id(game),
-      "run": int(run), "variant": variant, "policy": "random" if policy is None else "agent",
-      "epsilon": float(epsilon) if policy is not None else 1.0, "seed": int(seed),
-      "protocol": {"sticky_action_probability": env.config.sticky_action_probability,
-                   "frame_skip": env.config.frame_skip, "max_frames": int(max_frames),
-                   "action_set": action_set, "ale_actions": env.action_ids},
-      "num_actions": n_act, **dict(metadata or {}),
+    "source": "rbve.datasets.atari_generation",
+    "game": game,
+    "rom": atari_envs.rom_id(game),
+    "run": int(run),
+    "variant": variant,
+    "policy": "random" if policy is None else "agent",
+    "epsilon": float(epsilon) if policy is not None else 1.0,
+    "seed": int(seed),
+    "protocol": {
+      "sticky_action_probability": env.config.sticky_action_probability,
+      "frame_skip": env.config.frame_skip,
+      "max_frames": int(max_frames),
+      "action_set": action_set,
+      "ale_actions": env.action_ids,
+    },
+    "num_actions": n_act,
+    **dict(metadata or {}),
   }
   blocks = [(cid, block(cid)) for cid in checkpoint_ids]
 
   def final_metadata() -> dict[str, Any]:
-    return dict(meta, unclipped_scores={str(k): v for k, v in scores.items()},
-                clipped_returns={str(k): v for k, v in clipped.items()},
-                episode_lengths={str(k): v for k, v in lengths.items()},
-                seconds=round(time.time() - start, 1))
+    return dict(
+      meta,
+      unclipped_scores={str(k): v for k, v in scores.items()},
+      clipped_returns={str(k): v for k, v in clipped.items()},
+      episode_lengths={str(k): v for k, v in lengths.items()},
+      seconds=round(time.time() - start, 1),
+    )
 
-  return write_rlu_dataset(out, game, blocks, run=run, variant=variant, metadata=final_metadata,
-                           overwrite=overwrite)
+  return write_rlu_dataset(out, game, blocks, run=run, variant=variant, metadata=final_metadata, overwrite=overwrite)
 
 
 def write_rlu_dataset(
-    out: str | os.PathLike,
-    game: str,
-    blocks: Sequence[tuple[int, Iterable[Mapping[str, Any]]]],
-    *,
-    run: int = 1,
-    variant: str = "rlu_atari",
-    metadata: Mapping[str, Any] | Callable[[], Mapping[str, Any]] | None = None,
-    overwrite: bool = False,
+  out: str | os.PathLike,
+  game: str,
+  blocks: Sequence[tuple[int, Iterable[Mapping[str, Any]]]],
+  *,
+  run: int = 1,
+  variant: str = "rlu_atari",
+  metadata: Mapping[str, Any] | Callable[[], Mapping[str, Any]] | None = None,
+  overwrite: bool = False,
 ) -> Path:
   """Writes RLU-schema episodes at `dataset_dir(out, game, run, variant)`, atomically.
 

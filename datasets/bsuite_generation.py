@@ -24,13 +24,11 @@ from typing import Any, Callable
 
 import numpy as np
 
-from rbve.environments import bsuite_envs
-from rbve.datasets import online_dqn
-from rbve.datasets import rlds_writer
-from rbve.errors import ConfigError, DatasetError
 import rbve
-from rbve.datasets.rlds_writer import write_rlds
-from rbve.datasets.rlds_writer import METADATA_FILE, read_metadata
+from rbve.datasets import online_dqn, rlds_writer
+from rbve.datasets.rlds_writer import METADATA_FILE, read_metadata, write_rlds
+from rbve.environments import bsuite_envs
+from rbve.errors import ConfigError, DatasetError
 
 DEFAULT_EPISODES: dict[str, int] = {"catch": 2000, "cartpole": 1000, "mountain_car": 500}
 DEFAULT_FRACTION = 0.1
@@ -58,9 +56,9 @@ def check_fraction(fraction: float) -> float:
 def _episode_dict(
   episode_id: int, obs: list, actions: list, agent_actions: list, rewards: list, discounts: list
 ) -> dict[str, Any]:
-  return rlds_writer.episode_from_steps(obs, actions, rewards, discounts,
-                                        step_extras={"agent_action": agent_actions},
-                                        episode_id=np.int64(episode_id))
+  return rlds_writer.episode_from_steps(
+    obs, actions, rewards, discounts, step_extras={"agent_action": agent_actions}, episode_id=np.int64(episode_id)
+  )
 
 
 def run_online_training(
@@ -163,8 +161,10 @@ def write_training_log(path: Path, stats: dict[str, Any], keep: np.ndarray) -> P
   kept = np.zeros(len(stats["episode_returns"]), bool)
   kept[np.asarray(keep, np.int64)] = True
   rows = ["episode_id,episode_return,episode_length,kept"]
-  rows += [f"{i},{r:g},{n},{int(k)}" for i, (r, n, k) in
-           enumerate(zip(stats["episode_returns"], stats["episode_lengths"], kept))]
+  rows += [
+    f"{i},{r:g},{n},{int(k)}"
+    for i, (r, n, k) in enumerate(zip(stats["episode_returns"], stats["episode_lengths"], kept))
+  ]
   out = Path(path) / TRAINING_LOG
   out.write_text("\n".join(rows) + "\n")
   return out
@@ -197,9 +197,7 @@ def generate_dataset(
   config = (config or online_dqn.online_dqn_config(task)).validate()
   out = Path(out)
   if out.exists() and not overwrite:
-    raise DatasetError(
-      f"{out}: already exists; pass --overwrite (overwrite=True) or choose another --out"
-    )
+    raise DatasetError(f"{out}: already exists; pass --overwrite (overwrite=True) or choose another --out")
   obs_shape, num_actions = bsuite_envs.environment_spec(task)
   keep = kept_episode_ids(episodes, fraction, seed)
   kept, stats = run_online_training(
@@ -305,9 +303,7 @@ def ensure_dataset(
     remove_stale_temporaries(path)
     overwrite = path.exists()  # a directory without metadata is not a finished dataset
     try:
-      generate_dataset(
-        task, epsilon, seed, path, fraction=fraction, overwrite=overwrite, progress=progress
-      )
+      generate_dataset(task, epsilon, seed, path, fraction=fraction, overwrite=overwrite, progress=progress)
     except (DatasetError, OSError):
       if not is_complete(path):  # another process finishing first is fine; anything else is not
         raise

@@ -34,8 +34,14 @@ EPSILONS: tuple[float, ...] = (0.0, 0.25, 0.5)
 DEFAULT_FRACTION = 0.1
 # The online DQN for 1000-step control episodes: a short replay warm-up and exploration schedule.
 REDUCED_DQN = online_dqn.OnlineDQNConfig(
-    n_step=5, min_replay_size=2_000, max_replay_size=200_000, epsilon_decay_steps=30_000,
-    target_update_period=500, steps_per_update=2, updates_per_call=8)
+  n_step=5,
+  min_replay_size=2_000,
+  max_replay_size=200_000,
+  epsilon_decay_steps=30_000,
+  target_update_period=500,
+  steps_per_update=2,
+  updates_per_call=8,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,8 +68,10 @@ class JointBins:
     self.shape = (int(bins),) * int(self.values.shape[0])
     self.num_actions = int(np.prod(self.shape))
     if self.num_actions > 4096:
-      raise ConfigError(f"{bins} bins per dimension over {len(self.shape)} dimensions give {self.num_actions} "
-                        f"joint actions; expected at most 4096. Fix: fewer bins")
+      raise ConfigError(
+        f"{bins} bins per dimension over {len(self.shape)} dimensions give {self.num_actions} "
+        f"joint actions; expected at most 4096. Fix: fewer bins"
+      )
 
   def action(self, joint: int) -> np.ndarray:
     """The float32 action vector of joint index `joint`."""
@@ -88,12 +96,15 @@ class TrainedBehaviour:
     return lambda observation: self.bins.action(int(np.argmax(np.asarray(q_values(params, observation[None]))[0])))
 
 
-def train_behaviour(domain: str, task: str, *, seed: int = 0, settings: BehaviourSettings = REDUCED
-                    ) -> TrainedBehaviour:
+def train_behaviour(
+  domain: str, task: str, *, seed: int = 0, settings: BehaviourSettings = REDUCED
+) -> TrainedBehaviour:
   """Trains the online DQN on the joint bins of `domain`/`task` (noise-free), keeping checkpoints."""
   if settings.checkpoints < 1 or settings.training_episodes < settings.checkpoints:
-    raise ConfigError(f"checkpoints={settings.checkpoints}, training_episodes={settings.training_episodes}: "
-                      f"expected 1 <= checkpoints <= training_episodes")
+    raise ConfigError(
+      f"checkpoints={settings.checkpoints}, training_episodes={settings.training_episodes}: "
+      f"expected 1 <= checkpoints <= training_episodes"
+    )
   env = control_envs.ControlEnvironment(domain, task, seed=seed, episode_steps=settings.episode_steps)
   spec = env.action_spec()
   bins = JointBins(spec.minimum, spec.maximum, settings.bins)
@@ -127,10 +138,17 @@ def dataset_name(domain: str, task: str, epsilon: float, seed: int) -> str:
   return f"{control_envs.rlu_config(domain, task)}_eps{epsilon:g}_seed{int(seed)}"
 
 
-def generate_behaviour_datasets(domain: str, task: str, out_dir: str | os.PathLike | None, *, seed: int = 0,
-                                epsilons: Sequence[float] = EPSILONS, settings: BehaviourSettings = REDUCED,
-                                overwrite: bool = False, outs: Sequence[str | os.PathLike] | None = None
-                                ) -> list[Path]:
+def generate_behaviour_datasets(
+  domain: str,
+  task: str,
+  out_dir: str | os.PathLike | None,
+  *,
+  seed: int = 0,
+  epsilons: Sequence[float] = EPSILONS,
+  settings: BehaviourSettings = REDUCED,
+  overwrite: bool = False,
+  outs: Sequence[str | os.PathLike] | None = None,
+) -> list[Path]:
   """Trains the behaviour policy once and writes one dataset per epsilon under `out_dir`
   (`dataset_name(...)` each), or at `outs` (one path per epsilon); returns their paths."""
   if outs is not None and len(outs) != len(epsilons):
@@ -148,14 +166,33 @@ def generate_behaviour_datasets(domain: str, task: str, out_dir: str | os.PathLi
   paths = []
   for i, epsilon in enumerate(epsilons):
     out = Path(outs[i]) if outs is not None else Path(out_dir) / dataset_name(d, t, epsilon, seed)
-    meta = {"behaviour": "online DQN on joint action bins, checkpoints played greedily with noise",
-            "bins_per_dimension": settings.bins, "joint_actions": trained.bins.num_actions,
-            "training_episodes": settings.training_episodes, "checkpoint_episodes": trained.checkpoint_episodes,
-            "training_returns": trained.training_returns, "episodes_per_checkpoint": per,
-            "fraction": settings.fraction, "episode_checkpoints": [int(i) // per for i in keep],
-            "training_seconds": round(train_seconds, 2), "dqn": online_dqn.config_to_dict(settings.dqn)}
-    paths.append(generate_control_dataset(
-        d, t, total, out, policies=lambda e: policies[e // per],
-        policy_name="online DQN checkpoints", epsilon=epsilon, seed=seed, episode_steps=settings.episode_steps,
-        keep=keep, extra_metadata=meta, overwrite=overwrite))
+    meta = {
+      "behaviour": "online DQN on joint action bins, checkpoints played greedily with noise",
+      "bins_per_dimension": settings.bins,
+      "joint_actions": trained.bins.num_actions,
+      "training_episodes": settings.training_episodes,
+      "checkpoint_episodes": trained.checkpoint_episodes,
+      "training_returns": trained.training_returns,
+      "episodes_per_checkpoint": per,
+      "fraction": settings.fraction,
+      "episode_checkpoints": [int(i) // per for i in keep],
+      "training_seconds": round(train_seconds, 2),
+      "dqn": online_dqn.config_to_dict(settings.dqn),
+    }
+    paths.append(
+      generate_control_dataset(
+        d,
+        t,
+        total,
+        out,
+        policies=lambda e: policies[e // per],
+        policy_name="online DQN checkpoints",
+        epsilon=epsilon,
+        seed=seed,
+        episode_steps=settings.episode_steps,
+        keep=keep,
+        extra_metadata=meta,
+        overwrite=overwrite,
+      )
+    )
   return paths

@@ -31,11 +31,11 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 import numpy as np
 
 import rbve
-from rbve.io import atomic_write_json
 from rbve.datasets.rlds_writer import METADATA_FILE, read_metadata, write_rlds
 from rbve.datasets.rlu_control import TFDS_NAME, rlu_control_features
 from rbve.environments import control_envs
 from rbve.errors import ConfigError
+from rbve.io import atomic_write_json
 
 POLICY_STREAM = 3  # np.random.SeedSequence([seed, 3]): the random policy's draws
 NOISE_STREAM = 4  # np.random.SeedSequence([seed, 4]): the action noise
@@ -60,8 +60,9 @@ def random_policy(minimum: np.ndarray, maximum: np.ndarray, seed: int) -> Policy
 class ActionNoise:
   """The noise model of the module docstring; `__call__(action) -> executed action` (float32)."""
 
-  def __init__(self, minimum: np.ndarray, maximum: np.ndarray, *, epsilon: float = 0.0,
-               gaussian_std: float = 0.0, seed: int = 0):
+  def __init__(
+    self, minimum: np.ndarray, maximum: np.ndarray, *, epsilon: float = 0.0, gaussian_std: float = 0.0, seed: int = 0
+  ):
     self.epsilon, self.gaussian_std = check_noise(epsilon, gaussian_std)
     self._minimum = np.asarray(minimum, np.float32)
     self._maximum = np.asarray(maximum, np.float32)
@@ -82,8 +83,9 @@ def observation_sizes(env: control_envs.ControlEnvironment) -> dict[str, int]:
   return {k: int(np.prod(v.shape)) for k, v in env.dict_observation_spec().items()}
 
 
-def play_episode(env: control_envs.ControlEnvironment, policy: Policy, noise: ActionNoise, episode_id: int,
-                 timestamp: int) -> dict[str, Any]:
+def play_episode(
+  env: control_envs.ControlEnvironment, policy: Policy, noise: ActionNoise, episode_id: int, timestamp: int
+) -> dict[str, Any]:
   """One episode in the rlu_control_suite layout (see the module docstring)."""
   sizes = observation_sizes(env)
   observations: dict[str, list] = {k: [] for k in sizes}
@@ -106,25 +108,37 @@ def play_episode(env: control_envs.ControlEnvironment, policy: Policy, noise: Ac
   last_discount = float(discounts[-1]) if t else 1.0
   idx = np.arange(t + 1)
   steps = {
-      "observation": {k: np.stack(v) for k, v in observations.items()},
-      "action": np.concatenate([np.stack(actions), np.zeros((1,) + actions[0].shape, np.float32)])
-      if t else np.zeros((1,) + env.action_spec().shape, np.float32),
-      "reward": np.asarray(list(rewards) + [0.0], np.float32),
-      "discount": np.asarray(list(discounts) + [0.0 if last_discount == 0.0 else 1.0], np.float32),
-      "is_first": idx == 0,
-      "is_last": idx == t,
-      "is_terminal": (idx == t) & (last_discount == 0.0),
+    "observation": {k: np.stack(v) for k, v in observations.items()},
+    "action": np.concatenate([np.stack(actions), np.zeros((1,) + actions[0].shape, np.float32)])
+    if t
+    else np.zeros((1,) + env.action_spec().shape, np.float32),
+    "reward": np.asarray(list(rewards) + [0.0], np.float32),
+    "discount": np.asarray(list(discounts) + [0.0 if last_discount == 0.0 else 1.0], np.float32),
+    "is_first": idx == 0,
+    "is_last": idx == t,
+    "is_terminal": (idx == t) & (last_discount == 0.0),
   }
   return {"steps": steps, "episode_id": np.int64(episode_id), "timestamp": np.int64(timestamp)}
 
 
-def generate_control_dataset(domain: str, task: str, episodes: int, out: str | os.PathLike, *,
-                             policy: str | Policy = "random", policy_name: str | None = None,
-                             epsilon: float = 0.0, gaussian_std: float = 0.0, seed: int = 0,
-                             episode_steps: int = control_envs.EPISODE_STEPS, overwrite: bool = False,
-                             progress: bool = False, policies: Callable[[int], Policy] | None = None,
-                             keep: Sequence[int] | None = None,
-                             extra_metadata: Mapping[str, Any] | None = None) -> Path:
+def generate_control_dataset(
+  domain: str,
+  task: str,
+  episodes: int,
+  out: str | os.PathLike,
+  *,
+  policy: str | Policy = "random",
+  policy_name: str | None = None,
+  epsilon: float = 0.0,
+  gaussian_std: float = 0.0,
+  seed: int = 0,
+  episode_steps: int = control_envs.EPISODE_STEPS,
+  overwrite: bool = False,
+  progress: bool = False,
+  policies: Callable[[int], Policy] | None = None,
+  keep: Sequence[int] | None = None,
+  extra_metadata: Mapping[str, Any] | None = None,
+) -> Path:
   """Plays `episodes` episodes of `domain`/`task` and writes them at `out` (rlu_control_suite schema).
 
   Args:
@@ -178,18 +192,37 @@ def generate_control_dataset(domain: str, task: str, episodes: int, out: str | o
   sizes = observation_sizes(env)
   config = control_envs.rlu_config(env.domain, env.task)
   metadata = {
-      "task": f"{env.domain}/{env.task}", "domain": env.domain, "config": config, "seed": int(seed),
-      "policy": name, "epsilon": epsilon, "gaussian_std": gaussian_std, "episode_steps": int(episode_steps),
-      "observation_keys": env.observation_keys, "observation_sizes": sizes,
-      "action_minimum": spec.minimum.tolist(), "action_maximum": spec.maximum.tolist(),
-      "schema": f"{TFDS_NAME} (tensorflow_datasets.rl_unplugged.rlu_control_suite)", "rbve_version": rbve.__version__,
+    "task": f"{env.domain}/{env.task}",
+    "domain": env.domain,
+    "config": config,
+    "seed": int(seed),
+    "policy": name,
+    "epsilon": epsilon,
+    "gaussian_std": gaussian_std,
+    "episode_steps": int(episode_steps),
+    "observation_keys": env.observation_keys,
+    "observation_sizes": sizes,
+    "action_minimum": spec.minimum.tolist(),
+    "action_maximum": spec.maximum.tolist(),
+    "schema": f"{TFDS_NAME} (tensorflow_datasets.rl_unplugged.rlu_control_suite)",
+    "rbve_version": rbve.__version__,
   }
-  path = write_rlds(out, episode_stream(), metadata=metadata, name=TFDS_NAME, overwrite=overwrite,
-                    **rlu_control_features(sizes, spec.shape[0]))
+  path = write_rlds(
+    out,
+    episode_stream(),
+    metadata=metadata,
+    name=TFDS_NAME,
+    overwrite=overwrite,
+    **rlu_control_features(sizes, spec.shape[0]),
+  )
   meta = read_metadata(path)  # the returns are known once every episode is written
   meta.update(extra_metadata or {})
-  meta.update(episodes_played=int(episodes), episode_returns=returns, mean_return=float(np.mean(returns)),
-              wall_seconds=round(time.perf_counter() - started, 3))
+  meta.update(
+    episodes_played=int(episodes),
+    episode_returns=returns,
+    mean_return=float(np.mean(returns)),
+    wall_seconds=round(time.perf_counter() - started, 3),
+  )
   if kept is not None:
     ids = sorted(kept)
     meta.update(kept_episode_ids=ids, mean_return_kept=float(np.mean([returns[i] for i in ids])))

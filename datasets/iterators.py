@@ -19,11 +19,19 @@ from typing import Any, NamedTuple, Sequence
 import numpy as np
 
 from rbve.datasets import transforms
-from rbve.datasets.rlds_reader import (Episodes, check_features, episode_dataset, open_source,
-                                       read_failure, select_episodes, tf_module, validate_episodes)
+from rbve.datasets.rlds_reader import (
+  Episodes,
+  check_features,
+  episode_dataset,
+  open_source,
+  read_failure,
+  select_episodes,
+  tf_module,
+  validate_episodes,
+)
 from rbve.datasets.store import ObservationSpec, TransitionStore, canonical_dtype, stack_frames, stacked_shape
-from rbve.types import Transitions, transition_dtypes
 from rbve.errors import CheckpointError, ConfigError, DatasetError, RbveError
+from rbve.types import Transitions, transition_dtypes
 
 
 class DeviceStore(NamedTuple):
@@ -53,23 +61,24 @@ class DeviceStore(NamedTuple):
 
   @property
   def observation_spec(self) -> ObservationSpec:
-    return ObservationSpec(stacked_shape(tuple(self.frames.shape[1:]), int(self.obs_index.shape[1])),
-                           np.dtype(self.frames.dtype))
+    return ObservationSpec(
+      stacked_shape(tuple(self.frames.shape[1:]), int(self.obs_index.shape[1])), np.dtype(self.frames.dtype)
+    )
 
   def gather(self, index) -> Transitions:
     """Transitions at `index` [B]; frames stacked by a gather inside the traced computation."""
     import jax.numpy as jnp
 
     return Transitions(
-        observation=stack_frames(jnp.take(self.frames, self.obs_index[index], axis=0), jnp),
-        action=self.action[index],
-        reward=self.reward[index],
-        discount=self.discount[index],
-        next_observation=stack_frames(jnp.take(self.frames, self.next_obs_index[index], axis=0), jnp),
-        next_action=self.next_action[index],
-        return_to_go=self.return_to_go[index],
-        episode_return=self.episode_return[index],
-        next_action_valid=self.next_action_valid[index],
+      observation=stack_frames(jnp.take(self.frames, self.obs_index[index], axis=0), jnp),
+      action=self.action[index],
+      reward=self.reward[index],
+      discount=self.discount[index],
+      next_observation=stack_frames(jnp.take(self.frames, self.next_obs_index[index], axis=0), jnp),
+      next_action=self.next_action[index],
+      return_to_go=self.return_to_go[index],
+      episode_return=self.episode_return[index],
+      next_action_valid=self.next_action_valid[index],
     )
 
   def sample(self, key, batch_size: int) -> Transitions:
@@ -91,9 +100,18 @@ def device_store(store: TransitionStore, device: Any = None) -> DeviceStore:
   """Copies a TransitionStore's batch fields to `device` (default: JAX's first device)."""
   import jax
 
-  host = DeviceStore(store.frames, store.obs_index, store.next_obs_index, store.action, store.reward,
-                     store.discount, store.next_action, store.return_to_go, store.episode_return,
-                     store.next_action_valid)
+  host = DeviceStore(
+    store.frames,
+    store.obs_index,
+    store.next_obs_index,
+    store.action,
+    store.reward,
+    store.discount,
+    store.next_action,
+    store.return_to_go,
+    store.episode_return,
+    store.next_action_valid,
+  )
   return jax.device_put(host, device)
 
 
@@ -136,14 +154,33 @@ _ERROR_KEYS = re.compile(rb"error_message|status_msg")
 _STREAM_STEPS = ("observation", "action", "reward", "discount", "is_last", "is_terminal")
 
 
-def chunk_transitions(source: str, steps: dict[str, np.ndarray], offsets: np.ndarray, episode_ids: np.ndarray,
-                      *, discount: float, n_step: int, frame_stack: int, fraction: float, subsample: str,
-                      seed: int, metadata: dict | None = None) -> Transitions:
+def chunk_transitions(
+  source: str,
+  steps: dict[str, np.ndarray],
+  offsets: np.ndarray,
+  episode_ids: np.ndarray,
+  *,
+  discount: float,
+  n_step: int,
+  frame_stack: int,
+  fraction: float,
+  subsample: str,
+  seed: int,
+  metadata: dict | None = None,
+) -> Transitions:
   """Transitions of a chunk of whole episodes, through the in-memory path's validation, transforms, gather."""
   episodes = Episodes(source, dict(steps), offsets, {}, episode_ids, dict(metadata or {}))
   validate_episodes(episodes)
-  store = TransitionStore.from_episodes(episodes, discount=discount, n_step=n_step, frame_stack=frame_stack,
-                                        fraction=fraction, subsample=subsample, seed=seed, num_actions=0)
+  store = TransitionStore.from_episodes(
+    episodes,
+    discount=discount,
+    n_step=n_step,
+    frame_stack=frame_stack,
+    fraction=fraction,
+    subsample=subsample,
+    seed=seed,
+    num_actions=0,
+  )
   return store.materialize()
 
 
@@ -161,8 +198,18 @@ class ShuffleBufferIterator:
   of numpy arrays.
   """
 
-  def __init__(self, chunks, errors: list, spec: ObservationSpec, batch_size: int, capacity: int, seed: int,
-               drop_remainder: bool, name: str = "stream", sources: Sequence[Any] = ()):
+  def __init__(
+    self,
+    chunks,
+    errors: list,
+    spec: ObservationSpec,
+    batch_size: int,
+    capacity: int,
+    seed: int,
+    drop_remainder: bool,
+    name: str = "stream",
+    sources: Sequence[Any] = (),
+  ):
     tf = tf_module()
     self._sources = list(sources)  # the OpenedSources read, to name the shard of a storage fault
     self._tf_iterator = iter(chunks) if isinstance(chunks, tf.data.Dataset) else None
@@ -198,8 +245,10 @@ class ShuffleBufferIterator:
         raise self._errors[0] from None
       if self._sources:
         raise read_failure(self._sources, e) from e
-      raise DatasetError(f"{self._name}: reading failed ({type(e).__name__}: {str(e).splitlines()[0]}). "
-                         "Fix: check the dataset with `rbve dataset verify PATH`") from e
+      raise DatasetError(
+        f"{self._name}: reading failed ({type(e).__name__}: {str(e).splitlines()[0]}). "
+        "Fix: check the dataset with `rbve dataset verify PATH`"
+      ) from e
     rows = len(chunk["action"])
     if rows:
       self._pending.append(chunk)
@@ -208,9 +257,11 @@ class ShuffleBufferIterator:
     else:
       self._empty_chunks += 1
       if self._empty_chunks >= _EMPTY_CHUNK_LIMIT and not self._size:
-        raise DatasetError(f"{self._name}: {self._empty_chunks} chunks of episodes in a row gave no "
-                           f"transitions (one-step episodes, or a tiny fraction); expected transitions. "
-                           f"Fix: check the dataset (rbve dataset stats) or raise fraction")
+        raise DatasetError(
+          f"{self._name}: {self._empty_chunks} chunks of episodes in a row gave no "
+          f"transitions (one-step episodes, or a tiny fraction); expected transitions. "
+          f"Fix: check the dataset (rbve dataset stats) or raise fraction"
+        )
     return True
 
   def _take(self, n: int) -> dict[str, np.ndarray] | None:
@@ -243,7 +294,7 @@ class ShuffleBufferIterator:
       self._buffer = {f: np.empty((self._capacity,) + v.shape[1:], v.dtype) for f, v in new.items()}
     n = len(new["action"])
     for f, v in new.items():
-      self._buffer[f][self._size:self._size + n] = v
+      self._buffer[f][self._size : self._size + n] = v
     self._size += n
 
   def __next__(self) -> Transitions:
@@ -278,8 +329,10 @@ class ShuffleBufferIterator:
     the shuffle buffer's transitions and the chunks read ahead (`buffer.npz`), the random generator
     (`state.json`). The buffer dominates: capacity x one stacked transition."""
     if self._tf_iterator is None:
-      raise ConfigError(f"{self._name}: this stream reads a plain iterator, whose position cannot be "
-                        "saved; build it from a tf.data.Dataset (streaming_iterator does)")
+      raise ConfigError(
+        f"{self._name}: this stream reads a plain iterator, whose position cannot be "
+        "saved; build it from a tf.data.Dataset (streaming_iterator does)"
+      )
     tf = tf_module()
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
@@ -288,14 +341,19 @@ class ShuffleBufferIterator:
       self._raise_pending_error()
     arrays = {}
     if self._buffer is not None:
-      arrays.update({f"buffer/{f}": v[:self._size] for f, v in self._buffer.items()})
+      arrays.update({f"buffer/{f}": v[: self._size] for f, v in self._buffer.items()})
     if self._pending:
-      arrays.update({f"pending/{f}": np.concatenate([c[f] for c in self._pending])
-                     for f in self._pending[0]})
+      arrays.update({f"pending/{f}": np.concatenate([c[f] for c in self._pending]) for f in self._pending[0]})
     np.savez(directory / "buffer.npz", **arrays)
-    state = {"size": self._size, "pending_rows": self._pending_rows, "exhausted": self._exhausted,
-             "empty_chunks": self._empty_chunks, "capacity": self._capacity, "batch_size": self._batch,
-             "rng": self._rng.bit_generator.state}
+    state = {
+      "size": self._size,
+      "pending_rows": self._pending_rows,
+      "exhausted": self._exhausted,
+      "empty_chunks": self._empty_chunks,
+      "capacity": self._capacity,
+      "batch_size": self._batch,
+      "rng": self._rng.bit_generator.state,
+    }
     (directory / "state.json").write_text(json.dumps(state))
 
   def _raise_pending_error(self) -> None:
@@ -303,8 +361,10 @@ class ShuffleBufferIterator:
     for _ in range(_EMPTY_CHUNK_LIMIT):
       if not self._pull():
         break
-    raise DatasetError(f"{self._name}: the stream met a read error that did not surface; its position "
-                       "is not saved. Fix: check the dataset with `rbve dataset verify PATH`")
+    raise DatasetError(
+      f"{self._name}: the stream met a read error that did not surface; its position "
+      "is not saved. Fix: check the dataset with `rbve dataset verify PATH`"
+    )
 
   def restore_state(self, directory: str | os.PathLike) -> None:
     """Continues from a `save_state` of a stream built with the same arguments."""
@@ -313,28 +373,33 @@ class ShuffleBufferIterator:
     try:
       state = json.loads((directory / "state.json").read_text())
     except (OSError, ValueError) as e:
-      raise DatasetError(f"{directory}: no readable stream state ({e}). Fix: delete the checkpoint "
-                         "or start the run in a new workdir") from None
+      raise DatasetError(
+        f"{directory}: no readable stream state ({e}). Fix: delete the checkpoint or start the run in a new workdir"
+      ) from None
     if (state["capacity"], state["batch_size"]) != (self._capacity, self._batch):
-      raise ConfigError(f"{directory}: saved with shuffle buffer {state['capacity']} and batch "
-                        f"{state['batch_size']}, this stream has {self._capacity} and {self._batch}: "
-                        "resume with the same settings")
+      raise ConfigError(
+        f"{directory}: saved with shuffle buffer {state['capacity']} and batch "
+        f"{state['batch_size']}, this stream has {self._capacity} and {self._batch}: "
+        "resume with the same settings"
+      )
     try:
       tf.train.Checkpoint(iterator=self._tf_iterator).read(str(directory / "tf_data")).assert_consumed()
       with np.load(directory / "buffer.npz", allow_pickle=False) as data:
         saved = {k: data[k] for k in data.files}
     except (tf.errors.OpError, OSError, ValueError, AssertionError, zipfile.BadZipFile) as e:
-      raise CheckpointError(f"{directory}: the stream's saved position cannot be read "
-                            f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}). Fix: "
-                            "delete this checkpoint (the run resumes from the one before) or start the "
-                            "run in a new workdir") from e
+      raise CheckpointError(
+        f"{directory}: the stream's saved position cannot be read "
+        f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}). Fix: "
+        "delete this checkpoint (the run resumes from the one before) or start the "
+        "run in a new workdir"
+      ) from e
     buffer = {k.split("/", 1)[1]: v for k, v in saved.items() if k.startswith("buffer/")}
     pending = {k.split("/", 1)[1]: v for k, v in saved.items() if k.startswith("pending/")}
     self._buffer = None
     if buffer:
       self._buffer = {f: np.empty((self._capacity,) + v.shape[1:], v.dtype) for f, v in buffer.items()}
       for f, v in buffer.items():
-        self._buffer[f][:len(v)] = v
+        self._buffer[f][: len(v)] = v
     self._size = int(state["size"])
     self._pending = [pending] if pending else []
     self._pending_rows = int(state["pending_rows"])
@@ -370,12 +435,25 @@ class StreamPart(NamedTuple):
   id_offset: int = 0
 
 
-def streaming_iterator(source: str | os.PathLike, batch_size: int, *, shuffle_buffer: int = 10_000,
-                       prefetch: int = 4, seed: int = 0, repeat: bool = True, drop_remainder: bool = True,
-                       discount: float = 0.99, n_step: int = 1, frame_stack: int = 1, fraction: float = 1.0,
-                       subsample: str = "episodes", data_dir: str | os.PathLike | None = None,
-                       split: str = "train", shuffle_files: bool | None = None,
-                       episodes_per_chunk: int | None = None) -> ShuffleBufferIterator:
+def streaming_iterator(
+  source: str | os.PathLike,
+  batch_size: int,
+  *,
+  shuffle_buffer: int = 10_000,
+  prefetch: int = 4,
+  seed: int = 0,
+  repeat: bool = True,
+  drop_remainder: bool = True,
+  discount: float = 0.99,
+  n_step: int = 1,
+  frame_stack: int = 1,
+  fraction: float = 1.0,
+  subsample: str = "episodes",
+  data_dir: str | os.PathLike | None = None,
+  split: str = "train",
+  shuffle_files: bool | None = None,
+  episodes_per_chunk: int | None = None,
+) -> ShuffleBufferIterator:
   """Batches streamed from disk without materialising the dataset.
 
   Pipeline (tf.data): episodes (whole-episode tensors, seeded episode subset) -> repeat -> chunks of
@@ -392,18 +470,41 @@ def streaming_iterator(source: str | os.PathLike, batch_size: int, *, shuffle_bu
   transforms.check_options(discount, n_step, frame_stack, fraction, subsample)
   opened = open_source(source, data_dir=data_dir, split=split)
   selection = select_episodes(opened.num_episodes, fraction if subsample == "episodes" else 1.0, seed)
-  return stream_parts([StreamPart(opened, selection)], batch_size, shuffle_buffer=shuffle_buffer,
-                      prefetch=prefetch, seed=seed, repeat=repeat, drop_remainder=drop_remainder,
-                      discount=discount, n_step=n_step, frame_stack=frame_stack, fraction=fraction,
-                      subsample=subsample, shuffle_files=shuffle_files,
-                      episodes_per_chunk=episodes_per_chunk)
+  return stream_parts(
+    [StreamPart(opened, selection)],
+    batch_size,
+    shuffle_buffer=shuffle_buffer,
+    prefetch=prefetch,
+    seed=seed,
+    repeat=repeat,
+    drop_remainder=drop_remainder,
+    discount=discount,
+    n_step=n_step,
+    frame_stack=frame_stack,
+    fraction=fraction,
+    subsample=subsample,
+    shuffle_files=shuffle_files,
+    episodes_per_chunk=episodes_per_chunk,
+  )
 
 
-def stream_parts(parts: Sequence[StreamPart], batch_size: int, *, shuffle_buffer: int = 10_000,
-                 prefetch: int = 4, seed: int = 0, repeat: bool = True, drop_remainder: bool = True,
-                 discount: float = 0.99, n_step: int = 1, frame_stack: int = 1, fraction: float = 1.0,
-                 subsample: str = "episodes", shuffle_files: bool | None = None,
-                 episodes_per_chunk: int | None = None) -> ShuffleBufferIterator:
+def stream_parts(
+  parts: Sequence[StreamPart],
+  batch_size: int,
+  *,
+  shuffle_buffer: int = 10_000,
+  prefetch: int = 4,
+  seed: int = 0,
+  repeat: bool = True,
+  drop_remainder: bool = True,
+  discount: float = 0.99,
+  n_step: int = 1,
+  frame_stack: int = 1,
+  fraction: float = 1.0,
+  subsample: str = "episodes",
+  shuffle_files: bool | None = None,
+  episodes_per_chunk: int | None = None,
+) -> ShuffleBufferIterator:
   """`streaming_iterator` over the selected episodes of one or several splits (e.g. checkpoints).
 
   Several parts are read as one seeded random mixture of their episodes, each part drawn with
@@ -423,9 +524,11 @@ def stream_parts(parts: Sequence[StreamPart], batch_size: int, *, shuffle_buffer
   for part in parts:
     check_features(part.opened)
     if _observation_feature(part.opened) != (shape, dtype):
-      raise DatasetError(f"{part.opened.name}: observations {_observation_feature(part.opened)} differ "
-                         f"from {first.name}'s {(shape, dtype)}; expected one observation feature "
-                         f"across the splits streamed together")
+      raise DatasetError(
+        f"{part.opened.name}: observations {_observation_feature(part.opened)} differ "
+        f"from {first.name}'s {(shape, dtype)}; expected one observation feature "
+        f"across the splits streamed together"
+      )
   sizes = [part.opened.num_episodes if part.selection is None else len(part.selection) for part in parts]
   if not sum(sizes):
     raise DatasetError(f"{first.name}: has no episodes; expected at least one")
@@ -445,14 +548,17 @@ def stream_parts(parts: Sequence[StreamPart], batch_size: int, *, shuffle_buffer
       return name
     part = parts[order[max(0, np.searchsorted(starts[order], int(index[0]), side="right") - 1)]]
     return f"{part.opened.name} (split {part.opened.split!r})"
+
   errors: list[RbveError] = []
-  options = dict(discount=discount, n_step=n_step, frame_stack=frame_stack, fraction=fraction,
-                 subsample=subsample, seed=seed)
+  options = dict(
+    discount=discount, n_step=n_step, frame_stack=frame_stack, fraction=fraction, subsample=subsample, seed=seed
+  )
 
   def transform(index, row_splits, *arrays):
     try:
-      out = chunk_transitions(name_of(index), dict(zip(_STREAM_STEPS, arrays)), row_splits, index,
-                              metadata=first.metadata, **options)
+      out = chunk_transitions(
+        name_of(index), dict(zip(_STREAM_STEPS, arrays)), row_splits, index, metadata=first.metadata, **options
+      )
       return tuple(np.asarray(getattr(out, f)) for f in _FIELDS)
     except RbveError as e:
       errors.append(e)
@@ -464,8 +570,12 @@ def stream_parts(parts: Sequence[StreamPart], batch_size: int, *, shuffle_buffer
   def to_transitions(chunk):
     steps = chunk["steps"]  # ragged [episodes, steps, ...]: flat values + row splits = Episodes layout
     flat = [steps[f].flat_values for f in _STREAM_STEPS]
-    arrays = tf.numpy_function(transform, [chunk["_index"], steps["reward"].row_splits] + flat,
-                               [tf.as_dtype(d) for d in out_dtypes], stateful=False)
+    arrays = tf.numpy_function(
+      transform,
+      [chunk["_index"], steps["reward"].row_splits] + flat,
+      [tf.as_dtype(d) for d in out_dtypes],
+      stateful=False,
+    )
     result = {}
     for field, array in zip(_FIELDS, arrays):
       array.set_shape(obs_shape if field in ("observation", "next_observation") else (None,))
@@ -477,23 +587,37 @@ def stream_parts(parts: Sequence[StreamPart], batch_size: int, *, shuffle_buffer
   for i, (part, size) in enumerate(zip(parts, sizes)):
     if not size:
       continue
-    ds = episode_dataset(part.opened, step_fields=_STREAM_STEPS, episode_fields=(),
-                         selection=part.selection, shuffle_files=files_shuffled, seed=seed + i, parallel=2)
+    ds = episode_dataset(
+      part.opened,
+      step_fields=_STREAM_STEPS,
+      episode_fields=(),
+      selection=part.selection,
+      shuffle_files=files_shuffled,
+      seed=seed + i,
+      parallel=2,
+    )
     if part.id_offset:
       ds = ds.map(lambda ep, o=int(part.id_offset): dict(ep, _index=ep["_index"] + o))
     if hasattr(part.opened.step_features["observation"], "keys"):  # one vector, as the store flattens it
-      ds = ds.map(functools.partial(_flat_observation, keys=sorted(part.opened.step_features["observation"]
-                                                                   .keys()), size=shape[0], dtype=dtype))
+      ds = ds.map(
+        functools.partial(
+          _flat_observation, keys=sorted(part.opened.step_features["observation"].keys()), size=shape[0], dtype=dtype
+        )
+      )
     streams.append(ds)
     weights.append(size / sum(sizes))
-  ds = streams[0] if len(streams) == 1 else tf.data.Dataset.sample_from_datasets(
-      streams, weights=weights, seed=seed, stop_on_empty_dataset=False)
+  ds = (
+    streams[0]
+    if len(streams) == 1
+    else tf.data.Dataset.sample_from_datasets(streams, weights=weights, seed=seed, stop_on_empty_dataset=False)
+  )
   if repeat:
     ds = ds.repeat()  # epochs follow each other in one stream (shards reshuffled each epoch)
   ds = ds.ragged_batch(episodes_per_chunk)  # a few whole episodes per vectorised transform call
   ds = ds.map(to_transitions, num_parallel_calls=2, deterministic=True).prefetch(prefetch)
-  return ShuffleBufferIterator(ds, errors, spec, batch_size, shuffle_buffer, seed, drop_remainder, name,
-                               sources=[part.opened for part in parts])
+  return ShuffleBufferIterator(
+    ds, errors, spec, batch_size, shuffle_buffer, seed, drop_remainder, name, sources=[part.opened for part in parts]
+  )
 
 
 def stream_spec(opened, frame_stack: int) -> ObservationSpec:
@@ -510,9 +634,11 @@ def _observation_feature(opened) -> tuple[tuple[int, ...], np.dtype]:
     for key in sorted(feature.keys()):
       shape = getattr(feature[key], "shape", None)
       if hasattr(feature[key], "keys") or len(shape) > 1:
-        raise DatasetError(f"{opened.name}: observation entry {key!r} is not a scalar or a vector (shape "
-                           f"{shape}); a dict observation streams as one vector only then. Fix: read image "
-                           f"dicts with the rlu_dmlab or sequences loader")
+        raise DatasetError(
+          f"{opened.name}: observation entry {key!r} is not a scalar or a vector (shape "
+          f"{shape}); a dict observation streams as one vector only then. Fix: read image "
+          f"dicts with the rlu_dmlab or sequences loader"
+        )
       size += int(np.prod(shape))
       dtypes.append(np.dtype(feature[key].np_dtype))
     return (size,), np.result_type(*dtypes)

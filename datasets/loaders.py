@@ -26,36 +26,41 @@ from typing import Any, Callable
 
 import numpy as np
 
-from rbve.errors import ConfigError
-from rbve.datasets.iterators import stream_spec
+from rbve.datasets import minari_loader, rlu_atari, rlu_control, rlu_dmlab, sequences
+from rbve.datasets.iterators import stream_spec, streaming_iterator
 from rbve.datasets.rlds_reader import open_source
-from rbve.datasets.iterators import streaming_iterator
-from rbve.datasets.store import load_store
-from rbve.datasets import rlu_atari
-from rbve.datasets import sequences
-from rbve.datasets import rlu_dmlab
-from rbve.datasets.store import ObservationSpec
-from rbve.datasets import rlu_control
-from rbve.datasets import minari_loader
+from rbve.datasets.store import ObservationSpec, load_store
+from rbve.errors import ConfigError
 
 # Keyword arguments every loader takes besides the source (`load_store`'s), and each loader's.
 COMMON_KWARGS: tuple[str, ...] = (
-    "discount", "n_step", "frame_stack", "fraction", "subsample", "seed", "data_dir", "split")
-SEQUENCE_KWARGS: tuple[str, ...] = ("discount", "n_step", "data_dir", "split", "sequence_length",
-                                     "burn_in", "period")
+  "discount",
+  "n_step",
+  "frame_stack",
+  "fraction",
+  "subsample",
+  "seed",
+  "data_dir",
+  "split",
+)
+SEQUENCE_KWARGS: tuple[str, ...] = ("discount", "n_step", "data_dir", "split", "sequence_length", "burn_in", "period")
 _KWARGS: dict[str, tuple[str, ...]] = {
-    "rlds": COMMON_KWARGS,
-    "rlu_atari": COMMON_KWARGS + ("run", "variant", "checkpoints", "return_bin"),
-    "sequences": SEQUENCE_KWARGS + ("fraction", "seed", "pad_to"),
-    "rlu_dmlab": SEQUENCE_KWARGS + ("previous_inputs", "max_episodes", "seed"),
-    "rlu_control": COMMON_KWARGS,
-    "minari": COMMON_KWARGS,
+  "rlds": COMMON_KWARGS,
+  "rlu_atari": COMMON_KWARGS + ("run", "variant", "checkpoints", "return_bin"),
+  "sequences": SEQUENCE_KWARGS + ("fraction", "seed", "pad_to"),
+  "rlu_dmlab": SEQUENCE_KWARGS + ("previous_inputs", "max_episodes", "seed"),
+  "rlu_control": COMMON_KWARGS,
+  "minari": COMMON_KWARGS,
 }
 LOADERS: tuple[str, ...] = tuple(_KWARGS)
-BATCHES: dict[str, str] = {"rlds": "transitions", "rlu_atari": "transitions", "rlu_control": "transitions",
-                           "minari": "transitions",
-                           "sequences": "sequences",
-                           "rlu_dmlab": "sequences"}
+BATCHES: dict[str, str] = {
+  "rlds": "transitions",
+  "rlu_atari": "transitions",
+  "rlu_control": "transitions",
+  "minari": "transitions",
+  "sequences": "sequences",
+  "rlu_dmlab": "sequences",
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,13 +94,22 @@ def _sequences() -> Loader:
   def load(source, **kwargs: Any):
     return sequences.load_sequences(source, **kwargs)
 
-  def stream(source, batch_size: int, *, sequence_length=None, burn_in: int = 0, period=None,
-             pad_to=None, n_step: int = sequences.DEFAULT_N_STEP,
-             discount: float = sequences.DEFAULT_DISCOUNT, shuffle_buffer: int = 1000, **kwargs: Any):
+  def stream(
+    source,
+    batch_size: int,
+    *,
+    sequence_length=None,
+    burn_in: int = 0,
+    period=None,
+    pad_to=None,
+    n_step: int = sequences.DEFAULT_N_STEP,
+    discount: float = sequences.DEFAULT_DISCOUNT,
+    shuffle_buffer: int = 1000,
+    **kwargs: Any,
+  ):
     kwargs.pop("fraction", None)  # streams read every episode
     config = sequences.SequenceConfig(sequence_length, burn_in, period, pad_to, n_step, discount)
-    return sequences.sequence_iterator(source, batch_size, config=config,
-                                       shuffle_buffer=shuffle_buffer, **kwargs)
+    return sequences.sequence_iterator(source, batch_size, config=config, shuffle_buffer=shuffle_buffer, **kwargs)
 
   return Loader(load, stream, _rlds_spec)
 
@@ -122,9 +136,14 @@ def _minari() -> Loader:
   return Loader(minari_loader.load_minari, minari_loader.stream_minari, minari_loader.observation_spec)
 
 
-_FACTORIES: dict[str, Callable[[], Loader]] = {"rlds": _rlds, "rlu_atari": _rlu_atari,
-                                               "sequences": _sequences, "rlu_dmlab": _rlu_dmlab,
-                                               "rlu_control": _rlu_control, "minari": _minari}
+_FACTORIES: dict[str, Callable[[], Loader]] = {
+  "rlds": _rlds,
+  "rlu_atari": _rlu_atari,
+  "sequences": _sequences,
+  "rlu_dmlab": _rlu_dmlab,
+  "rlu_control": _rlu_control,
+  "minari": _minari,
+}
 
 
 def kwargs_of(name: str) -> tuple[str, ...]:

@@ -24,15 +24,29 @@ import rbve
 from rbve.datasets import rlds_writer
 from rbve.datasets.bsuite_generation import cache_root, is_complete, remove_stale_temporaries
 from rbve.environments.bsuite_envs import check_epsilon
-from rbve.environments.memory_envs import (DEFAULT_EPISODES, DEFAULT_MEMORY_LENGTH, DEFAULT_NUM_BITS,
-                                           NUM_ACTIONS, POLICY_STREAM, TASK, MemoryEnvironment,
-                                           ScriptedMemoryPolicy, _seed, check_settings)
+from rbve.environments.memory_envs import (
+  DEFAULT_EPISODES,
+  DEFAULT_MEMORY_LENGTH,
+  DEFAULT_NUM_BITS,
+  NUM_ACTIONS,
+  POLICY_STREAM,
+  TASK,
+  MemoryEnvironment,
+  ScriptedMemoryPolicy,
+  _seed,
+  check_settings,
+)
 from rbve.errors import ConfigError, DatasetError
 
 
-def run_episodes(num_episodes: int, *, epsilon: float, seed: int,
-                 memory_length: int = DEFAULT_MEMORY_LENGTH, num_bits: int = DEFAULT_NUM_BITS
-                 ) -> Iterator[dict[str, Any]]:
+def run_episodes(
+  num_episodes: int,
+  *,
+  epsilon: float,
+  seed: int,
+  memory_length: int = DEFAULT_MEMORY_LENGTH,
+  num_bits: int = DEFAULT_NUM_BITS,
+) -> Iterator[dict[str, Any]]:
   """Episodes of the scripted policy with epsilon-greedy noise, in the layout write_rlds takes."""
   epsilon = check_epsilon(epsilon)
   env = MemoryEnvironment(memory_length, num_bits, seed)
@@ -52,14 +66,21 @@ def run_episodes(num_episodes: int, *, epsilon: float, seed: int,
       chosen.append(a)
       rewards.append(float(ts.reward))
       discounts.append(float(ts.discount))
-    yield rlds_writer.episode_from_steps(obs, actions, rewards, discounts,
-                                         step_extras={"policy_action": chosen},
-                                         episode_id=np.int64(episode_id))
+    yield rlds_writer.episode_from_steps(
+      obs, actions, rewards, discounts, step_extras={"policy_action": chosen}, episode_id=np.int64(episode_id)
+    )
 
 
-def generate_dataset(out: str | os.PathLike, *, epsilon: float, seed: int = 0,
-                     episodes: int = DEFAULT_EPISODES, memory_length: int = DEFAULT_MEMORY_LENGTH,
-                     num_bits: int = DEFAULT_NUM_BITS, overwrite: bool = False) -> Path:
+def generate_dataset(
+  out: str | os.PathLike,
+  *,
+  epsilon: float,
+  seed: int = 0,
+  episodes: int = DEFAULT_EPISODES,
+  memory_length: int = DEFAULT_MEMORY_LENGTH,
+  num_bits: int = DEFAULT_NUM_BITS,
+  overwrite: bool = False,
+) -> Path:
   """Writes `episodes` episodes of the scripted policy with noise `epsilon` as RLDS at `out` (atomic)."""
   memory_length, num_bits = check_settings(memory_length, num_bits)
   if int(episodes) != episodes or episodes < 1:
@@ -67,41 +88,60 @@ def generate_dataset(out: str | os.PathLike, *, epsilon: float, seed: int = 0,
   out = Path(out)
   if out.exists() and not overwrite:
     raise DatasetError(f"{out}: already exists; pass overwrite=True or choose another path")
-  eps = list(run_episodes(episodes, epsilon=epsilon, seed=seed, memory_length=memory_length,
-                          num_bits=num_bits))  # small: (L + 2) x (num_bits + 2) floats per episode
+  eps = list(
+    run_episodes(episodes, epsilon=epsilon, seed=seed, memory_length=memory_length, num_bits=num_bits)
+  )  # small: (L + 2) x (num_bits + 2) floats per episode
   metadata = {
-      "generator": "rbve.datasets.memory_generation",
-      "rbve_version": rbve.__version__,
-      "task": TASK,
-      "environment": f"bsuite memory_chain, memory_length={memory_length}, num_bits={num_bits}",
-      "memory_length": memory_length,
-      "num_bits": num_bits,
-      "epsilon": float(epsilon),
-      "seed": int(seed),
-      "policy": "scripted optimal policy with memory, epsilon-greedy",
-      "episodes": int(episodes),
-      "episode_steps": memory_length + 1,
-      "observation_shape": [num_bits + 2],
-      "num_actions": NUM_ACTIONS,
-      "action_field": "executed action (policy_action holds the policy's choice)",
-      "mean_return": float(np.mean([float(e["episode_return"]) for e in eps])),
-      "transitions": int(episodes) * (memory_length + 1),
+    "generator": "rbve.datasets.memory_generation",
+    "rbve_version": rbve.__version__,
+    "task": TASK,
+    "environment": f"bsuite memory_chain, memory_length={memory_length}, num_bits={num_bits}",
+    "memory_length": memory_length,
+    "num_bits": num_bits,
+    "epsilon": float(epsilon),
+    "seed": int(seed),
+    "policy": "scripted optimal policy with memory, epsilon-greedy",
+    "episodes": int(episodes),
+    "episode_steps": memory_length + 1,
+    "observation_shape": [num_bits + 2],
+    "num_actions": NUM_ACTIONS,
+    "action_field": "executed action (policy_action holds the policy's choice)",
+    "mean_return": float(np.mean([float(e["episode_return"]) for e in eps])),
+    "transitions": int(episodes) * (memory_length + 1),
   }
   return rlds_writer.write_rlds(
-      out, eps, observation=((num_bits + 2,), np.float32), action=np.int64, reward=np.float32,
-      discount=np.float32, step_metadata={"policy_action": np.int64},
-      episode_metadata={"episode_id": np.int64, "episode_return": np.float32}, metadata=metadata,
-      name=TASK, overwrite=overwrite)
+    out,
+    eps,
+    observation=((num_bits + 2,), np.float32),
+    action=np.int64,
+    reward=np.float32,
+    discount=np.float32,
+    step_metadata={"policy_action": np.int64},
+    episode_metadata={"episode_id": np.int64, "episode_return": np.float32},
+    metadata=metadata,
+    name=TASK,
+    overwrite=overwrite,
+  )
 
 
 def dataset_relpath(epsilon: float, seed: int, memory_length: int, num_bits: int, episodes: int) -> Path:
-  return (Path(TASK) / f"len{int(memory_length)}_bits{int(num_bits)}_ep{int(episodes)}" /
-          f"eps{float(epsilon):g}" / f"seed{int(seed)}")
+  return (
+    Path(TASK)
+    / f"len{int(memory_length)}_bits{int(num_bits)}_ep{int(episodes)}"
+    / f"eps{float(epsilon):g}"
+    / f"seed{int(seed)}"
+  )
 
 
-def ensure_dataset(epsilon: float = 0.0, seed: int = 0, *, episodes: int = DEFAULT_EPISODES,
-                   memory_length: int = DEFAULT_MEMORY_LENGTH, num_bits: int = DEFAULT_NUM_BITS,
-                   root: str | os.PathLike | None = None) -> Path:
+def ensure_dataset(
+  epsilon: float = 0.0,
+  seed: int = 0,
+  *,
+  episodes: int = DEFAULT_EPISODES,
+  memory_length: int = DEFAULT_MEMORY_LENGTH,
+  num_bits: int = DEFAULT_NUM_BITS,
+  root: str | os.PathLike | None = None,
+) -> Path:
   """The dataset for these settings, generated on first use and cached below `root`
   (default: rbve.datasets.bsuite_generation.cache_root())."""
   root = Path(root) if root is not None else cache_root()
@@ -109,8 +149,15 @@ def ensure_dataset(epsilon: float = 0.0, seed: int = 0, *, episodes: int = DEFAU
   if not is_complete(path):
     remove_stale_temporaries(path)
     try:
-      generate_dataset(path, epsilon=epsilon, seed=seed, episodes=episodes, memory_length=memory_length,
-                       num_bits=num_bits, overwrite=path.exists())
+      generate_dataset(
+        path,
+        epsilon=epsilon,
+        seed=seed,
+        episodes=episodes,
+        memory_length=memory_length,
+        num_bits=num_bits,
+        overwrite=path.exists(),
+      )
     except (DatasetError, OSError):
       if not is_complete(path):  # another process finishing first is fine
         raise

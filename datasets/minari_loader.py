@@ -53,20 +53,26 @@ def open_dataset(source: str | os.PathLike):
   if path.exists():
     data = path / "data" if (path / "data").is_dir() else path
     if not (data / "metadata.json").exists():
-      raise DatasetError(f"{source}: not a Minari dataset; expected {data / 'metadata.json'} (a dataset "
-                         f"directory holding data/, or data/ itself). Fix: pass a path that "
-                         f"minari.DataCollector.create_dataset wrote, or a dataset id")
+      raise DatasetError(
+        f"{source}: not a Minari dataset; expected {data / 'metadata.json'} (a dataset "
+        f"directory holding data/, or data/ itself). Fix: pass a path that "
+        f"minari.DataCollector.create_dataset wrote, or a dataset id"
+      )
     try:
       return minari.MinariDataset(str(data))
     except Exception as e:  # minari raises several types for unreadable files
-      raise DatasetError(f"{source}: Minari cannot read this dataset ({type(e).__name__}: {e}). Fix: "
-                         f"recreate it or check the files under {data}") from None
+      raise DatasetError(
+        f"{source}: Minari cannot read this dataset ({type(e).__name__}: {e}). Fix: "
+        f"recreate it or check the files under {data}"
+      ) from None
   local = sorted(minari.list_local_datasets())
   if str(source) not in local:
-    raise DatasetError(f"{source}: no such path and no dataset with this id in the local Minari store "
-                       f"({os.environ.get('MINARI_DATASETS_PATH', '~/.minari/datasets')}); local ids: "
-                       f"{local[:20] or 'none'}. Fix: pass a dataset path, set MINARI_DATASETS_PATH, or "
-                       f"`minari download {source}`")
+    raise DatasetError(
+      f"{source}: no such path and no dataset with this id in the local Minari store "
+      f"({os.environ.get('MINARI_DATASETS_PATH', '~/.minari/datasets')}); local ids: "
+      f"{local[:20] or 'none'}. Fix: pass a dataset path, set MINARI_DATASETS_PATH, or "
+      f"`minari download {source}`"
+    )
   return minari.load_dataset(str(source))
 
 
@@ -76,13 +82,17 @@ def _action_space(dataset, name: str) -> tuple[int, int]:
   kind = type(space).__name__
   if kind == "Discrete":
     if int(getattr(space, "start", 0)) != 0:
-      raise DatasetError(f"{name}: action space {space} starts at {space.start}; expected Discrete(n) "
-                         f"starting at 0. Fix: shift the actions when collecting")
+      raise DatasetError(
+        f"{name}: action space {space} starts at {space.start}; expected Discrete(n) "
+        f"starting at 0. Fix: shift the actions when collecting"
+      )
     return int(space.n), 0
   if kind == "Box" and len(space.shape) == 1 and np.dtype(space.dtype).kind == "f":
     return 0, int(space.shape[0])
-  raise DatasetError(f"{name}: action space {space}; expected gymnasium Discrete(n) or a 1-D float Box. "
-                     f"Fix: use a dataset with such actions")
+  raise DatasetError(
+    f"{name}: action space {space}; expected gymnasium Discrete(n) or a 1-D float Box. "
+    f"Fix: use a dataset with such actions"
+  )
 
 
 def _episode(name: str, ep, action_size: int = 0) -> dict[str, Any]:
@@ -91,51 +101,62 @@ def _episode(name: str, ep, action_size: int = 0) -> dict[str, Any]:
   where = f"{name}: episode {int(ep.id)}"
   obs, actions = ep.observations, np.asarray(ep.actions)
   if isinstance(obs, dict):
-    raise DatasetError(f"{where}: dict observations are not read by the 'minari' loader; expected an "
-                       f"array observation (gymnasium Box). Fix: flatten them when collecting")
+    raise DatasetError(
+      f"{where}: dict observations are not read by the 'minari' loader; expected an "
+      f"array observation (gymnasium Box). Fix: flatten them when collecting"
+    )
   obs = np.asarray(obs)
   t = len(actions)
   term = np.asarray(ep.terminations, bool).reshape(-1)
   trunc = np.asarray(ep.truncations, bool).reshape(-1)
   rewards = np.asarray(ep.rewards, np.float64).reshape(-1)
   if len(obs) != t + 1 or len(rewards) != t or len(term) != t or len(trunc) != t:
-    raise DatasetError(f"{where}: {len(obs)} observations, {t} actions, {len(rewards)} rewards, "
-                       f"{len(term)} terminations, {len(trunc)} truncations; expected T+1 observations "
-                       f"and T of the others. Fix: recreate the dataset with minari.DataCollector")
+    raise DatasetError(
+      f"{where}: {len(obs)} observations, {t} actions, {len(rewards)} rewards, "
+      f"{len(term)} terminations, {len(trunc)} truncations; expected T+1 observations "
+      f"and T of the others. Fix: recreate the dataset with minari.DataCollector"
+    )
   early = np.flatnonzero((term | trunc)[:-1])
   if early.size:
-    raise DatasetError(f"{where}: ends (terminated or truncated) at step {int(early[0])} of {t}; expected "
-                       f"an end on the last step only. Fix: split the episode there")
+    raise DatasetError(
+      f"{where}: ends (terminated or truncated) at step {int(early[0])} of {t}; expected "
+      f"an end on the last step only. Fix: split the episode there"
+    )
   if action_size:
     if actions.shape[1:] != (action_size,):
-      raise DatasetError(f"{where}: actions of shape {actions.shape}; expected ({t}, {action_size}). Fix: "
-                         f"recreate the dataset with minari.DataCollector")
+      raise DatasetError(
+        f"{where}: actions of shape {actions.shape}; expected ({t}, {action_size}). Fix: "
+        f"recreate the dataset with minari.DataCollector"
+      )
     padded = np.concatenate([actions.astype(np.float32), np.zeros((1, action_size), np.float32)])
   elif actions.ndim != 1 or actions.dtype.kind not in "iu":
-    raise DatasetError(f"{where}: actions of shape {actions.shape}, dtype {actions.dtype}; expected one "
-                       f"integer action per step. Fix: use a dataset with discrete actions")
+    raise DatasetError(
+      f"{where}: actions of shape {actions.shape}, dtype {actions.dtype}; expected one "
+      f"integer action per step. Fix: use a dataset with discrete actions"
+    )
   else:
     padded = np.concatenate([actions.astype(np.int64), [0]])
   terminal = bool(term[-1]) if t else False
   discount = np.where(term, 0.0, 1.0).astype(np.float32)
   last = np.arange(t + 1) == t
   return {
-      "steps": {
-          "observation": obs,
-          "action": padded,
-          "reward": np.concatenate([rewards.astype(np.float32), [0.0]]).astype(np.float32),
-          "discount": np.concatenate([discount, [discount[-1] if t else 1.0]]).astype(np.float32),
-          "is_first": np.arange(t + 1) == 0,
-          "is_last": last,
-          "is_terminal": last & terminal,
-      },
-      "episode_return": np.float32(rewards.sum()),
-      "truncated": bool(trunc[-1]) if t else False,
+    "steps": {
+      "observation": obs,
+      "action": padded,
+      "reward": np.concatenate([rewards.astype(np.float32), [0.0]]).astype(np.float32),
+      "discount": np.concatenate([discount, [discount[-1] if t else 1.0]]).astype(np.float32),
+      "is_first": np.arange(t + 1) == 0,
+      "is_last": last,
+      "is_terminal": last & terminal,
+    },
+    "episode_return": np.float32(rewards.sum()),
+    "truncated": bool(trunc[-1]) if t else False,
   }
 
 
-def read_minari_episodes(source: str | os.PathLike, *, fraction: float = 1.0, seed: int = 0
-                         ) -> tuple[Episodes, np.ndarray | None]:
+def read_minari_episodes(
+  source: str | os.PathLike, *, fraction: float = 1.0, seed: int = 0
+) -> tuple[Episodes, np.ndarray | None]:
   """(validated `Episodes` of the (seeded fraction of the) episodes, None) for discrete actions; for
   continuous ones (Episodes whose action is the step position, the float32 actions [N, A])."""
   dataset = open_dataset(source)
@@ -146,13 +167,15 @@ def read_minari_episodes(source: str | os.PathLike, *, fraction: float = 1.0, se
     raise DatasetError(f"{name}: has no episodes; expected at least one. Fix: collect some episodes")
   selection = select_episodes(len(indices), fraction, seed)
   chosen = indices if selection is None else indices[selection]
-  episodes = [_episode(name, ep, action_size)
-              for ep in dataset.iterate_episodes(episode_indices=chosen.tolist())]
+  episodes = [_episode(name, ep, action_size) for ep in dataset.iterate_episodes(episode_indices=chosen.tolist())]
   metadata: dict[str, Any] = {"minari_dataset_id": name, "format": "minari"}
   if action_size:
     space = dataset.action_space
-    metadata.update(action_size=action_size, action_minimum=np.asarray(space.low, np.float64).tolist(),
-                    action_maximum=np.asarray(space.high, np.float64).tolist())
+    metadata.update(
+      action_size=action_size,
+      action_minimum=np.asarray(space.low, np.float64).tolist(),
+      action_maximum=np.asarray(space.high, np.float64).tolist(),
+    )
   else:
     metadata["num_actions"] = num_actions
   storage_meta = dict(dataset.storage.metadata)
@@ -169,9 +192,18 @@ def read_minari_episodes(source: str | os.PathLike, *, fraction: float = 1.0, se
   return out, float_actions
 
 
-def load_minari(source: str | os.PathLike, *, discount: float = 0.99, n_step: int = 1, frame_stack: int = 1,
-                fraction: float = 1.0, subsample: str = "episodes", seed: int = 0,
-                data_dir: str | os.PathLike | None = None, split: str = "train") -> TransitionStore:
+def load_minari(
+  source: str | os.PathLike,
+  *,
+  discount: float = 0.99,
+  n_step: int = 1,
+  frame_stack: int = 1,
+  fraction: float = 1.0,
+  subsample: str = "episodes",
+  seed: int = 0,
+  data_dir: str | os.PathLike | None = None,
+  split: str = "train",
+) -> TransitionStore:
   """A Minari dataset (id or path) as a TransitionStore (n-step, frame stacking, subsampling as `load_store`).
 
   data_dir, when given, is the Minari store to look ids up in (MINARI_DATASETS_PATH); Minari datasets
@@ -183,29 +215,40 @@ def load_minari(source: str | os.PathLike, *, discount: float = 0.99, n_step: in
   if data_dir is not None:
     os.environ["MINARI_DATASETS_PATH"] = str(data_dir)
   episodes, float_actions = read_minari_episodes(
-      source, fraction=fraction if subsample == "episodes" else 1.0, seed=seed)
+    source, fraction=fraction if subsample == "episodes" else 1.0, seed=seed
+  )
   store = TransitionStore.from_episodes(
-      episodes, discount=discount, n_step=n_step, frame_stack=frame_stack, fraction=fraction,
-      subsample=subsample, seed=seed, num_actions=0 if float_actions is not None else None)
+    episodes,
+    discount=discount,
+    n_step=n_step,
+    frame_stack=frame_stack,
+    fraction=fraction,
+    subsample=subsample,
+    seed=seed,
+    num_actions=0 if float_actions is not None else None,
+  )
   if len(store) == 0:
-    raise DatasetError(f"{episodes.source}: has no transitions (episodes of one step, or fraction={fraction} "
-                       f"kept none); expected at least one. Fix: use a larger dataset or fraction")
+    raise DatasetError(
+      f"{episodes.source}: has no transitions (episodes of one step, or fraction={fraction} "
+      f"kept none); expected at least one. Fix: use a larger dataset or fraction"
+    )
   if float_actions is not None:
-    store = dataclasses.replace(store, action=float_actions[store.action],
-                                next_action=float_actions[store.next_action])
-    store.options.update(action_size=episodes.metadata["action_size"],
-                         action_minimum=episodes.metadata["action_minimum"],
-                         action_maximum=episodes.metadata["action_maximum"])
+    store = dataclasses.replace(store, action=float_actions[store.action], next_action=float_actions[store.next_action])
+    store.options.update(
+      action_size=episodes.metadata["action_size"],
+      action_minimum=episodes.metadata["action_minimum"],
+      action_maximum=episodes.metadata["action_maximum"],
+    )
   return store
 
 
 def stream_minari(source, batch_size: int, **unused: Any):
-  raise ConfigError(f"loader 'minari' ({source}): reads the dataset into memory only; train without "
-                    f"--streaming")
+  raise ConfigError(f"loader 'minari' ({source}): reads the dataset into memory only; train without --streaming")
 
 
-def observation_spec(source: str | os.PathLike, *, frame_stack: int = 1, data_dir=None,
-                     **unused: Any) -> ObservationSpec:
+def observation_spec(
+  source: str | os.PathLike, *, frame_stack: int = 1, data_dir=None, **unused: Any
+) -> ObservationSpec:
   """The (stacked) observation's shape and dtype from the dataset's observation space."""
   if data_dir is not None:
     os.environ["MINARI_DATASETS_PATH"] = str(data_dir)
@@ -235,8 +278,10 @@ def evaluation_task(source: str | os.PathLike, data_dir: str | os.PathLike | Non
       env_id = json.loads(text).get("id")
       if env_id:
         return f"gym/{env_id}"
-  raise DatasetError(f"{source}: the dataset records no environment (eval_env_spec / env_spec); expected "
-                     f"one to evaluate in. Fix: pass --task gym/<id> (or another task) explicitly")
+  raise DatasetError(
+    f"{source}: the dataset records no environment (eval_env_spec / env_spec); expected "
+    f"one to evaluate in. Fix: pass --task gym/<id> (or another task) explicitly"
+  )
 
 
 def dataset_path(source: str | os.PathLike, data_dir: str | os.PathLike | None = None) -> str:

@@ -42,9 +42,7 @@ class OnlineDQNConfig:
   epsilon_start: float = 1.0
   epsilon_end: float = 0.01
   epsilon_decay_steps: int = 250_000
-  steps_per_update: int = (
-    1  # actor steps per learner update (Acme: batch_size / samples_per_insert)
-  )
+  steps_per_update: int = 1  # actor steps per learner update (Acme: batch_size / samples_per_insert)
   updates_per_call: int = 1  # learner updates fused into one jit call
   huber_delta: float = 1.0
   double_q: bool = False
@@ -111,15 +109,11 @@ TASK_CONFIGS: dict[str, OnlineDQNConfig] = {
 def online_dqn_config(task: str, **overrides: Any) -> OnlineDQNConfig:
   """The per-task online DQN config, with field overrides."""
   if task not in TASK_CONFIGS:
-    raise ConfigError(
-      f"no online DQN config for task {task!r}: expected one of {', '.join(TASK_CONFIGS)}"
-    )
+    raise ConfigError(f"no online DQN config for task {task!r}: expected one of {', '.join(TASK_CONFIGS)}")
   fields = {f.name for f in dataclasses.fields(OnlineDQNConfig)}
   unknown = sorted(set(overrides) - fields)
   if unknown:
-    raise ConfigError(
-      f"unknown OnlineDQNConfig field(s) {unknown}: expected some of {sorted(fields)}"
-    )
+    raise ConfigError(f"unknown OnlineDQNConfig field(s) {unknown}: expected some of {sorted(fields)}")
   return dataclasses.replace(TASK_CONFIGS[task], **overrides).validate()
 
 
@@ -185,9 +179,7 @@ class LearnerState(NamedTuple):
 class OnlineDQN:
   """Epsilon-greedy DQN actor and learner: observe_first(obs), then act(obs) / observe(...)."""
 
-  def __init__(
-    self, obs_shape: tuple[int, ...], num_actions: int, config: OnlineDQNConfig, seed: int
-  ):
+  def __init__(self, obs_shape: tuple[int, ...], num_actions: int, config: OnlineDQNConfig, seed: int):
     import haiku as hk
     import jax
     import jax.numpy as jnp
@@ -203,13 +195,9 @@ class OnlineDQN:
 
     net = hk.without_apply_rng(hk.transform(q_fn))
     optimizer = optax.adam(config.learning_rate, eps=config.adam_eps)
-    params = net.init(
-      jax.random.PRNGKey(int(seed)), jnp.zeros((1,) + tuple(obs_shape), jnp.float32)
-    )
+    params = net.init(jax.random.PRNGKey(int(seed)), jnp.zeros((1,) + tuple(obs_shape), jnp.float32))
     target_params = jax.tree.map(jnp.copy, params)  # separate buffers: the update donates its state
-    self._state = LearnerState(
-      params, target_params, optimizer.init(params), jnp.zeros((), jnp.int32)
-    )
+    self._state = LearnerState(params, target_params, optimizer.init(params), jnp.zeros((), jnp.int32))
 
     def loss_fn(params, target_params, batch):
       q_tm1 = net.apply(params, batch["observation"])
@@ -228,9 +216,7 @@ class OnlineDQN:
       return jnp.mean(loss), jnp.mean(q_a)
 
     def one_update(state: LearnerState, batch):
-      (loss, q_mean), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-        state.params, state.target_params, batch
-      )
+      (loss, q_mean), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, state.target_params, batch)
       updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
       params = optax.apply_updates(state.params, updates)
       num_updates = state.num_updates + 1
@@ -282,9 +268,7 @@ class OnlineDQN:
     self._pending.clear()
     self._last_obs = observation
 
-  def observe(
-    self, action: int, reward: float, discount: float, next_observation: np.ndarray, last: bool
-  ) -> None:
+  def observe(self, action: int, reward: float, discount: float, next_observation: np.ndarray, last: bool) -> None:
     """Records (s, a, r, d, s'), emits n-step transitions to the replay and learns when due."""
     c = self.config
     self._pending.append((self._last_obs, int(action), float(reward), float(discount)))

@@ -78,9 +78,13 @@ class Episodes:
     return f"{self.source}: episode {int(self.episode_ids[e])} ({int(self.lengths[e])} steps)"
 
   @classmethod
-  def concatenate(cls, source: str, episodes: Sequence[Mapping[str, Any]],
-                  episode_ids: Sequence[int] | None = None, metadata: Mapping[str, Any] | None = None,
-                  ) -> "Episodes":
+  def concatenate(
+    cls,
+    source: str,
+    episodes: Sequence[Mapping[str, Any]],
+    episode_ids: Sequence[int] | None = None,
+    metadata: Mapping[str, Any] | None = None,
+  ) -> "Episodes":
     """Concatenates episode dicts ({'steps': {field: [L, ...]}, <episode field>: scalar})."""
     if not episodes:
       raise DatasetError(f"{source}: has no episodes (expected at least one); check the split or fraction")
@@ -91,8 +95,9 @@ class Episodes:
     steps = {k: _concatenate_steps([ep["steps"][k] for ep in episodes]) for k in keys}
     ep_keys = [k for k in episodes[0] if k != "steps"]
     fields = {k: np.asarray([ep[k] for ep in episodes]) for k in ep_keys}
-    return cls(source, steps, offsets, fields, None if episode_ids is None else np.asarray(episode_ids),
-               dict(metadata or {}))
+    return cls(
+      source, steps, offsets, fields, None if episode_ids is None else np.asarray(episode_ids), dict(metadata or {})
+    )
 
 
 def _concatenate_steps(values: Sequence[Any]) -> Any:
@@ -138,23 +143,28 @@ def _find_info_dir(path: Path) -> Path:
     return path
   # hidden folders are skipped: write_rlds writes into `.<name>.tmp-<nonce>` and renames it when complete,
   # so a writer killed mid-way leaves a hidden folder that is never taken for a dataset
-  found = sorted(p.parent for p in path.glob("**/dataset_info.json")
-                 if len(p.relative_to(path).parts) <= 4
-                 and not any(part.startswith(".") for part in p.relative_to(path).parts[:-1]))
+  found = sorted(
+    p.parent
+    for p in path.glob("**/dataset_info.json")
+    if len(p.relative_to(path).parts) <= 4 and not any(part.startswith(".") for part in p.relative_to(path).parts[:-1])
+  )
   if len(found) == 1:
     return found[0]
   if not found:
     raise DatasetError(
-        f"{path}: is not a TFDS dataset directory: expected a dataset_info.json in it (or in one folder "
-        f"below), found none. Fix: pass the directory write_rlds wrote, or a TFDS name with data_dir=")
+      f"{path}: is not a TFDS dataset directory: expected a dataset_info.json in it (or in one folder "
+      f"below), found none. Fix: pass the directory write_rlds wrote, or a TFDS name with data_dir="
+    )
   listing = ", ".join(str(p) for p in found[:5])
   more = ", ..." if len(found) > 5 else ""
-  raise DatasetError(f"{path}: holds {len(found)} TFDS datasets ({listing}{more});"
-                     f" expected one. Fix: pass one of those directories")
+  raise DatasetError(
+    f"{path}: holds {len(found)} TFDS datasets ({listing}{more}); expected one. Fix: pass one of those directories"
+  )
 
 
-def open_source(source: str | os.PathLike, *, data_dir: str | os.PathLike | None = None,
-                split: str | None = "train") -> OpenedSource:
+def open_source(
+  source: str | os.PathLike, *, data_dir: str | os.PathLike | None = None, split: str | None = "train"
+) -> OpenedSource:
   """Resolves a TFDS directory or a registered TFDS name to a builder, with clear errors.
 
   split=None opens 'train' if the dataset has it, else its first split in sorted order.
@@ -170,48 +180,59 @@ def open_source(source: str | os.PathLike, *, data_dir: str | os.PathLike | None
     try:
       builder = tfds.builder_from_directory(text)
     except Exception as e:  # noqa: BLE001 - any tfds/gfile failure becomes one clear error
-      raise DatasetError(f"{text}: cannot open it as a TFDS directory ({_first_line(e)}). "
-                         f"Fix: check the path and access") from None
+      raise DatasetError(
+        f"{text}: cannot open it as a TFDS directory ({_first_line(e)}). Fix: check the path and access"
+      ) from None
   elif path.exists():
     info_dir = _find_info_dir(path)
     name = str(path)
     try:
       builder = tfds.builder_from_directory(str(info_dir))
     except Exception as e:  # noqa: BLE001
-      raise DatasetError(f"{path}: {info_dir / 'dataset_info.json'} (or features.json beside it) cannot be "
-                         f"read by tfds ({_first_line(e)}). Fix: fetch the dataset's metadata files again "
-                         f"(or rewrite the dataset), then run `rbve dataset verify {path}`") from e
+      raise DatasetError(
+        f"{path}: {info_dir / 'dataset_info.json'} (or features.json beside it) cannot be "
+        f"read by tfds ({_first_line(e)}). Fix: fetch the dataset's metadata files again "
+        f"(or rewrite the dataset), then run `rbve dataset verify {path}`"
+      ) from e
 
     metadata = read_metadata(info_dir)
   elif _looks_like_path(text) or not isinstance(source, str):  # a Path object is always a path
-    raise DatasetError(f"{text}: path does not exist (expected a TFDS directory written by write_rlds). "
-                       f"Fix: check the path, or generate the dataset first")
+    raise DatasetError(
+      f"{text}: path does not exist (expected a TFDS directory written by write_rlds). "
+      f"Fix: check the path, or generate the dataset first"
+    )
   else:
     name = f"TFDS dataset {text!r}" + (f" (data_dir={os.fspath(data_dir)})" if data_dir else "")
     try:
       builder = tfds.builder(text, data_dir=None if data_dir is None else os.fspath(data_dir))
     except DatasetNotFoundError:
       raise DatasetError(
-          f"{text!r}: no such directory and no registered TFDS dataset of that name"
-          f"{f' in data_dir={os.fspath(data_dir)}' if data_dir else ''}. Expected a TFDS directory or a "
-          f"name like 'rlu_atari/Pong_run_1'. Fix: check the spelling, the path, or pass data_dir=") from None
+        f"{text!r}: no such directory and no registered TFDS dataset of that name"
+        f"{f' in data_dir={os.fspath(data_dir)}' if data_dir else ''}. Expected a TFDS directory or a "
+        f"name like 'rlu_atari/Pong_run_1'. Fix: check the spelling, the path, or pass data_dir="
+      ) from None
     except Exception as e:  # noqa: BLE001 - e.g. an unknown config of a known dataset
-      raise DatasetError(f"{name}: tfds cannot make a builder for it ({_first_line(e)}). "
-                         f"Fix: check the name/config (e.g. 'rlu_atari/Pong_run_1')") from None
+      raise DatasetError(
+        f"{name}: tfds cannot make a builder for it ({_first_line(e)}). "
+        f"Fix: check the name/config (e.g. 'rlu_atari/Pong_run_1')"
+      ) from None
     if builder.data_dir and Path(builder.data_dir).exists():
-
       metadata = read_metadata(builder.data_dir)
   if "steps" not in builder.info.features:
-    raise DatasetError(f"{name}: has no 'steps' feature, so it is not an RLDS dataset; found features "
-                       f"{sorted(builder.info.features.keys())}. Fix: {_FIX_WRITE}")
+    raise DatasetError(
+      f"{name}: has no 'steps' feature, so it is not an RLDS dataset; found features "
+      f"{sorted(builder.info.features.keys())}. Fix: {_FIX_WRITE}"
+    )
   if split is None:
     names = sorted(builder.info.splits.keys())
     split = "train" if "train" in names or not names else names[0]
   if split not in builder.info.splits and split.split("[")[0] not in builder.info.splits:
     if not builder.info.splits and not _is_prepared(builder):
       raise DatasetError(_not_prepared(name, data_dir))
-    raise DatasetError(f"{name}: has no split {split!r}; found splits {sorted(builder.info.splits.keys())}. "
-                       f"Fix: pass split= one of those")
+    raise DatasetError(
+      f"{name}: has no split {split!r}; found splits {sorted(builder.info.splits.keys())}. "
+      f"Fix: pass split= one of those"
+    )
   return OpenedSource(builder, name, metadata, split)
 
 
@@ -224,9 +245,11 @@ def _is_prepared(builder) -> bool:
 
 def _not_prepared(name: str, data_dir) -> str:
   where = os.fspath(data_dir) if data_dir else None
-  return (f"{name}: is registered but its files are not in data_dir={where} "
-          f"(expected prepared TFDS files there). Fix: pass data_dir= where they are (for RL Unplugged "
-          f"'gs://rl_unplugged/tensorflow_datasets') or run tfds.builder(name).download_and_prepare()")
+  return (
+    f"{name}: is registered but its files are not in data_dir={where} "
+    f"(expected prepared TFDS files there). Fix: pass data_dir= where they are (for RL Unplugged "
+    f"'gs://rl_unplugged/tensorflow_datasets') or run tfds.builder(name).download_and_prepare()"
+  )
 
 
 # ---------------------------------------------------------------------------------------------- checks
@@ -245,9 +268,10 @@ def check_features(opened: OpenedSource, required: Sequence[str] = REQUIRED_STEP
   for field in required:
     if field not in steps.keys():
       raise DatasetError(
-          f"{opened.name}: step field {field!r} is missing: expected the RLDS step fields "
-          f"{list(REQUIRED_STEP_FIELDS)}, found {found}. Fix: {_FIX_WRITE} (pass {field}= or add it "
-          f"to the steps)")
+        f"{opened.name}: step field {field!r} is missing: expected the RLDS step fields "
+        f"{list(REQUIRED_STEP_FIELDS)}, found {found}. Fix: {_FIX_WRITE} (pass {field}= or add it "
+        f"to the steps)"
+      )
   for field in steps.keys():
     feature = steps[field]
     if field not in STANDARD_STEP_FIELDS or (field in ("observation", "action") and field not in required):
@@ -258,40 +282,50 @@ def check_features(opened: OpenedSource, required: Sequence[str] = REQUIRED_STEP
           if not hasattr(feature[key], "keys"):  # nested dicts are checked as data, when flattened
             _check_observation_entry(opened.name, key, *_feature_spec(feature[key]))
         continue
-      raise DatasetError(f"{opened.name}: step field {field!r} is a dict of features "
-                         f"{sorted(feature.keys())}; "
-                         f"expected one tensor. Fix: store a single array (flatten the dict)")
+      raise DatasetError(
+        f"{opened.name}: step field {field!r} is a dict of features "
+        f"{sorted(feature.keys())}; "
+        f"expected one tensor. Fix: store a single array (flatten the dict)"
+      )
     shape, dtype = _feature_spec(feature)
     _check_spec(opened.name, field, shape, dtype)
 
 
 def _check_observation_entry(name: str, key: str, shape: tuple, dtype: np.dtype | None) -> None:
   if isinstance(shape, dict) or isinstance(dtype, dict) or (dtype is not None and dtype.kind not in "biuf"):
-    raise DatasetError(f"{name}: observation entry {key!r} is not a numeric tensor (shape {shape}, dtype "
-                       f"{dtype}); expected numbers. Fix: store numeric observation entries")
+    raise DatasetError(
+      f"{name}: observation entry {key!r} is not a numeric tensor (shape {shape}, dtype "
+      f"{dtype}); expected numbers. Fix: store numeric observation entries"
+    )
 
 
-def _check_spec(name: str, field: str, shape: tuple, dtype: np.dtype | None,
-                where: str = "step field") -> None:
+def _check_spec(name: str, field: str, shape: tuple, dtype: np.dtype | None, where: str = "step field") -> None:
   """Raises if one step field's per-step shape or dtype does not fit the RLDS transforms."""
   if dtype is None:
     return
   kind = dtype.kind
   if field == "observation":
     if len(shape) < 1:
-      raise DatasetError(f"{name}: {where} 'observation' has rank 0 (shape {shape}); expected rank >= 1 "
-                         f"(a vector or an image, frames are stacked on the last axis). Fix: store "
-                         f"observations as arrays of shape (1,) or more")
+      raise DatasetError(
+        f"{name}: {where} 'observation' has rank 0 (shape {shape}); expected rank >= 1 "
+        f"(a vector or an image, frames are stacked on the last axis). Fix: store "
+        f"observations as arrays of shape (1,) or more"
+      )
     if kind not in "biuf":
-      raise DatasetError(f"{name}: {where} 'observation' has dtype {dtype}; expected a numeric dtype. "
-                         f"Fix: store numeric observations")
+      raise DatasetError(
+        f"{name}: {where} 'observation' has dtype {dtype}; expected a numeric dtype. Fix: store numeric observations"
+      )
     return
   if len(shape) != 0:
-    raise DatasetError(f"{name}: {where} {field!r} has per-step shape {shape}; expected a scalar per step. "
-                       f"Fix: store one {field} value per step")
+    raise DatasetError(
+      f"{name}: {where} {field!r} has per-step shape {shape}; expected a scalar per step. "
+      f"Fix: store one {field} value per step"
+    )
   if field == "action" and kind not in "iu":
-    raise DatasetError(f"{name}: {where} 'action' has dtype {dtype}; expected an integer (discrete actions "
-                       f"index the Q-values). Fix: store actions as int64 (write_rlds(..., action=np.int64))")
+    raise DatasetError(
+      f"{name}: {where} 'action' has dtype {dtype}; expected an integer (discrete actions "
+      f"index the Q-values). Fix: store actions as int64 (write_rlds(..., action=np.int64))"
+    )
   if field in ("reward", "discount") and kind not in "biuf":
     raise DatasetError(f"{name}: {where} {field!r} has dtype {dtype}; expected a float. Fix: store float32")
   if field in ("is_first", "is_last", "is_terminal") and kind != "b":
@@ -303,8 +337,7 @@ def validate_episodes(episodes: Episodes, required: Sequence[str] = REQUIRED_STE
   src = episodes.source
   for field in required:
     if field not in episodes.steps:
-      raise DatasetError(f"{src}: step field {field!r} is missing; found {sorted(episodes.steps)}. "
-                         f"Fix: {_FIX_WRITE}")
+      raise DatasetError(f"{src}: step field {field!r} is missing; found {sorted(episodes.steps)}. Fix: {_FIX_WRITE}")
   for field in STANDARD_STEP_FIELDS:
     if field in episodes.steps:
       arr = episodes.steps[field]
@@ -317,28 +350,34 @@ def validate_episodes(episodes: Episodes, required: Sequence[str] = REQUIRED_STE
   lengths = episodes.lengths
   empty = np.flatnonzero(lengths == 0)
   if empty.size:
-    raise DatasetError(f"{episodes.describe(empty[0])}: the episode is empty; expected at least one step "
-                       f"(the final observation, is_last=True){_more(empty)}. Fix: drop empty episodes "
-                       f"before writing")
+    raise DatasetError(
+      f"{episodes.describe(empty[0])}: the episode is empty; expected at least one step "
+      f"(the final observation, is_last=True){_more(empty)}. Fix: drop empty episodes "
+      f"before writing"
+    )
   starts, last = episodes.offsets[:-1], episodes.offsets[1:] - 1
   is_last = episodes.steps["is_last"].astype(bool)
   last_count = np.add.reduceat(is_last.astype(np.int64), starts)
   bad = np.flatnonzero(~is_last[last] | (last_count != 1))
   if bad.size:
     e = bad[0]
-    where = np.flatnonzero(is_last[starts[e]:last[e] + 1]).tolist()
+    where = np.flatnonzero(is_last[starts[e] : last[e] + 1]).tolist()
     found = "no step with is_last=True" if not where else f"is_last=True at steps {where}"
-    raise DatasetError(f"{episodes.describe(e)}: expected exactly one is_last=True, on its final step "
-                       f"{int(lengths[e]) - 1}; found {found}{_more(bad)}. Fix: end every episode with one "
-                       f"final step (the last observation) marked is_last")
+    raise DatasetError(
+      f"{episodes.describe(e)}: expected exactly one is_last=True, on its final step "
+      f"{int(lengths[e]) - 1}; found {found}{_more(bad)}. Fix: end every episode with one "
+      f"final step (the last observation) marked is_last"
+    )
   if "is_terminal" in episodes.steps:
     early = episodes.steps["is_terminal"].astype(bool) & ~is_last
     if early.any():
       i = int(np.flatnonzero(early)[0])
       e = int(np.searchsorted(episodes.offsets, i, side="right") - 1)
-      raise DatasetError(f"{episodes.describe(e)}: is_terminal=True at step {i - starts[e]}, which is not "
-                         f"its final step; expected is_terminal only on the is_last step. Fix: split the "
-                         f"episode there")
+      raise DatasetError(
+        f"{episodes.describe(e)}: is_terminal=True at step {i - starts[e]}, which is not "
+        f"its final step; expected is_terminal only on the is_last step. Fix: split the "
+        f"episode there"
+      )
   mid = np.ones(len(is_last), bool)
   mid[last] = False  # the final step's action/reward/discount are padding
   _check_observations(episodes, starts)
@@ -355,8 +394,10 @@ def validate_episodes(episodes: Episodes, required: Sequence[str] = REQUIRED_STE
       i = int(idx[0])
       e = int(np.searchsorted(episodes.offsets, i, side="right") - 1)
       expected = "a finite value" if lo is None else f"a value in [{lo}, {hi}]"
-      raise DatasetError(f"{episodes.describe(e)}: {field} at step {i - starts[e]} is {values[i]}; expected "
-                         f"{expected} ({idx.size} bad step(s) in all). Fix: clean or drop those episodes")
+      raise DatasetError(
+        f"{episodes.describe(e)}: {field} at step {i - starts[e]} is {values[i]}; expected "
+        f"{expected} ({idx.size} bad step(s) in all). Fix: clean or drop those episodes"
+      )
 
 
 def _check_observations(episodes: Episodes, starts: np.ndarray) -> None:
@@ -368,9 +409,11 @@ def _check_observations(episodes: Episodes, starts: np.ndarray) -> None:
   if bad.any():
     i = int(np.flatnonzero(bad)[0])
     e = int(np.searchsorted(episodes.offsets, i, side="right") - 1)
-    raise DatasetError(f"{episodes.describe(e)}: observation at step {i - starts[e]} holds "
-                       f"{'NaN' if np.isnan(obs[i]).any() else 'inf'}; expected finite values "
-                       f"({int(bad.sum())} bad step(s) in all). Fix: clean or drop those episodes")
+    raise DatasetError(
+      f"{episodes.describe(e)}: observation at step {i - starts[e]} holds "
+      f"{'NaN' if np.isnan(obs[i]).any() else 'inf'}; expected finite values "
+      f"({int(bad.sum())} bad step(s) in all). Fix: clean or drop those episodes"
+    )
 
 
 def _check_actions(episodes: Episodes, mid: np.ndarray, starts: np.ndarray) -> None:
@@ -387,9 +430,11 @@ def _check_actions(episodes: Episodes, mid: np.ndarray, starts: np.ndarray) -> N
     i = int(np.flatnonzero(bad)[0])
     e = int(np.searchsorted(episodes.offsets, i, side="right") - 1)
     allowed = f"0..{int(n) - 1} (num_actions={int(n)} in the dataset's metadata)" if n is not None else ">= 0"
-    raise DatasetError(f"{episodes.describe(e)}: action at step {i - starts[e]} is {int(action[i])}; "
-                       f"expected an action in {allowed} ({int(bad.sum())} bad step(s) in all). Fix: "
-                       f"clean or drop those episodes, or correct num_actions in the metadata")
+    raise DatasetError(
+      f"{episodes.describe(e)}: action at step {i - starts[e]} is {int(action[i])}; "
+      f"expected an action in {allowed} ({int(bad.sum())} bad step(s) in all). Fix: "
+      f"clean or drop those episodes, or correct num_actions in the metadata"
+    )
 
 
 def _more(bad: np.ndarray) -> str:
@@ -448,8 +493,10 @@ def probe_shard(shard: Shard) -> tuple[int, str | None]:
   except (tf.errors.OpError, OSError) as e:
     return count, f"{_tf_reason(e)} ({_first_line(e).rstrip('.')})"
   if count != shard.num_records:
-    return count, (f"it holds {count} record(s), dataset_info.json says {shard.num_records} "
-                   f"(the file is truncated or from another copy of the dataset)")
+    return count, (
+      f"it holds {count} record(s), dataset_info.json says {shard.num_records} "
+      f"(the file is truncated or from another copy of the dataset)"
+    )
   return count, None
 
 
@@ -457,10 +504,14 @@ def _tf_reason(e: Exception) -> str:
   name = type(e).__name__
   if name == "DataLossError" and "truncated" in str(e):
     return "the file is truncated (its last record is cut short)"
-  return {"DataLossError": "a record is corrupt", "PermissionDeniedError": "permission denied",
-          "NotFoundError": "the file is missing", "OutOfRangeError": "the file ends early (truncated)",
-          "UnavailableError": "the storage became unavailable",
-          "DeadlineExceededError": "a read timed out"}.get(name, "reading failed")
+  return {
+    "DataLossError": "a record is corrupt",
+    "PermissionDeniedError": "permission denied",
+    "NotFoundError": "the file is missing",
+    "OutOfRangeError": "the file ends early (truncated)",
+    "UnavailableError": "the storage became unavailable",
+    "DeadlineExceededError": "a read timed out",
+  }.get(name, "reading failed")
 
 
 def dataset_path(opened: OpenedSource) -> str:
@@ -473,8 +524,7 @@ def verify_hint(opened: OpenedSource) -> str:
   return f"run `rbve dataset verify {dataset_path(opened)}`"
 
 
-def read_failure(sources: Sequence[OpenedSource], error: Exception, *, after: int | None = None
-                 ) -> DatasetError:
+def read_failure(sources: Sequence[OpenedSource], error: Exception, *, after: int | None = None) -> DatasetError:
   """The DatasetError for a storage fault met while reading `sources` (one, or the splits of a stream).
 
   The shard is the file the error names; otherwise the shards are read one by one (only on this error
@@ -507,23 +557,29 @@ def read_failure(sources: Sequence[OpenedSource], error: Exception, *, after: in
     if 0 < count < shard.num_records or "corrupt" in problem:
       episode = shard.first_episode + count
       last = shard.first_episode + shard.num_records - 1
-      at = (f"; episode {episode} (record {count} of the shard) is the first that cannot be read"
-            if episode < last else f"; episode {episode} (its last record) cannot be read")
+      at = (
+        f"; episode {episode} (record {count} of the shard) is the first that cannot be read"
+        if episode < last
+        else f"; episode {episode} (its last record) cannot be read"
+      )
     stopped = "" if found in problem else f" Reading stopped with {found}."
     return DatasetError(
-        f"{opened.name}{where}: shard {shard.path} ({shard.episodes()}) is unreadable: {problem}{at}."
-        f"{stopped} Fix: fetch that shard again (or rewrite the dataset), then {verify_hint(opened)}")
+      f"{opened.name}{where}: shard {shard.path} ({shard.episodes()}) is unreadable: {problem}{at}."
+      f"{stopped} Fix: fetch that shard again (or rewrite the dataset), then {verify_hint(opened)}"
+    )
   if named:
     opened = owner[named[0].path]
     return DatasetError(
-        f"{opened.name}: reading shard {named[0].path} ({named[0].episodes()}) failed with {found}; the "
-        f"shard reads back whole now, so the fault was transient (a remote or network read). Fix: retry; "
-        f"if it recurs, fetch that shard again and {verify_hint(opened)}")
+      f"{opened.name}: reading shard {named[0].path} ({named[0].episodes()}) failed with {found}; the "
+      f"shard reads back whole now, so the fault was transient (a remote or network read). Fix: retry; "
+      f"if it recurs, fetch that shard again and {verify_hint(opened)}"
+    )
   opened = sources[0]
   return DatasetError(
-      f"{opened.name}: reading failed with {found}; every shard reads back whole now, so the fault was "
-      f"transient (a remote or network read) or in decoding a record. Fix: retry; if it recurs, "
-      f"{verify_hint(opened)}")
+    f"{opened.name}: reading failed with {found}; every shard reads back whole now, so the fault was "
+    f"transient (a remote or network read) or in decoding a record. Fix: retry; if it recurs, "
+    f"{verify_hint(opened)}"
+  )
 
 
 def _probe_order(shards: list[Shard]) -> list[Shard]:
@@ -560,9 +616,16 @@ def select_episodes(num_episodes: int, fraction: float, seed: int) -> np.ndarray
   return np.sort(np.random.default_rng(seed).permutation(num_episodes)[:n])
 
 
-def episode_dataset(opened: OpenedSource, *, step_fields: Sequence[str] | None = None,
-                    episode_fields: Sequence[str] | None = None, selection: np.ndarray | None = None,
-                    shuffle_files: bool = False, seed: int = 0, parallel: int | None = None):
+def episode_dataset(
+  opened: OpenedSource,
+  *,
+  step_fields: Sequence[str] | None = None,
+  episode_fields: Sequence[str] | None = None,
+  selection: np.ndarray | None = None,
+  shuffle_files: bool = False,
+  seed: int = 0,
+  parallel: int | None = None,
+):
   """tf.data.Dataset of whole episodes: {'steps': {field: [L, ...]}, '_index': int64, <episode fields>}.
 
   The RLDS 'steps' feature is decoded as one sequence (every field at once, [L, ...] tensors, images
@@ -577,13 +640,15 @@ def episode_dataset(opened: OpenedSource, *, step_fields: Sequence[str] | None =
   keep = all_steps if step_fields is None else [f for f in all_steps if f in step_fields]
   keep_ep = [k for k in features.keys() if k != "steps" and (episode_fields is None or k in episode_fields)]
   skipped = {f: _skip_feature(tfds, opened.step_features[f]) for f in all_steps if f not in keep}
-  read_config = tfds.ReadConfig(interleave_cycle_length=1, shuffle_seed=seed if shuffle_files else None,
-                                add_tfds_id=True)
+  read_config = tfds.ReadConfig(
+    interleave_cycle_length=1, shuffle_seed=seed if shuffle_files else None, add_tfds_id=True
+  )
   decoders = {"steps": _whole_steps_decoder(tfds)(skipped)}
   skip_episode = {k: tfds.decode.SkipDecoding() for k in features.keys() if k != "steps" and k not in keep_ep}
   decoders.update(skip_episode)
-  ds = opened.builder.as_dataset(split=opened.split, shuffle_files=shuffle_files, read_config=read_config,
-                                 decoders=decoders)
+  ds = opened.builder.as_dataset(
+    split=opened.split, shuffle_files=shuffle_files, read_config=read_config, decoders=decoders
+  )
   position = _position_in_split(opened)
   ds = ds.map(lambda ep: (position(ep["tfds_id"]), ep))
   if selection is not None:
@@ -614,8 +679,9 @@ def _position_in_split(opened: OpenedSource):
   names = tf.constant([os.path.basename(os.fspath(fi.filename)) for fi in instructions])
   takes = np.array([fi.take for fi in instructions], np.int64)
   # position = (episodes of the instructions before this one) + record - skip
-  bases = tf.constant(np.concatenate([[0], np.cumsum(takes)])[:-1]
-                      - np.array([fi.skip for fi in instructions], np.int64))
+  bases = tf.constant(
+    np.concatenate([[0], np.cumsum(takes)])[:-1] - np.array([fi.skip for fi in instructions], np.int64)
+  )
 
   def position(tfds_id):
     shard = tf.strings.regex_replace(tfds_id, "__[0-9]+$", "")
@@ -675,10 +741,18 @@ def iter_episodes(opened: OpenedSource, **kwargs) -> Iterator[tuple[int, dict[st
     yield index, ep
 
 
-def read_episodes(source: str | os.PathLike, *, data_dir: str | os.PathLike | None = None,
-                  split: str = "train", step_fields: Sequence[str] | None = None,
-                  episode_fields: Sequence[str] | None = None, required: Sequence[str] = REQUIRED_STEP_FIELDS,
-                  fraction: float = 1.0, seed: int = 0, validate: bool = True) -> Episodes:
+def read_episodes(
+  source: str | os.PathLike,
+  *,
+  data_dir: str | os.PathLike | None = None,
+  split: str = "train",
+  step_fields: Sequence[str] | None = None,
+  episode_fields: Sequence[str] | None = None,
+  required: Sequence[str] = REQUIRED_STEP_FIELDS,
+  fraction: float = 1.0,
+  seed: int = 0,
+  validate: bool = True,
+) -> Episodes:
   """Reads (a seeded fraction of) the episodes of an RLDS source into one `Episodes`.
 
   Args:
@@ -694,8 +768,7 @@ def read_episodes(source: str | os.PathLike, *, data_dir: str | os.PathLike | No
     step_fields = list(dict.fromkeys(list(step_fields) + list(required)))
   selection = select_episodes(opened.num_episodes, fraction, seed)
   ids, eps = [], []
-  for index, ep in iter_episodes(opened, step_fields=step_fields, episode_fields=episode_fields,
-                                 selection=selection):
+  for index, ep in iter_episodes(opened, step_fields=step_fields, episode_fields=episode_fields, selection=selection):
     ids.append(index)
     eps.append(ep)
   episodes = Episodes.concatenate(opened.name, eps, ids, opened.metadata)

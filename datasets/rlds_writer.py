@@ -50,19 +50,19 @@ def feature_of(spec: Any):
 
 
 def write_rlds(
-    path: str | os.PathLike,
-    episodes: Iterable[Mapping[str, Any]],
-    *,
-    observation: Any,
-    action: Any = np.int64,
-    reward: Any = np.float32,
-    discount: Any = np.float32,
-    step_metadata: Mapping[str, Any] | None = None,
-    episode_metadata: Mapping[str, Any] | None = None,
-    metadata: Mapping[str, Any] | None = None,
-    name: str = "rbve_dataset",
-    max_examples_per_shard: int = 5000,
-    overwrite: bool = False,
+  path: str | os.PathLike,
+  episodes: Iterable[Mapping[str, Any]],
+  *,
+  observation: Any,
+  action: Any = np.int64,
+  reward: Any = np.float32,
+  discount: Any = np.float32,
+  step_metadata: Mapping[str, Any] | None = None,
+  episode_metadata: Mapping[str, Any] | None = None,
+  metadata: Mapping[str, Any] | None = None,
+  name: str = "rbve_dataset",
+  max_examples_per_shard: int = 5000,
+  overwrite: bool = False,
 ) -> Path:
   """Writes `episodes` as an RLDS dataset (split 'train') readable by `tfds.builder_from_directory`.
 
@@ -89,19 +89,19 @@ def write_rlds(
   tmp_root = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
   version = "1.0.0"
   config = rlds_base.DatasetConfig(
-      name="default",
-      observation_info=feature_of(observation),
-      action_info=feature_of(action),
-      reward_info=feature_of(reward),
-      discount_info=feature_of(discount),
-      step_metadata_info={k: feature_of(v) for k, v in (step_metadata or {}).items()},
-      episode_metadata_info={k: feature_of(v) for k, v in (episode_metadata or {}).items()},
+    name="default",
+    observation_info=feature_of(observation),
+    action_info=feature_of(action),
+    reward_info=feature_of(reward),
+    discount_info=feature_of(discount),
+    step_metadata_info={k: feature_of(v) for k, v in (step_metadata or {}).items()},
+    episode_metadata_info={k: feature_of(v) for k, v in (episode_metadata or {}).items()},
   )
   identity = tfds.core.DatasetIdentity(
-      name=name,
-      version=tfds.core.Version(version),
-      data_dir=str(tmp_root),
-      module_name="rbve.datasets.rlds_writer",
+    name=name,
+    version=tfds.core.Version(version),
+    data_dir=str(tmp_root),
+    module_name="rbve.datasets.rlds_writer",
   )
   info = rlds_base.build_info(config, identity)
   info.set_file_format("tfrecord")
@@ -133,14 +133,14 @@ def write_rlds(
 
 
 def episode_from_steps(
-    observations: Sequence[Any],
-    actions: Sequence[int],
-    rewards: Sequence[float],
-    discounts: Sequence[float],
-    *,
-    observation_dtype: Any = np.float32,
-    step_extras: Mapping[str, Sequence[int]] | None = None,
-    **episode_fields: Any,
+  observations: Sequence[Any],
+  actions: Sequence[int],
+  rewards: Sequence[float],
+  discounts: Sequence[float],
+  *,
+  observation_dtype: Any = np.float32,
+  step_extras: Mapping[str, Sequence[int]] | None = None,
+  **episode_fields: Any,
 ) -> dict[str, Any]:
   """One RLDS episode dict from a played episode: T+1 observations, T actions/rewards/discounts.
 
@@ -150,18 +150,20 @@ def episode_from_steps(
   """
   t = len(actions)
   if len(observations) != t + 1 or len(rewards) != t or len(discounts) != t:
-    raise ValueError(f"an episode needs T+1 observations and T actions, rewards and discounts; found "
-                     f"{len(observations)}, {t}, {len(rewards)}, {len(discounts)}")
+    raise ValueError(
+      f"an episode needs T+1 observations and T actions, rewards and discounts; found "
+      f"{len(observations)}, {t}, {len(rewards)}, {len(discounts)}"
+    )
   last_discount = float(discounts[-1]) if t else 1.0
   idx = np.arange(t + 1)
   steps = {
-      "observation": np.stack(observations).astype(observation_dtype),
-      "action": np.asarray(list(actions) + [0], np.int64),
-      "reward": np.asarray(list(rewards) + [0.0], np.float32),
-      "discount": np.asarray(list(discounts) + [last_discount], np.float32),
-      "is_first": idx == 0,
-      "is_last": idx == t,
-      "is_terminal": (idx == t) & (last_discount == 0.0),
+    "observation": np.stack(observations).astype(observation_dtype),
+    "action": np.asarray(list(actions) + [0], np.int64),
+    "reward": np.asarray(list(rewards) + [0.0], np.float32),
+    "discount": np.asarray(list(discounts) + [last_discount], np.float32),
+    "is_first": idx == 0,
+    "is_last": idx == t,
+    "is_terminal": (idx == t) & (last_discount == 0.0),
   }
   for name, values in (step_extras or {}).items():
     steps[name] = np.asarray(list(values) + [0], np.int64)
@@ -179,12 +181,16 @@ def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
   try:
     meta = json.loads(f.read_text())
   except (OSError, UnicodeDecodeError, ValueError) as e:
-    raise DatasetError(f"{path}: {f} cannot be read ({type(e).__name__}: {e}); expected the JSON "
-                       f"metadata write_rlds writes. Fix: fetch that file again (or rewrite the "
-                       f"dataset)") from e
+    raise DatasetError(
+      f"{path}: {f} cannot be read ({type(e).__name__}: {e}); expected the JSON "
+      f"metadata write_rlds writes. Fix: fetch that file again (or rewrite the "
+      f"dataset)"
+    ) from e
   if not isinstance(meta, dict):
-    raise DatasetError(f"{path}: {f} holds a JSON {type(meta).__name__}; expected an object. Fix: fetch "
-                       f"that file again (or rewrite the dataset)")
+    raise DatasetError(
+      f"{path}: {f} holds a JSON {type(meta).__name__}; expected an object. Fix: fetch "
+      f"that file again (or rewrite the dataset)"
+    )
   return meta
 
 

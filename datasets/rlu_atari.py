@@ -26,17 +26,21 @@ from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
+from rbve.datasets import transforms
+from rbve.datasets.iterators import StreamPart, stream_parts, stream_spec
+from rbve.datasets.rlds_reader import (
+  Episodes,
+  _find_info_dir,
+  check_features,
+  iter_episodes,
+  open_source,
+  select_episodes,
+  tfds_module,
+  validate_episodes,
+)
+from rbve.datasets.store import TransitionStore
 from rbve.environments import atari_envs
 from rbve.errors import ConfigError, DatasetError
-from rbve.datasets.rlds_reader import open_source
-from rbve.datasets.rlds_reader import _find_info_dir, tfds_module
-from rbve.datasets.rlds_reader import iter_episodes
-from rbve.datasets.rlds_reader import select_episodes
-from rbve.datasets.rlds_reader import Episodes, check_features, validate_episodes
-from rbve.datasets.store import TransitionStore
-from rbve.datasets import transforms
-from rbve.datasets.iterators import StreamPart, stream_parts
-from rbve.datasets.iterators import stream_spec
 
 VARIANTS: tuple[str, ...] = ("rlu_atari", "rlu_atari_checkpoints", "rlu_atari_checkpoints_ordered")
 CHECKPOINT_VARIANTS = VARIANTS[1:]
@@ -95,8 +99,9 @@ class RLUSource(NamedTuple):
   run: int | None
 
 
-def resolve_source(source: str | os.PathLike, *, run: int = 1, variant: str = "rlu_atari",
-                   data_dir: str | os.PathLike | None = None) -> RLUSource:
+def resolve_source(
+  source: str | os.PathLike, *, run: int = 1, variant: str = "rlu_atari", data_dir: str | os.PathLike | None = None
+) -> RLUSource:
   """Resolves a game name ('pong'), a TFDS name ('rlu_atari/Pong_run_1') or a TFDS directory.
 
   A game name with data_dir gives '<variant>/<Game>_run_<run>' read under data_dir. A directory is read
@@ -109,8 +114,10 @@ def resolve_source(source: str | os.PathLike, *, run: int = 1, variant: str = "r
   head, sep, config = text.partition("/")
   if sep:
     if head not in VARIANTS:
-      raise ConfigError(f"{text!r}: expected '<variant>/<Game>_run_<run>' with a variant in "
-                        f"{list(VARIANTS)}, a game name or an existing directory")
+      raise ConfigError(
+        f"{text!r}: expected '<variant>/<Game>_run_<run>' with a variant in "
+        f"{list(VARIANTS)}, a game name or an existing directory"
+      )
     game, run_ = parse_config(config.split(":")[0])
     return RLUSource(text, ddir, head, game, run_)
   _check_variant(variant)
@@ -138,9 +145,11 @@ def _split_names(src: RLUSource) -> list[str]:
   except DatasetError:
     raise
   except Exception as e:  # noqa: BLE001 - any tfds/gfile failure reading the metadata becomes one error
-    raise DatasetError(f"{text}: its dataset_info.json cannot be read ({type(e).__name__}: "
-                       f"{str(e).splitlines()[0] if str(e) else ''}). Fix: fetch the dataset's metadata "
-                       f"files again, then run `rbve dataset verify {text}`") from e
+    raise DatasetError(
+      f"{text}: its dataset_info.json cannot be read ({type(e).__name__}: "
+      f"{str(e).splitlines()[0] if str(e) else ''}). Fix: fetch the dataset's metadata "
+      f"files again, then run `rbve dataset verify {text}`"
+    ) from e
   return sorted(builder.info.splits.keys())
 
 
@@ -168,8 +177,9 @@ def _describe(src: RLUSource):
 # ------------------------------------------------------------------------------------------- selection
 
 
-def select_checkpoints(available: Sequence[int], *, fraction: float = 1.0,
-                       checkpoints: Sequence[int] | None = None, seed: int = 0) -> list[int]:
+def select_checkpoints(
+  available: Sequence[int], *, fraction: float = 1.0, checkpoints: Sequence[int] | None = None, seed: int = 0
+) -> list[int]:
   """Explicit `checkpoints` (checked against `available`), else a seeded uniform round(fraction * C)."""
   available = sorted(int(c) for c in available)
   if checkpoints is not None:
@@ -213,8 +223,10 @@ def _episode_fields(opened, fields: Sequence[str]) -> dict[str, np.ndarray]:
 
   for field in fields:
     if field not in opened.builder.info.features:
-      raise DatasetError(f"{opened.name}: has no episode field {field!r}; expected the RLU schema "
-                         f"(episode_id, episode_return, checkpoint_id). Fix: {_FIELD_FIXES[field]}")
+      raise DatasetError(
+        f"{opened.name}: has no episode field {field!r}; expected the RLU schema "
+        f"(episode_id, episode_return, checkpoint_id). Fix: {_FIELD_FIXES[field]}"
+      )
   out = {field: np.zeros(opened.num_episodes, np.float64) for field in fields}
   for index, ep in iter_episodes(opened, step_fields=("is_last",), episode_fields=tuple(fields)):
     for field in fields:
@@ -222,8 +234,9 @@ def _episode_fields(opened, fields: Sequence[str]) -> dict[str, np.ndarray]:
   return out
 
 
-def return_bin_selection(returns: Sequence[np.ndarray], pools: Sequence[np.ndarray],
-                         which: str) -> tuple[list[np.ndarray], float]:
+def return_bin_selection(
+  returns: Sequence[np.ndarray], pools: Sequence[np.ndarray], which: str
+) -> tuple[list[np.ndarray], float]:
   """The positions of `pools` (per split) whose episode return is below / above the mean return of all
   of them: figure 10's two bins ('below_mean': R < mean, 'above_mean': R > mean; an episode exactly at
   the mean is in neither). Returns (selections, mean)."""
@@ -237,10 +250,19 @@ def return_bin_selection(returns: Sequence[np.ndarray], pools: Sequence[np.ndarr
   return [np.asarray(p)[side(k, mean)] for p, k in zip(pools, kept)], mean
 
 
-def plan(source: str | os.PathLike, *, run: int = 1, variant: str = "rlu_atari",
-         data_dir: str | os.PathLike | None = None, fraction: float = 1.0, subsample: str = "episodes",
-         checkpoints: Sequence[int] | None = None, seed: int = 0, split: str | None = None,
-         return_bin: str | None = None) -> Plan:
+def plan(
+  source: str | os.PathLike,
+  *,
+  run: int = 1,
+  variant: str = "rlu_atari",
+  data_dir: str | os.PathLike | None = None,
+  fraction: float = 1.0,
+  subsample: str = "episodes",
+  checkpoints: Sequence[int] | None = None,
+  seed: int = 0,
+  split: str | None = None,
+  return_bin: str | None = None,
+) -> Plan:
   """Resolves the source and decides which splits and episodes are read: checkpoints, then the
   return bin (cut at the mean return of the episodes the checkpoints keep), then a fraction."""
 
@@ -264,8 +286,10 @@ def plan(source: str | os.PathLike, *, run: int = 1, variant: str = "rlu_atari",
   try:
     sizes = {s: int(infos[s].num_examples) for s in splits}  # also 'train[:10%]'-style slices
   except (KeyError, ValueError):
-    raise DatasetError(f"{first.name}: has no split {split!r}; found splits {sorted(infos.keys())}. "
-                       f"Fix: pass split= one of those, or none") from None
+    raise DatasetError(
+      f"{first.name}: has no split {split!r}; found splits {sorted(infos.keys())}. "
+      f"Fix: pass split= one of those, or none"
+    ) from None
   counts = [sizes[s] for s in splits]
   offsets = tuple(int(x) for x in np.concatenate([[0], np.cumsum(counts)])[:-1])
   chosen: list[int] | None = None
@@ -281,9 +305,9 @@ def plan(source: str | os.PathLike, *, run: int = 1, variant: str = "rlu_atari",
     selections = [None] * len(splits)
   # the episode fields the rest of the selection needs, read in one pass per split
   needed = (["checkpoint_id"] if by_checkpoint and not by_split else []) + (
-      ["episode_return"] if return_bin is not None else [])
-  fields = [_episode_fields(first if first.split == s else _open(src, s), needed) if needed else {}
-            for s in splits]
+    ["episode_return"] if return_bin is not None else []
+  )
+  fields = [_episode_fields(first if first.split == s else _open(src, s), needed) if needed else {} for s in splits]
   if by_checkpoint and not by_split:
     ids = [f["checkpoint_id"].astype(np.int64) for f in fields]
     available = sorted(set(np.concatenate(ids).tolist()))
@@ -292,8 +316,7 @@ def plan(source: str | os.PathLike, *, run: int = 1, variant: str = "rlu_atari",
   mean_return = None
   if return_bin is not None:
     pools = [np.arange(sizes[s]) if sel is None else sel for s, sel in zip(splits, selections)]
-    selections, mean_return = return_bin_selection([f["episode_return"] for f in fields], pools,
-                                                   return_bin)
+    selections, mean_return = return_bin_selection([f["episode_return"] for f in fields], pools, return_bin)
   remaining = 1.0 if subsample == "checkpoints" else fraction
   if subsample == "episodes" and remaining < 1.0:
     # a seeded fraction of the episodes of each split (of those kept by a checkpoint choice)
@@ -304,9 +327,19 @@ def plan(source: str | os.PathLike, *, run: int = 1, variant: str = "rlu_atari",
       new.append(pool if pick is None else pool[pick])
     selections = new
     remaining = 1.0
-  return Plan(src, variant_, game, tuple(splits), tuple(selections), offsets,
-              None if chosen is None else tuple(chosen), remaining,
-              "transitions" if subsample == "transitions" else "episodes", return_bin, mean_return)
+  return Plan(
+    src,
+    variant_,
+    game,
+    tuple(splits),
+    tuple(selections),
+    offsets,
+    None if chosen is None else tuple(chosen),
+    remaining,
+    "transitions" if subsample == "transitions" else "episodes",
+    return_bin,
+    mean_return,
+  )
 
 
 # -------------------------------------------------------------------------------------------- in memory
@@ -325,9 +358,11 @@ def read_rlu_episodes(p: Plan):
       eps.append(ep)
       ids.append(offset + index)
   if not eps:
-    raise DatasetError(f"{name}: the selection (splits {list(p.splits)}, checkpoints {p.checkpoints}) "
-                       f"holds no episodes; expected at least one. Fix: pass a larger fraction or other "
-                       f"checkpoints")
+    raise DatasetError(
+      f"{name}: the selection (splits {list(p.splits)}, checkpoints {p.checkpoints}) "
+      f"holds no episodes; expected at least one. Fix: pass a larger fraction or other "
+      f"checkpoints"
+    )
   episodes = Episodes.concatenate(name, eps, ids, metadata)
   validate_episodes(episodes)
   return episodes
@@ -341,11 +376,22 @@ def _num_actions(p: Plan, metadata: dict) -> int | None:
   return None
 
 
-def load_rlu_atari(source: str | os.PathLike, *, run: int = 1, variant: str = "rlu_atari",
-                   data_dir: str | os.PathLike | None = None, discount: float = 0.99, n_step: int = 1,
-                   frame_stack: int = 4, fraction: float = 1.0, subsample: str = "episodes",
-                   checkpoints: Sequence[int] | None = None, seed: int = 0, split: str | None = None,
-                   return_bin: str | None = None):
+def load_rlu_atari(
+  source: str | os.PathLike,
+  *,
+  run: int = 1,
+  variant: str = "rlu_atari",
+  data_dir: str | os.PathLike | None = None,
+  discount: float = 0.99,
+  n_step: int = 1,
+  frame_stack: int = 4,
+  fraction: float = 1.0,
+  subsample: str = "episodes",
+  checkpoints: Sequence[int] | None = None,
+  seed: int = 0,
+  split: str | None = None,
+  return_bin: str | None = None,
+):
   """An RLU Atari game/run (or directory) as a TransitionStore (uint8 frames stored once).
 
   Args:
@@ -365,31 +411,70 @@ def load_rlu_atari(source: str | os.PathLike, *, run: int = 1, variant: str = "r
     rbve.datasets.TransitionStore; `len(store)` transitions, `ram_bytes_per_transition()` each.
   """
 
-  p = plan(source, run=run, variant=variant, data_dir=data_dir, fraction=fraction, subsample=subsample,
-           checkpoints=checkpoints, seed=seed, split=split, return_bin=return_bin)
+  p = plan(
+    source,
+    run=run,
+    variant=variant,
+    data_dir=data_dir,
+    fraction=fraction,
+    subsample=subsample,
+    checkpoints=checkpoints,
+    seed=seed,
+    split=split,
+    return_bin=return_bin,
+  )
   episodes = read_rlu_episodes(p)
   store = TransitionStore.from_episodes(
-      episodes, discount=discount, n_step=n_step, frame_stack=frame_stack, fraction=p.fraction,
-      subsample=p.subsample, seed=seed, num_actions=_num_actions(p, episodes.metadata))
+    episodes,
+    discount=discount,
+    n_step=n_step,
+    frame_stack=frame_stack,
+    fraction=p.fraction,
+    subsample=p.subsample,
+    seed=seed,
+    num_actions=_num_actions(p, episodes.metadata),
+  )
   if len(store) == 0:
-    raise DatasetError(f"{episodes.source}: the selection has no transitions; expected at least one. "
-                       f"Fix: pass a larger fraction")
-  store.options.update(variant=p.variant, game=p.game, splits=list(p.splits),
-                       checkpoints=None if p.checkpoints is None else list(p.checkpoints),
-                       requested_fraction=fraction, requested_subsample=subsample,
-                       return_bin=p.return_bin, mean_return=p.mean_return)
+    raise DatasetError(
+      f"{episodes.source}: the selection has no transitions; expected at least one. Fix: pass a larger fraction"
+    )
+  store.options.update(
+    variant=p.variant,
+    game=p.game,
+    splits=list(p.splits),
+    checkpoints=None if p.checkpoints is None else list(p.checkpoints),
+    requested_fraction=fraction,
+    requested_subsample=subsample,
+    return_bin=p.return_bin,
+    mean_return=p.mean_return,
+  )
   return store
 
 
 # -------------------------------------------------------------------------------------------- streaming
 
 
-def stream_rlu_atari(source: str | os.PathLike, batch_size: int, *, run: int = 1, variant: str = "rlu_atari",
-                     data_dir: str | os.PathLike | None = None, discount: float = 0.99, n_step: int = 1,
-                     frame_stack: int = 4, fraction: float = 1.0, subsample: str = "episodes",
-                     checkpoints: Sequence[int] | None = None, seed: int = 0, split: str | None = None,
-                     shuffle_buffer: int = 20_000, prefetch: int = 4, repeat: bool = True,
-                     drop_remainder: bool = True, return_bin: str | None = None):
+def stream_rlu_atari(
+  source: str | os.PathLike,
+  batch_size: int,
+  *,
+  run: int = 1,
+  variant: str = "rlu_atari",
+  data_dir: str | os.PathLike | None = None,
+  discount: float = 0.99,
+  n_step: int = 1,
+  frame_stack: int = 4,
+  fraction: float = 1.0,
+  subsample: str = "episodes",
+  checkpoints: Sequence[int] | None = None,
+  seed: int = 0,
+  split: str | None = None,
+  shuffle_buffer: int = 20_000,
+  prefetch: int = 4,
+  repeat: bool = True,
+  drop_remainder: bool = True,
+  return_bin: str | None = None,
+):
   """Batches of Transitions streamed from disk (same structure and dtypes as DeviceStore.sample).
 
   Same selection as `load_rlu_atari`; several checkpoint splits are read as one seeded mixture of their
@@ -403,22 +488,54 @@ def stream_rlu_atari(source: str | os.PathLike, batch_size: int, *, run: int = 1
   transforms.check_options(discount, n_step, frame_stack, fraction, "episodes")
   if batch_size < 1:
     raise ConfigError(f"batch_size={batch_size}: expected >= 1")
-  p = plan(source, run=run, variant=variant, data_dir=data_dir, fraction=fraction, subsample=subsample,
-           checkpoints=checkpoints, seed=seed, split=split, return_bin=return_bin)
-  parts = [StreamPart(_open(p.source, s), selection, offset)
-           for s, selection, offset in zip(p.splits, p.selections, p.id_offsets)]
+  p = plan(
+    source,
+    run=run,
+    variant=variant,
+    data_dir=data_dir,
+    fraction=fraction,
+    subsample=subsample,
+    checkpoints=checkpoints,
+    seed=seed,
+    split=split,
+    return_bin=return_bin,
+  )
+  parts = [
+    StreamPart(_open(p.source, s), selection, offset)
+    for s, selection, offset in zip(p.splits, p.selections, p.id_offsets)
+  ]
   if all(part.selection is not None and not len(part.selection) for part in parts):
-    raise DatasetError(f"{parts[0].opened.name}: the selection (splits {list(p.splits)}, checkpoints "
-                       f"{p.checkpoints}) holds no episodes; expected at least one. Fix: pass a larger "
-                       f"fraction or other checkpoints")
-  return stream_parts(parts, batch_size, shuffle_buffer=shuffle_buffer, prefetch=prefetch, seed=seed,
-                      repeat=repeat, drop_remainder=drop_remainder, discount=discount, n_step=n_step,
-                      frame_stack=frame_stack, fraction=p.fraction, subsample=p.subsample)
+    raise DatasetError(
+      f"{parts[0].opened.name}: the selection (splits {list(p.splits)}, checkpoints "
+      f"{p.checkpoints}) holds no episodes; expected at least one. Fix: pass a larger "
+      f"fraction or other checkpoints"
+    )
+  return stream_parts(
+    parts,
+    batch_size,
+    shuffle_buffer=shuffle_buffer,
+    prefetch=prefetch,
+    seed=seed,
+    repeat=repeat,
+    drop_remainder=drop_remainder,
+    discount=discount,
+    n_step=n_step,
+    frame_stack=frame_stack,
+    fraction=p.fraction,
+    subsample=p.subsample,
+  )
 
 
-def observation_spec(source: str | os.PathLike, *, run: int = 1, variant: str = "rlu_atari",
-                     data_dir: str | os.PathLike | None = None, split: str | None = None,
-                     frame_stack: int = 4, **unused: Any):
+def observation_spec(
+  source: str | os.PathLike,
+  *,
+  run: int = 1,
+  variant: str = "rlu_atari",
+  data_dir: str | os.PathLike | None = None,
+  split: str | None = None,
+  frame_stack: int = 4,
+  **unused: Any,
+):
   """The observation spec of `stream_rlu_atari` with these arguments, from the dataset's features
   alone (no episode is read; the selection arguments in `unused` do not change it)."""
 
@@ -427,8 +544,13 @@ def observation_spec(source: str | os.PathLike, *, run: int = 1, variant: str = 
   return stream_spec(first if split is None else _open(src, split), frame_stack)
 
 
-def ram_bytes_per_transition(frame_stack: int = 4, *, mean_episode_length: float = math.inf,
-                             frame_shape: tuple[int, ...] = FRAME_SHAPE, loading: bool = False) -> float:
+def ram_bytes_per_transition(
+  frame_stack: int = 4,
+  *,
+  mean_episode_length: float = math.inf,
+  frame_shape: tuple[int, ...] = FRAME_SHAPE,
+  loading: bool = False,
+) -> float:
   """Host RAM per transition of the in-memory path (`load_rlu_atari` -> TransitionStore).
 
     frames          prod(frame_shape) uint8 bytes per step; (L + 1) / L steps per transition (the final

@@ -39,14 +39,22 @@ import numpy as np
 
 from rbve.datasets import transforms
 from rbve.datasets.iterators import ShuffleBufferIterator
-from rbve.datasets.rlds_reader import (Episodes, check_features, episode_dataset, iter_episodes, open_source,
-                                       select_episodes, tf_module, validate_episodes)
+from rbve.datasets.rlds_reader import (
+  Episodes,
+  check_features,
+  episode_dataset,
+  iter_episodes,
+  open_source,
+  select_episodes,
+  tf_module,
+  tfds_module,
+  validate_episodes,
+)
 from rbve.datasets.store import ObservationSpec, TransitionStore, stacked_shape
 from rbve.environments.control_envs import RLU_CONFIGS
 from rbve.environments.observation_keys import flatten_observation
 from rbve.errors import ConfigError, DatasetError, RbveError
 from rbve.types import Transitions, transition_dtypes
-from rbve.datasets.rlds_reader import tfds_module
 
 TFDS_NAME = "rlu_control_suite"
 TFDS_VERSION = "1.0.0"
@@ -67,14 +75,20 @@ def rlu_control_features(observation_sizes: Mapping[str, int], action_size: int)
   """
 
   tfds = tfds_module()
-  observation = tfds.features.FeaturesDict({
+  observation = tfds.features.FeaturesDict(
+    {
       k: tfds.features.Tensor(shape=(int(v),), dtype=np.float32, encoding=tfds.features.Encoding.ZLIB)
-      for k, v in observation_sizes.items()})
+      for k, v in observation_sizes.items()
+    }
+  )
   scalar = lambda dtype: tfds.features.Tensor(shape=(), dtype=dtype)  # what TFDS makes of `np.float32`
-  return dict(observation=observation,
-              action=tfds.features.Tensor(shape=(int(action_size),), dtype=np.float32),
-              reward=scalar(np.float32), discount=scalar(np.float32),
-              episode_metadata={"episode_id": scalar(np.int64), "timestamp": scalar(np.int64)})
+  return dict(
+    observation=observation,
+    action=tfds.features.Tensor(shape=(int(action_size),), dtype=np.float32),
+    reward=scalar(np.float32),
+    discount=scalar(np.float32),
+    episode_metadata={"episode_id": scalar(np.int64), "timestamp": scalar(np.int64)},
+  )
 
 
 class Schema(NamedTuple):
@@ -95,8 +109,10 @@ def check_schema(opened) -> Schema:
   steps = opened.step_features
   for field in ("observation", "action"):
     if field not in steps.keys():
-      raise DatasetError(f"{name}: step field {field!r} is missing; found {sorted(steps.keys())}. Expected "
-                         f"the rlu_control_suite schema (docs/control.md)")
+      raise DatasetError(
+        f"{name}: step field {field!r} is missing; found {sorted(steps.keys())}. Expected "
+        f"the rlu_control_suite schema (docs/control.md)"
+      )
   check_features(opened, required=_SCALAR_STEPS)
   observation = steps["observation"]
   if hasattr(observation, "keys"):
@@ -106,22 +122,27 @@ def check_schema(opened) -> Schema:
       shape = tuple(getattr(feature, "shape", ()) or ()) if not hasattr(feature, "keys") else None
       dtype = getattr(feature, "np_dtype", None)
       if shape is None or len(shape) > 1 or np.dtype(dtype).kind not in "biuf":
-        raise DatasetError(f"{name}: observation entry {key!r} has shape {shape} and dtype {dtype}; expected a "
-                           f"float vector (the rlu_control_suite schema). Fix: store one vector per key")
+        raise DatasetError(
+          f"{name}: observation entry {key!r} has shape {shape} and dtype {dtype}; expected a "
+          f"float vector (the rlu_control_suite schema). Fix: store one vector per key"
+        )
       sizes[key] = int(np.prod(shape))
   else:
     shape = tuple(getattr(observation, "shape", ()) or ())
     if len(shape) != 1:
-      raise DatasetError(f"{name}: step field 'observation' has shape {shape}; expected a dict of float "
-                         f"vectors (or one vector)")
+      raise DatasetError(
+        f"{name}: step field 'observation' has shape {shape}; expected a dict of float vectors (or one vector)"
+      )
     sizes = {"observation": int(shape[0])}
   action = steps["action"]
   shape = tuple(getattr(action, "shape", ()) or ())
   dtype = np.dtype(getattr(action, "np_dtype", np.int64))
   if len(shape) != 1 or dtype.kind != "f":
-    raise DatasetError(f"{name}: step field 'action' has shape {shape} and dtype {dtype}; expected a float "
-                       f"vector [action_size] (continuous actions). Fix: for discrete actions use the 'rlds' "
-                       f"loader")
+    raise DatasetError(
+      f"{name}: step field 'action' has shape {shape} and dtype {dtype}; expected a float "
+      f"vector [action_size] (continuous actions). Fix: for discrete actions use the 'rlds' "
+      f"loader"
+    )
   return Schema(tuple(sizes), sizes, int(shape[0]))
 
 
@@ -156,8 +177,9 @@ def _flat_episode(name: str, index: int, ep: dict[str, Any], schema: Schema) -> 
   steps["observation"] = np.asarray(observation, np.float32).reshape(len(steps["reward"]), -1)
   actions = np.asarray(steps.pop("action"))
   if actions.shape[1:] != (schema.action_size,):
-    raise DatasetError(f"{name}: episode {index} has actions of shape {actions.shape[1:]}; expected "
-                       f"({schema.action_size},)")
+    raise DatasetError(
+      f"{name}: episode {index} has actions of shape {actions.shape[1:]}; expected ({schema.action_size},)"
+    )
   ep = {k: v for k, v in ep.items() if k != "steps"}
   ep["steps"] = steps
   return ep, actions
@@ -167,12 +189,12 @@ def _indexed(episodes: Episodes) -> Episodes:
   """`episodes` with each step's action replaced by its position (int64), after validation."""
   steps = dict(episodes.steps)
   steps["action"] = np.arange(len(steps["reward"]), dtype=np.int64)
-  return Episodes(episodes.source, steps, episodes.offsets, episodes.episode_fields, episodes.episode_ids,
-                  episodes.metadata)
+  return Episodes(
+    episodes.source, steps, episodes.offsets, episodes.episode_fields, episodes.episode_ids, episodes.metadata
+  )
 
 
-def read_control_episodes(opened, schema: Schema, selection: np.ndarray | None = None
-                          ) -> tuple[Episodes, np.ndarray]:
+def read_control_episodes(opened, schema: Schema, selection: np.ndarray | None = None) -> tuple[Episodes, np.ndarray]:
   """(Episodes with flat observations and action = step position, the float32 actions [N, A])."""
   eps, ids, actions = [], [], []
   for index, ep in iter_episodes(opened, selection=selection):
@@ -181,8 +203,9 @@ def read_control_episodes(opened, schema: Schema, selection: np.ndarray | None =
     actions.append(act)
     ids.append(index)
   if not eps:
-    raise DatasetError(f"{opened.name}: the selection holds no episodes; expected at least one. Fix: pass a "
-                       f"larger fraction")
+    raise DatasetError(
+      f"{opened.name}: the selection holds no episodes; expected at least one. Fix: pass a larger fraction"
+    )
   episodes = Episodes.concatenate(opened.name, eps, ids, opened.metadata)
   episodes = _indexed(episodes)
   validate_episodes(episodes)
@@ -201,9 +224,18 @@ def _action_bounds(metadata: Mapping[str, Any]) -> tuple[list | None, list | Non
 # -------------------------------------------------------------------------------------------- in memory
 
 
-def load_rlu_control(source: str | os.PathLike, *, data_dir: str | os.PathLike | None = None,
-                     discount: float = 0.99, n_step: int = 1, frame_stack: int = 1, fraction: float = 1.0,
-                     subsample: str = "episodes", seed: int = 0, split: str = "train") -> TransitionStore:
+def load_rlu_control(
+  source: str | os.PathLike,
+  *,
+  data_dir: str | os.PathLike | None = None,
+  discount: float = 0.99,
+  n_step: int = 1,
+  frame_stack: int = 1,
+  fraction: float = 1.0,
+  subsample: str = "episodes",
+  seed: int = 0,
+  split: str = "train",
+) -> TransitionStore:
   """An rlu_control_suite task (or a directory of its schema) as a TransitionStore with float actions.
 
   Args:
@@ -221,28 +253,54 @@ def load_rlu_control(source: str | os.PathLike, *, data_dir: str | os.PathLike |
   schema = check_schema(opened)
   selection = select_episodes(opened.num_episodes, fraction if subsample == "episodes" else 1.0, seed)
   episodes, actions = read_control_episodes(opened, schema, selection)
-  store = TransitionStore.from_episodes(episodes, discount=discount, n_step=n_step, frame_stack=frame_stack,
-                                        fraction=fraction, subsample=subsample, seed=seed, num_actions=0)
+  store = TransitionStore.from_episodes(
+    episodes,
+    discount=discount,
+    n_step=n_step,
+    frame_stack=frame_stack,
+    fraction=fraction,
+    subsample=subsample,
+    seed=seed,
+    num_actions=0,
+  )
   if len(store) == 0:
-    raise DatasetError(f"{opened.name}: the selection has no transitions; expected at least one. Fix: pass "
-                       f"a larger fraction")
+    raise DatasetError(
+      f"{opened.name}: the selection has no transitions; expected at least one. Fix: pass a larger fraction"
+    )
   store = _with_float_actions(store, actions)
   minimum, maximum = _action_bounds(episodes.metadata)
-  store.options.update(observation_keys=list(schema.observation_keys),
-                       observation_sizes=dict(schema.observation_sizes), action_size=schema.action_size,
-                       action_minimum=minimum, action_maximum=maximum)
+  store.options.update(
+    observation_keys=list(schema.observation_keys),
+    observation_sizes=dict(schema.observation_sizes),
+    action_size=schema.action_size,
+    action_minimum=minimum,
+    action_maximum=maximum,
+  )
   return store
 
 
 # -------------------------------------------------------------------------------------------- streaming
 
 
-def stream_rlu_control(source: str | os.PathLike, batch_size: int, *, data_dir: str | os.PathLike | None = None,
-                       discount: float = 0.99, n_step: int = 1, frame_stack: int = 1, fraction: float = 1.0,
-                       subsample: str = "episodes", seed: int = 0, split: str = "train",
-                       shuffle_buffer: int = 10_000, prefetch: int = 4, repeat: bool = True,
-                       drop_remainder: bool = True, shuffle_files: bool | None = None,
-                       episodes_per_chunk: int = 4) -> ShuffleBufferIterator:
+def stream_rlu_control(
+  source: str | os.PathLike,
+  batch_size: int,
+  *,
+  data_dir: str | os.PathLike | None = None,
+  discount: float = 0.99,
+  n_step: int = 1,
+  frame_stack: int = 1,
+  fraction: float = 1.0,
+  subsample: str = "episodes",
+  seed: int = 0,
+  split: str = "train",
+  shuffle_buffer: int = 10_000,
+  prefetch: int = 4,
+  repeat: bool = True,
+  drop_remainder: bool = True,
+  shuffle_files: bool | None = None,
+  episodes_per_chunk: int = 4,
+) -> ShuffleBufferIterator:
   """Batches of Transitions (float actions) streamed from disk; same selection as `load_rlu_control`.
 
   Pipeline: whole episodes (tf.data, the seeded episode subset dropped before decoding) -> observation
@@ -266,8 +324,9 @@ def stream_rlu_control(source: str | os.PathLike, batch_size: int, *, data_dir: 
   keys = list(schema.observation_keys)
   dict_observation = hasattr(opened.step_features["observation"], "keys")
   steps_read = ("observation", "action") + _SCALAR_STEPS
-  options = dict(discount=discount, n_step=n_step, frame_stack=frame_stack, fraction=fraction,
-                 subsample=subsample, seed=seed)
+  options = dict(
+    discount=discount, n_step=n_step, frame_stack=frame_stack, fraction=fraction, subsample=subsample, seed=seed
+  )
   errors: list[RbveError] = []
 
   def flat(ep):
@@ -296,14 +355,22 @@ def stream_rlu_control(source: str | os.PathLike, batch_size: int, *, data_dir: 
   dtypes = transition_dtypes(np.float32)
   for field in ("action", "next_action"):
     dtypes[_FIELDS.index(field)] = np.dtype(np.float32)
-  shapes = {"observation": (None,) + spec.shape, "next_observation": (None,) + spec.shape,
-            "action": (None, schema.action_size), "next_action": (None, schema.action_size)}
+  shapes = {
+    "observation": (None,) + spec.shape,
+    "next_observation": (None,) + spec.shape,
+    "action": (None, schema.action_size),
+    "next_action": (None, schema.action_size),
+  }
 
   def to_transitions(chunk):
     steps = chunk["steps"]
     flat_values = [steps[f].flat_values for f in steps_read]
-    arrays = tf.numpy_function(transform, [chunk["_index"], steps["reward"].row_splits] + flat_values,
-                               [tf.as_dtype(d) for d in dtypes], stateful=False)
+    arrays = tf.numpy_function(
+      transform,
+      [chunk["_index"], steps["reward"].row_splits] + flat_values,
+      [tf.as_dtype(d) for d in dtypes],
+      stateful=False,
+    )
     result = {}
     for field, array in zip(_FIELDS, arrays):
       array.set_shape(shapes.get(field, (None,)))
@@ -311,21 +378,35 @@ def stream_rlu_control(source: str | os.PathLike, batch_size: int, *, data_dir: 
     return result
 
   files_shuffled = repeat if shuffle_files is None else shuffle_files
-  ds = episode_dataset(opened, step_fields=steps_read, episode_fields=(), selection=selection,
-                       shuffle_files=files_shuffled, seed=seed, parallel=2).map(flat)
+  ds = episode_dataset(
+    opened,
+    step_fields=steps_read,
+    episode_fields=(),
+    selection=selection,
+    shuffle_files=files_shuffled,
+    seed=seed,
+    parallel=2,
+  ).map(flat)
   if repeat:
     ds = ds.repeat()
   ds = ds.ragged_batch(episodes_per_chunk)
   ds = ds.map(to_transitions, num_parallel_calls=2, deterministic=True).prefetch(prefetch)
-  return ShuffleBufferIterator(ds, errors, spec, batch_size, shuffle_buffer, seed, drop_remainder, opened.name,
-                               sources=[opened])
+  return ShuffleBufferIterator(
+    ds, errors, spec, batch_size, shuffle_buffer, seed, drop_remainder, opened.name, sources=[opened]
+  )
 
 
 def observation_spec_of(schema: Schema, frame_stack: int = 1) -> ObservationSpec:
   return ObservationSpec(stacked_shape((schema.observation_size,), frame_stack), np.dtype(np.float32))
 
 
-def observation_spec(source: str | os.PathLike, *, data_dir: str | os.PathLike | None = None,
-                     split: str = "train", frame_stack: int = 1, **unused: Any) -> ObservationSpec:
+def observation_spec(
+  source: str | os.PathLike,
+  *,
+  data_dir: str | os.PathLike | None = None,
+  split: str = "train",
+  frame_stack: int = 1,
+  **unused: Any,
+) -> ObservationSpec:
   """The observation spec of `stream_rlu_control` from the dataset's features alone (nothing is read)."""
   return observation_spec_of(check_schema(_open(source, data_dir, split)), frame_stack)

@@ -46,9 +46,8 @@ from typing import Any, Callable, Iterable, Iterator, Mapping, NamedTuple, Seque
 
 import numpy as np
 
-from rbve.datasets import rlds_reader
+from rbve.datasets import rlds_reader, transforms
 from rbve.datasets import store as store_lib
-from rbve.datasets import transforms
 from rbve.datasets.rlds_reader import Episodes, read_episodes, validate_episodes
 from rbve.datasets.store import ObservationSpec, canonical_dtype
 from rbve.errors import ConfigError, DatasetError
@@ -57,9 +56,21 @@ DEFAULT_N_STEP = 5
 DEFAULT_DISCOUNT = 0.997  # the paper's DeepMind Lab discount (table 6)
 
 # Per-step fields of a row other than the observation, in `Sequences` order.
-STEP_FIELDS = ("action", "reward", "discount", "prev_action", "prev_reward", "is_first", "valid",
-               "mask", "return_to_go", "episode_return", "n_step_return", "n_step_discount",
-               "bootstrap_index")
+STEP_FIELDS = (
+  "action",
+  "reward",
+  "discount",
+  "prev_action",
+  "prev_reward",
+  "is_first",
+  "valid",
+  "mask",
+  "return_to_go",
+  "episode_return",
+  "n_step_return",
+  "n_step_discount",
+  "bootstrap_index",
+)
 
 
 class Sequences(NamedTuple):
@@ -94,8 +105,9 @@ class Sequences(NamedTuple):
 # n-step components and returns (numpy; rbve.agents.sequence_losses has the same in jax.numpy).
 
 
-def n_step_components(reward: np.ndarray, discount: np.ndarray, last: np.ndarray, n: int,
-                      gamma: float, xp: Any = np) -> tuple[Any, Any, Any]:
+def n_step_components(
+  reward: np.ndarray, discount: np.ndarray, last: np.ndarray, n: int, gamma: float, xp: Any = np
+) -> tuple[Any, Any, Any]:
   """Truncated n-step return, bootstrap factor and bootstrap index of every step of every row.
 
   reward, discount [..., L]; last [...] int: the last valid step of each row. With m = min(n, last - t)
@@ -153,16 +165,20 @@ class SequenceConfig:
       raise ConfigError(f"sequences: burn_in={self.burn_in}: expected >= 0")
     if self.sequence_length is None:
       if self.burn_in or self.period is not None:
-        raise ConfigError("sequences: burn_in and period apply to chunks; set sequence_length=L, or leave "
-                          "them out for whole episodes (which start from the exact initial state)")
+        raise ConfigError(
+          "sequences: burn_in and period apply to chunks; set sequence_length=L, or leave "
+          "them out for whole episodes (which start from the exact initial state)"
+        )
       if self.pad_to is not None and self.pad_to < 2:
         raise ConfigError(f"sequences: pad_to={self.pad_to}: expected >= 2 steps (one transition)")
     else:
       if self.sequence_length < 2:
         raise ConfigError(f"sequences: sequence_length={self.sequence_length}: expected >= 2 steps")
       if self.burn_in > self.sequence_length - 2:
-        raise ConfigError(f"sequences: burn_in={self.burn_in} leaves no trained transition in chunks of "
-                          f"{self.sequence_length} steps; expected burn_in <= sequence_length - 2")
+        raise ConfigError(
+          f"sequences: burn_in={self.burn_in} leaves no trained transition in chunks of "
+          f"{self.sequence_length} steps; expected burn_in <= sequence_length - 2"
+        )
       if self.chunk_period < 1:
         raise ConfigError(f"sequences: period={self.period}: expected >= 1")
 
@@ -182,8 +198,10 @@ def sequence_rows(episodes: Episodes, config: SequenceConfig) -> tuple[np.ndarra
   lengths = episodes.lengths
   if np.any(lengths < 2):
     e = int(np.flatnonzero(lengths < 2)[0])
-    raise DatasetError(f"{episodes.describe(e)}: expected at least 2 steps (one transition), found "
-                       f"{int(lengths[e])}. Fix: drop one-step episodes before writing")
+    raise DatasetError(
+      f"{episodes.describe(e)}: expected at least 2 steps (one transition), found "
+      f"{int(lengths[e])}. Fix: drop one-step episodes before writing"
+    )
   gamma = float(config.discount)
   num_steps = int(offsets[-1])
   first, last = offsets[:-1], offsets[1:] - 1
@@ -201,8 +219,10 @@ def sequence_rows(episodes: Episodes, config: SequenceConfig) -> tuple[np.ndarra
   mid = np.ones(num_steps, bool)
   mid[last] = False
   if np.any(action[mid] < 0):
-    raise DatasetError(f"{episodes.source}: negative action {int(action[mid].min())}; expected action "
-                       "indices >= 0. Fix: store discrete actions as 0..A-1")
+    raise DatasetError(
+      f"{episodes.source}: negative action {int(action[mid].min())}; expected action "
+      "indices >= 0. Fix: store discrete actions as 0..A-1"
+    )
   is_start = np.zeros(num_steps, bool)
   is_start[first] = True
   if "prev_action" in episodes.steps:  # the dataset's own (e.g. RLU DMLab's last_action)
@@ -221,9 +241,11 @@ def sequence_rows(episodes: Episodes, config: SequenceConfig) -> tuple[np.ndarra
     too_long = np.flatnonzero(lengths > length)
     if too_long.size:
       e = int(too_long[0])
-      raise DatasetError(f"{episodes.describe(e)}: does not fit rows of pad_to={length} steps "
-                         f"({too_long.size} such episodes). Fix: raise pad_to or use chunks "
-                         "(sequence_length=...)")
+      raise DatasetError(
+        f"{episodes.describe(e)}: does not fit rows of pad_to={length} steps "
+        f"({too_long.size} such episodes). Fix: raise pad_to or use chunks "
+        "(sequence_length=...)"
+      )
     row_episode = np.arange(len(lengths))
     row_start = np.zeros(len(lengths), np.int64)
   else:
@@ -254,27 +276,28 @@ def sequence_rows(episodes: Episodes, config: SequenceConfig) -> tuple[np.ndarra
   boot_step = np.take_along_axis(safe, boot.astype(np.int64), axis=1)
   boot_valid = ~(valid & (n_disc > 0) & padded_action[boot_step])
   rows = Sequences(
-      observation=None,
-      action=take(action, np.int32),
-      reward=r,
-      discount=d,
-      prev_action=take(prev_action, np.int32),
-      prev_reward=take(prev_reward, np.float32),
-      is_first=valid & (local == 0),
-      valid=valid,
-      mask=(valid & (pos[None, :] < row_last[:, None]) & (pos[None, :] >= burn[:, None])).astype(np.float32),
-      return_to_go=take(rtg, np.float32),
-      episode_return=np.where(valid, ep_return[row_episode][:, None], 0.0).astype(np.float32),
-      n_step_return=n_ret.astype(np.float32),
-      n_step_discount=n_disc.astype(np.float32),
-      bootstrap_index=boot.astype(np.int32),
-      bootstrap_action_valid=boot_valid,
+    observation=None,
+    action=take(action, np.int32),
+    reward=r,
+    discount=d,
+    prev_action=take(prev_action, np.int32),
+    prev_reward=take(prev_reward, np.float32),
+    is_first=valid & (local == 0),
+    valid=valid,
+    mask=(valid & (pos[None, :] < row_last[:, None]) & (pos[None, :] >= burn[:, None])).astype(np.float32),
+    return_to_go=take(rtg, np.float32),
+    episode_return=np.where(valid, ep_return[row_episode][:, None], 0.0).astype(np.float32),
+    n_step_return=n_ret.astype(np.float32),
+    n_step_discount=n_disc.astype(np.float32),
+    bootstrap_index=boot.astype(np.int32),
+    bootstrap_action_valid=boot_valid,
   )
   return step, rows
 
 
-def as_episodes(episodes: Episodes | Iterable[Mapping[str, Any]], source: str = "episodes",
-                validate: bool = True) -> Episodes:
+def as_episodes(
+  episodes: Episodes | Iterable[Mapping[str, Any]], source: str = "episodes", validate: bool = True
+) -> Episodes:
   """`Episodes` from episode dicts (the layout write_rlds takes), validated by the shared reader's checks."""
   if not isinstance(episodes, Episodes):
     episodes = Episodes.concatenate(source, list(episodes))
@@ -329,22 +352,27 @@ class SequenceStore:
     return self.gather(np.arange(len(self)))
 
   @classmethod
-  def from_episodes(cls, episodes: Episodes, config: SequenceConfig | None = None, *,
-                    num_actions: int | None = None) -> "SequenceStore":
+  def from_episodes(
+    cls, episodes: Episodes, config: SequenceConfig | None = None, *, num_actions: int | None = None
+  ) -> "SequenceStore":
     config = config or SequenceConfig()
     step, rows = sequence_rows(episodes, config)
     observation = np.asarray(episodes.steps["observation"])
     frames = np.concatenate([np.zeros((1,) + observation.shape[1:], observation.dtype), observation])
     frames = frames.astype(canonical_dtype(frames.dtype), copy=False)
     if len(frames) >= 2**31:
-      raise DatasetError(f"{episodes.source}: {len(frames)} frames exceed the int32 index range; expected "
-                         "fewer than 2**31. Fix: pass fraction= or stream (sequence_iterator)")
+      raise DatasetError(
+        f"{episodes.source}: {len(frames)} frames exceed the int32 index range; expected "
+        "fewer than 2**31. Fix: pass fraction= or stream (sequence_iterator)"
+      )
     steps = rows._replace(observation=(step + 1).astype(np.int32))  # padding (-1) -> the zero frame
     if num_actions is None:
       num_actions = store_lib._num_actions(episodes)
     if len(rows.action) and int(rows.action.max()) >= num_actions:
-      raise DatasetError(f"{episodes.source}: action {int(rows.action.max())} out of range for "
-                         f"num_actions={num_actions}. Fix: pass the right num_actions")
+      raise DatasetError(
+        f"{episodes.source}: action {int(rows.action.max())} out of range for "
+        f"num_actions={num_actions}. Fix: pass the right num_actions"
+      )
     return cls(frames, steps, config, int(num_actions), episodes.source, dict(episodes.metadata))
 
 
@@ -380,12 +408,21 @@ def device_sequence_store(store: SequenceStore, device: Any = None) -> DeviceSeq
   return DeviceSequenceStore(put(store.frames), Sequences(*(put(x) for x in store.steps)))
 
 
-def load_sequences(source: str | os.PathLike | Episodes | Iterable[Mapping[str, Any]], *,
-                   sequence_length: int | None = None, burn_in: int = 0, period: int | None = None,
-                   pad_to: int | None = None, n_step: int = DEFAULT_N_STEP,
-                   discount: float = DEFAULT_DISCOUNT, fraction: float = 1.0, seed: int = 0,
-                   num_actions: int | None = None, data_dir: str | os.PathLike | None = None,
-                   split: str = "train") -> SequenceStore:
+def load_sequences(
+  source: str | os.PathLike | Episodes | Iterable[Mapping[str, Any]],
+  *,
+  sequence_length: int | None = None,
+  burn_in: int = 0,
+  period: int | None = None,
+  pad_to: int | None = None,
+  n_step: int = DEFAULT_N_STEP,
+  discount: float = DEFAULT_DISCOUNT,
+  fraction: float = 1.0,
+  seed: int = 0,
+  num_actions: int | None = None,
+  data_dir: str | os.PathLike | None = None,
+  split: str = "train",
+) -> SequenceStore:
   """An RLDS source (TFDS directory / registered name, `Episodes`, or episode dicts) as a SequenceStore.
 
   fraction < 1 keeps a seeded fraction of the episodes (chosen before reading, as for transitions).
@@ -402,12 +439,19 @@ def load_sequences(source: str | os.PathLike | Episodes | Iterable[Mapping[str, 
 # Streaming.
 
 
-def sequence_iterator(source: str | os.PathLike | Callable[[int], Iterable[Mapping[str, Any]]],
-                      batch_size: int, *, config: SequenceConfig | None = None,
-                      shuffle_buffer: int = 1000, prefetch: int = 2, seed: int = 0, repeat: bool = True,
-                      data_dir: str | os.PathLike | None = None, split: str = "train",
-                      episode_transform: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
-                      ) -> Iterator[Sequences]:
+def sequence_iterator(
+  source: str | os.PathLike | Callable[[int], Iterable[Mapping[str, Any]]],
+  batch_size: int,
+  *,
+  config: SequenceConfig | None = None,
+  shuffle_buffer: int = 1000,
+  prefetch: int = 2,
+  seed: int = 0,
+  repeat: bool = True,
+  data_dir: str | os.PathLike | None = None,
+  split: str = "train",
+  episode_transform: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
+) -> Iterator[Sequences]:
   """Streams numpy `Sequences` batches [B, L, ...], the structure `DeviceSequenceStore.sample` returns.
 
   source: an RLDS TFDS directory / registered name (episodes decoded one at a time, files reshuffled
@@ -418,11 +462,14 @@ def sequence_iterator(source: str | os.PathLike | Callable[[int], Iterable[Mappi
   """
   config = config or SequenceConfig()
   if config.sequence_length is None and config.pad_to is None:
-    raise ConfigError("sequence_iterator: streaming whole episodes needs SequenceConfig(pad_to=...) "
-                      "(the longest episode, in steps), or use chunks (sequence_length=...)")
+    raise ConfigError(
+      "sequence_iterator: streaming whole episodes needs SequenceConfig(pad_to=...) "
+      "(the longest episode, in steps), or use chunks (sequence_length=...)"
+    )
   if batch_size < 1 or shuffle_buffer < 1:
-    raise ConfigError(f"sequence_iterator: batch_size={batch_size}, shuffle_buffer={shuffle_buffer}: "
-                      "expected both >= 1")
+    raise ConfigError(
+      f"sequence_iterator: batch_size={batch_size}, shuffle_buffer={shuffle_buffer}: expected both >= 1"
+    )
   if isinstance(source, (str, os.PathLike)):
     opened = rlds_reader.open_source(source, data_dir=data_dir, split=split)
     name = opened.name

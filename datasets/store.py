@@ -16,10 +16,10 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from rbve.datasets import transforms
-from rbve.environments.observation_keys import flatten_observation
 from rbve.datasets.rlds_reader import REQUIRED_STEP_FIELDS, Episodes, read_episodes
-from rbve.types import Transitions
+from rbve.environments.observation_keys import flatten_observation
 from rbve.errors import DatasetError
+from rbve.types import Transitions
 
 
 class ObservationSpec(NamedTuple):
@@ -30,8 +30,11 @@ class ObservationSpec(NamedTuple):
 def canonical_dtype(dtype: np.dtype) -> np.dtype:
   """The dtype a batch carries (what JAX keeps without x64): 64-bit numbers become 32-bit."""
   dtype = np.dtype(dtype)
-  return {np.dtype(np.float64): np.dtype(np.float32), np.dtype(np.int64): np.dtype(np.int32),
-          np.dtype(np.uint64): np.dtype(np.uint32)}.get(dtype, dtype)
+  return {
+    np.dtype(np.float64): np.dtype(np.float32),
+    np.dtype(np.int64): np.dtype(np.int32),
+    np.dtype(np.uint64): np.dtype(np.uint32),
+  }.get(dtype, dtype)
 
 
 def stack_frames(frames_at_index: Any, xp: Any = np) -> Any:
@@ -90,22 +93,23 @@ class TransitionStore:
   @property
   def nbytes(self) -> int:
     arrays = [getattr(self, f.name) for f in dataclasses.fields(self)]
-    return int(sum(a.nbytes for a in arrays if isinstance(a, np.ndarray)) +
-               sum(a.nbytes for a in self.step_extras.values()))
+    return int(
+      sum(a.nbytes for a in arrays if isinstance(a, np.ndarray)) + sum(a.nbytes for a in self.step_extras.values())
+    )
 
   def gather(self, index: np.ndarray) -> Transitions:
     """Transitions at `index` [B] as numpy arrays, frames stacked now."""
     index = np.asarray(index)
     return Transitions(
-        observation=stack_frames(self.frames[self.obs_index[index]]),
-        action=self.action[index],
-        reward=self.reward[index],
-        discount=self.discount[index],
-        next_observation=stack_frames(self.frames[self.next_obs_index[index]]),
-        next_action=self.next_action[index],
-        return_to_go=self.return_to_go[index],
-        episode_return=self.episode_return[index],
-        next_action_valid=self.next_action_valid[index],
+      observation=stack_frames(self.frames[self.obs_index[index]]),
+      action=self.action[index],
+      reward=self.reward[index],
+      discount=self.discount[index],
+      next_observation=stack_frames(self.frames[self.next_obs_index[index]]),
+      next_action=self.next_action[index],
+      return_to_go=self.return_to_go[index],
+      episode_return=self.episode_return[index],
+      next_action_valid=self.next_action_valid[index],
     )
 
   def materialize(self) -> Transitions:
@@ -113,12 +117,28 @@ class TransitionStore:
     return self.gather(np.arange(len(self)))
 
   @classmethod
-  def from_episodes(cls, episodes: Episodes, *, discount: float = 0.99, n_step: int = 1, frame_stack: int = 1,
-                    fraction: float = 1.0, subsample: str = "episodes", seed: int = 0,
-                    num_actions: int | None = None) -> "TransitionStore":
+  def from_episodes(
+    cls,
+    episodes: Episodes,
+    *,
+    discount: float = 0.99,
+    n_step: int = 1,
+    frame_stack: int = 1,
+    fraction: float = 1.0,
+    subsample: str = "episodes",
+    seed: int = 0,
+    num_actions: int | None = None,
+  ) -> "TransitionStore":
     """Builds the store from validated `Episodes` (see `transforms.build_transitions`)."""
-    idx = transforms.build_transitions(episodes, discount=discount, n_step=n_step, frame_stack=frame_stack,
-                                       fraction=fraction, subsample=subsample, seed=seed)
+    idx = transforms.build_transitions(
+      episodes,
+      discount=discount,
+      n_step=n_step,
+      frame_stack=frame_stack,
+      fraction=fraction,
+      subsample=subsample,
+      seed=seed,
+    )
     observation = episodes.steps["observation"]
     if isinstance(observation, dict):  # a dict observation: one vector per step (observation_keys' order)
       observation = flatten_observation(observation, episodes.source)
@@ -131,23 +151,35 @@ class TransitionStore:
       next_obs_index = np.searchsorted(used, next_obs_index)
     frames = observation.astype(canonical_dtype(observation.dtype), copy=False)
     if len(frames) >= 2**31:
-      raise DatasetError(f"{episodes.source}: {len(frames)} frames exceed the int32 index range; "
-                         f"expected fewer than 2**31. Fix: pass fraction= or split the dataset")
-    extras = {k: v[idx.step] for k, v in episodes.steps.items()
-              if k not in REQUIRED_STEP_FIELDS and k != "is_first"}
+      raise DatasetError(
+        f"{episodes.source}: {len(frames)} frames exceed the int32 index range; "
+        f"expected fewer than 2**31. Fix: pass fraction= or split the dataset"
+      )
+    extras = {k: v[idx.step] for k, v in episodes.steps.items() if k not in REQUIRED_STEP_FIELDS and k != "is_first"}
     if num_actions is None:
       num_actions = _num_actions(episodes)
     return cls(
-        frames=frames,
-        obs_index=obs_index.astype(np.int32),
-        next_obs_index=next_obs_index.astype(np.int32),
-        action=idx.action, reward=idx.reward, discount=idx.discount, next_action=idx.next_action,
-        next_action_valid=idx.next_action_valid, return_to_go=idx.return_to_go, episode_return=idx.episode_return,
-        episode_index=idx.episode.astype(np.int32), step_index=idx.local_step.astype(np.int32),
-        episode_ids=episodes.episode_ids, episode_fields=dict(episodes.episode_fields), step_extras=extras,
-        num_actions=int(num_actions), source=episodes.source, metadata=dict(episodes.metadata),
-        options=dict(discount=discount, n_step=n_step, frame_stack=frame_stack, fraction=fraction,
-                     subsample=subsample, seed=seed),
+      frames=frames,
+      obs_index=obs_index.astype(np.int32),
+      next_obs_index=next_obs_index.astype(np.int32),
+      action=idx.action,
+      reward=idx.reward,
+      discount=idx.discount,
+      next_action=idx.next_action,
+      next_action_valid=idx.next_action_valid,
+      return_to_go=idx.return_to_go,
+      episode_return=idx.episode_return,
+      episode_index=idx.episode.astype(np.int32),
+      step_index=idx.local_step.astype(np.int32),
+      episode_ids=episodes.episode_ids,
+      episode_fields=dict(episodes.episode_fields),
+      step_extras=extras,
+      num_actions=int(num_actions),
+      source=episodes.source,
+      metadata=dict(episodes.metadata),
+      options=dict(
+        discount=discount, n_step=n_step, frame_stack=frame_stack, fraction=fraction, subsample=subsample, seed=seed
+      ),
     )
 
 
@@ -161,9 +193,18 @@ def _num_actions(episodes: Episodes) -> int:
   return int(action[mask].max()) + 1 if mask.any() else 0
 
 
-def load_store(source: str | os.PathLike, *, discount: float = 0.99, n_step: int = 1, frame_stack: int = 1,
-               fraction: float = 1.0, subsample: str = "episodes", seed: int = 0,
-               data_dir: str | os.PathLike | None = None, split: str = "train") -> TransitionStore:
+def load_store(
+  source: str | os.PathLike,
+  *,
+  discount: float = 0.99,
+  n_step: int = 1,
+  frame_stack: int = 1,
+  fraction: float = 1.0,
+  subsample: str = "episodes",
+  seed: int = 0,
+  data_dir: str | os.PathLike | None = None,
+  split: str = "train",
+) -> TransitionStore:
   """Reads an RLDS source (TFDS directory or registered name) into a `TransitionStore`.
 
   fraction < 1 keeps a seeded fraction of the episodes (subsample='episodes', chosen before reading,
@@ -171,20 +212,48 @@ def load_store(source: str | os.PathLike, *, discount: float = 0.99, n_step: int
   choice made after returns and n-step targets were computed on whole episodes).
   """
   transforms.check_options(discount, n_step, frame_stack, fraction, subsample)
-  episodes = read_episodes(source, data_dir=data_dir, split=split,
-                           fraction=fraction if subsample == "episodes" else 1.0, seed=seed)
-  store = TransitionStore.from_episodes(episodes, discount=discount, n_step=n_step, frame_stack=frame_stack,
-                                        fraction=fraction, subsample=subsample, seed=seed)
+  episodes = read_episodes(
+    source, data_dir=data_dir, split=split, fraction=fraction if subsample == "episodes" else 1.0, seed=seed
+  )
+  store = TransitionStore.from_episodes(
+    episodes,
+    discount=discount,
+    n_step=n_step,
+    frame_stack=frame_stack,
+    fraction=fraction,
+    subsample=subsample,
+    seed=seed,
+  )
   if len(store) == 0:
-    raise DatasetError(f"{episodes.source}: has no transitions ({episodes.num_episodes} episodes of one step "
-                       f"each, or fraction={fraction} kept none); expected at least one. Fix: use a larger "
-                       f"dataset or fraction")
+    raise DatasetError(
+      f"{episodes.source}: has no transitions ({episodes.num_episodes} episodes of one step "
+      f"each, or fraction={fraction} kept none); expected at least one. Fix: use a larger "
+      f"dataset or fraction"
+    )
   return store
 
 
-def load_transitions(source: str | os.PathLike, *, discount: float = 0.99, n_step: int = 1,
-                     frame_stack: int = 1, fraction: float = 1.0, subsample: str = "episodes", seed: int = 0,
-                     data_dir: str | os.PathLike | None = None, split: str = "train") -> Transitions:
+def load_transitions(
+  source: str | os.PathLike,
+  *,
+  discount: float = 0.99,
+  n_step: int = 1,
+  frame_stack: int = 1,
+  fraction: float = 1.0,
+  subsample: str = "episodes",
+  seed: int = 0,
+  data_dir: str | os.PathLike | None = None,
+  split: str = "train",
+) -> Transitions:
   """Every transition of an RLDS source as numpy `Transitions` (see `load_store` and `transforms`)."""
-  return load_store(source, discount=discount, n_step=n_step, frame_stack=frame_stack, fraction=fraction,
-                    subsample=subsample, seed=seed, data_dir=data_dir, split=split).materialize()
+  return load_store(
+    source,
+    discount=discount,
+    n_step=n_step,
+    frame_stack=frame_stack,
+    fraction=fraction,
+    subsample=subsample,
+    seed=seed,
+    data_dir=data_dir,
+    split=split,
+  ).materialize()

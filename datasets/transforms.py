@@ -92,9 +92,15 @@ def returns_to_go(reward: np.ndarray, discount: np.ndarray, offsets: np.ndarray,
   return suffix_linear_scan(b, a)
 
 
-def n_step_targets(reward: np.ndarray, discount: np.ndarray, t: np.ndarray, last: np.ndarray,
-                   terminal_end: np.ndarray, gamma: float, n: int
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def n_step_targets(
+  reward: np.ndarray,
+  discount: np.ndarray,
+  t: np.ndarray,
+  last: np.ndarray,
+  terminal_end: np.ndarray,
+  gamma: float,
+  n: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   """(reward_n, discount_n, next step) of transitions from global steps t; see the module docstring."""
   m = np.minimum(n, last - t)
   acc = np.zeros(len(t), np.float64)
@@ -124,8 +130,7 @@ def _splitmix64(x: np.ndarray) -> np.ndarray:
   return x ^ (x >> _U64(31))
 
 
-def keep_transitions(episode_id: np.ndarray, local_step: np.ndarray, fraction: float,
-                     seed: int) -> np.ndarray:
+def keep_transitions(episode_id: np.ndarray, local_step: np.ndarray, fraction: float, seed: int) -> np.ndarray:
   """Seeded Bernoulli(fraction) choice of transitions, a pure function of (seed, episode id, step).
 
   A hash rather than a permutation, so a stream of episode chunks keeps exactly the transitions the
@@ -139,8 +144,16 @@ def keep_transitions(episode_id: np.ndarray, local_step: np.ndarray, fraction: f
   return (h >> _U64(11)).astype(np.float64) * 2.0**-53 < fraction
 
 
-def build_transitions(episodes: Episodes, *, discount: float = 0.99, n_step: int = 1, frame_stack: int = 1,
-                      fraction: float = 1.0, subsample: str = "episodes", seed: int = 0) -> TransitionIndex:
+def build_transitions(
+  episodes: Episodes,
+  *,
+  discount: float = 0.99,
+  n_step: int = 1,
+  frame_stack: int = 1,
+  fraction: float = 1.0,
+  subsample: str = "episodes",
+  seed: int = 0,
+) -> TransitionIndex:
   """All transitions of `episodes` (or the seeded fraction of them when subsample='transitions').
 
   Episode subsampling happens when reading (`read_episodes(fraction=...)`), so here fraction only
@@ -158,22 +171,25 @@ def build_transitions(episodes: Episodes, *, discount: float = 0.99, n_step: int
   terminal = np.asarray(steps["is_terminal"], bool)[offsets[1:] - 1]  # per episode
   g = returns_to_go(reward, dataset_discount, offsets, discount)
   r_n, d_n, nxt = n_step_targets(reward, dataset_discount, t, last, terminal[episode], discount, n_step)
-  ep_return = np.add.reduceat(np.where(_final_mask(offsets, len(reward)), 0.0, reward.astype(np.float64)),
-                              offsets[:-1]) if len(reward) else np.zeros(0)
+  ep_return = (
+    np.add.reduceat(np.where(_final_mask(offsets, len(reward)), 0.0, reward.astype(np.float64)), offsets[:-1])
+    if len(reward)
+    else np.zeros(0)
+  )
   action = np.asarray(steps["action"])
   return TransitionIndex(
-      obs_index=stack_index(t, start, frame_stack),
-      next_obs_index=stack_index(nxt, start, frame_stack),
-      step=t,
-      action=action[t].astype(np.int32),
-      reward=r_n.astype(np.float32),
-      discount=d_n.astype(np.float32),
-      next_action=action[nxt].astype(np.int32),
-      next_action_valid=(nxt != last) | terminal[episode] | (d_n == 0.0),  # no bootstrap, no a'
-      return_to_go=g[t].astype(np.float32),
-      episode_return=ep_return[episode].astype(np.float32),
-      episode=episode,
-      local_step=local,
+    obs_index=stack_index(t, start, frame_stack),
+    next_obs_index=stack_index(nxt, start, frame_stack),
+    step=t,
+    action=action[t].astype(np.int32),
+    reward=r_n.astype(np.float32),
+    discount=d_n.astype(np.float32),
+    next_action=action[nxt].astype(np.int32),
+    next_action_valid=(nxt != last) | terminal[episode] | (d_n == 0.0),  # no bootstrap, no a'
+    return_to_go=g[t].astype(np.float32),
+    episode_return=ep_return[episode].astype(np.float32),
+    episode=episode,
+    local_step=local,
   )
 
 

@@ -67,13 +67,17 @@ class VerifyReport:
     lines = [f"dataset: {self.source}"]
     for split in self.splits:
       shards = [s for s in self.shards if s.split == split]
-      lines.append(f"split {split!r}: {len(shards)} shard(s), {sum(s.expected for s in shards)} episode(s) "
-                   f"in dataset_info.json, {sum(s.records for s in shards)} read")
+      lines.append(
+        f"split {split!r}: {len(shards)} shard(s), {sum(s.expected for s in shards)} episode(s) "
+        f"in dataset_info.json, {sum(s.records for s in shards)} read"
+      )
       for s in shards:
         span = f"episodes {s.first_episode}-{s.first_episode + s.expected - 1}"
         state = "ok " if s.ok else "BAD"
-        lines.append(f"  {state} {os.path.basename(s.path)}  {span} ({s.records}/{s.expected} records)"
-                     + ("" if s.ok else f": {s.problem}"))
+        lines.append(
+          f"  {state} {os.path.basename(s.path)}  {span} ({s.records}/{s.expected} records)"
+          + ("" if s.ok else f": {s.problem}")
+        )
     for problem in self.problems:
       lines.append(f"problem: {problem}")
     if self.ok:
@@ -110,8 +114,10 @@ def verify_dataset(path: str | os.PathLike, *, data_dir: str | os.PathLike | Non
     shards = rlds_reader.split_shards(opened, split)
     declared = int(info.num_examples)
     if declared != sum(s.num_records for s in shards):
-      problems.append(f"dataset_info.json: split {split!r} has num_examples {declared} but its shard "
-                      f"lengths add up to {sum(s.num_records for s in shards)}")
+      problems.append(
+        f"dataset_info.json: split {split!r} has num_examples {declared} but its shard "
+        f"lengths add up to {sum(s.num_records for s in shards)}"
+      )
     split_opened = dataclasses.replace(opened, split=split)
     for shard in shards:
       reports.append(_verify_shard(split_opened, shard, required))
@@ -120,8 +126,9 @@ def verify_dataset(path: str | os.PathLike, *, data_dir: str | os.PathLike | Non
   try:
     metadata = opened.metadata
     if "episodes" in metadata and int(metadata["episodes"]) != declared:
-      problems.append(f"{meta_dir / METADATA_FILE}: says {int(metadata['episodes'])} episodes; "
-                      f"dataset_info.json gives {declared}")
+      problems.append(
+        f"{meta_dir / METADATA_FILE}: says {int(metadata['episodes'])} episodes; dataset_info.json gives {declared}"
+      )
   except (TypeError, ValueError) as e:
     problems.append(f"{meta_dir / METADATA_FILE}: 'episodes' is not a count ({e})")
   return VerifyReport(opened.name, splits, tuple(reports), tuple(problems))
@@ -151,7 +158,8 @@ def _check_records(opened, shard: Shard, required) -> None:
   features = opened.builder.info.features
   decoders = {"steps": rlds_reader._whole_steps_decoder(tfds)({})}
   ds = tf.data.TFRecordDataset(shard.path).map(
-      lambda record: features.deserialize_example(record, decoders=decoders)["steps"])
+    lambda record: features.deserialize_example(record, decoders=decoders)["steps"]
+  )
   name = f"{opened.name}: shard {os.path.basename(shard.path)}"
   chunk: list[dict[str, Any]] = []
   position = shard.first_episode
@@ -162,8 +170,7 @@ def _check_records(opened, shard: Shard, required) -> None:
     except StopIteration:
       break
     except (tf.errors.OpError, OSError) as e:
-      raise DatasetError(f"episode {position + len(chunk)} cannot be decoded "
-                         f"({rlds_reader._first_line(e)})") from e
+      raise DatasetError(f"episode {position + len(chunk)} cannot be decoded ({rlds_reader._first_line(e)})") from e
     chunk.append({"steps": steps})  # a dict observation stays a dict (validate_episodes checks its entries)
     if len(chunk) == _CHUNK:
       _validate(name, chunk, position, required)

@@ -28,18 +28,64 @@ from rbve.errors import ConfigError
 
 # The 46 RL Unplugged Atari games, spelled as in the TFDS configs `{Game}_run_{1..5}`.
 RLU_GAMES: tuple[str, ...] = (
-    "Alien", "Amidar", "Assault", "Asterix", "Atlantis", "BankHeist", "BattleZone", "BeamRider",
-    "Boxing", "Breakout", "Carnival", "Centipede", "ChopperCommand", "CrazyClimber", "DemonAttack",
-    "DoubleDunk", "Enduro", "FishingDerby", "Freeway", "Frostbite", "Gopher", "Gravitar", "Hero",
-    "IceHockey", "Jamesbond", "Kangaroo", "Krull", "KungFuMaster", "MsPacman", "NameThisGame",
-    "Phoenix", "Pong", "Pooyan", "Qbert", "Riverraid", "RoadRunner", "Robotank", "Seaquest",
-    "SpaceInvaders", "StarGunner", "TimePilot", "UpNDown", "VideoPinball", "WizardOfWor",
-    "YarsRevenge", "Zaxxon",
+  "Alien",
+  "Amidar",
+  "Assault",
+  "Asterix",
+  "Atlantis",
+  "BankHeist",
+  "BattleZone",
+  "BeamRider",
+  "Boxing",
+  "Breakout",
+  "Carnival",
+  "Centipede",
+  "ChopperCommand",
+  "CrazyClimber",
+  "DemonAttack",
+  "DoubleDunk",
+  "Enduro",
+  "FishingDerby",
+  "Freeway",
+  "Frostbite",
+  "Gopher",
+  "Gravitar",
+  "Hero",
+  "IceHockey",
+  "Jamesbond",
+  "Kangaroo",
+  "Krull",
+  "KungFuMaster",
+  "MsPacman",
+  "NameThisGame",
+  "Phoenix",
+  "Pong",
+  "Pooyan",
+  "Qbert",
+  "Riverraid",
+  "RoadRunner",
+  "Robotank",
+  "Seaquest",
+  "SpaceInvaders",
+  "StarGunner",
+  "TimePilot",
+  "UpNDown",
+  "VideoPinball",
+  "WizardOfWor",
+  "YarsRevenge",
+  "Zaxxon",
 )
 # The 9 games RL Unplugged uses for hyperparameter tuning ("online policy selection").
 ONLINE_SELECTION_GAMES: tuple[str, ...] = (
-    "BeamRider", "DemonAttack", "DoubleDunk", "IceHockey", "MsPacman", "Pooyan", "RoadRunner",
-    "Robotank", "Zaxxon",
+  "BeamRider",
+  "DemonAttack",
+  "DoubleDunk",
+  "IceHockey",
+  "MsPacman",
+  "Pooyan",
+  "RoadRunner",
+  "Robotank",
+  "Zaxxon",
 )
 OFFLINE_SELECTION_GAMES: tuple[str, ...] = tuple(g for g in RLU_GAMES if g not in ONLINE_SELECTION_GAMES)
 FULL_ACTION_SET_SIZE = 18
@@ -58,8 +104,9 @@ def canonical_game(name: str) -> str:
   key = str(name).replace("_", "").replace("-", "").replace(" ", "").lower()
   if key not in _BY_KEY:
     raise ConfigError(
-        f"unknown Atari game {name!r}: expected one of the 46 RL Unplugged games "
-        f"({', '.join(RLU_GAMES)}), in CamelCase or snake_case")
+      f"unknown Atari game {name!r}: expected one of the 46 RL Unplugged games "
+      f"({', '.join(RLU_GAMES)}), in CamelCase or snake_case"
+    )
   return _BY_KEY[key]
 
 
@@ -71,8 +118,9 @@ def rom_id(name: str) -> str:
 def rom_path(name: str) -> str:
   path = _import_ale().roms.get_rom_path(rom_id(name))
   if path is None:
-    raise ConfigError(f"ale-py has no ROM {rom_id(name)!r} for game {name!r}; "
-                      f"install ale-py>=0.9 (it bundles the ROMs)")
+    raise ConfigError(
+      f"ale-py has no ROM {rom_id(name)!r} for game {name!r}; install ale-py>=0.9 (it bundles the ROMs)"
+    )
   return str(path)
 
 
@@ -92,8 +140,9 @@ class AtariConfig:
       raise ConfigError(f"AtariConfig.action_set: expected 'minimal' or 'full', found {self.action_set!r}")
     if self.frame_skip < 2 or self.frame_stack < 1 or self.max_frames < self.frame_skip:
       raise ConfigError(
-          f"AtariConfig: need frame_skip >= 2 (max-pooling of the last two frames), frame_stack >= 1 and "
-          f"max_frames >= frame_skip; found {self.frame_skip}, {self.frame_stack}, {self.max_frames}")
+        f"AtariConfig: need frame_skip >= 2 (max-pooling of the last two frames), frame_stack >= 1 and "
+        f"max_frames >= frame_skip; found {self.frame_skip}, {self.frame_stack}, {self.max_frames}"
+      )
 
   @property
   def max_episode_steps(self) -> int:
@@ -154,8 +203,7 @@ class AtariEnvironment(dm_env.Environment):
     self.config = config
     self.seed = int(seed)
     self._ale = _new_ale(self.game, self.seed, config.sticky_action_probability)
-    actions = (self._ale.getMinimalActionSet() if config.action_set == "minimal"
-               else self._ale.getLegalActionSet())
+    actions = self._ale.getMinimalActionSet() if config.action_set == "minimal" else self._ale.getLegalActionSet()
     self._actions = list(actions)
     h, w = self._ale.getScreenDims()
     self._buffers = [np.zeros((h, w), np.uint8), np.zeros((h, w), np.uint8)]

@@ -133,9 +133,7 @@ class NoisyActionEnvironment(dm_env.Environment):
 def make_environment(task: str, *, epsilon: float = 0.0, seed: int = 0) -> NoisyActionEnvironment:
   """The bsuite `task` ('/0' settings, seeded) with action noise epsilon; float32 vector obs."""
   check_task(task)
-  return NoisyActionEnvironment(
-    _bsuite_environment(task, seed), epsilon=epsilon, rng=noise_rng(seed)
-  )
+  return NoisyActionEnvironment(_bsuite_environment(task, seed), epsilon=epsilon, rng=noise_rng(seed))
 
 
 def environment_spec(task: str) -> tuple[tuple[int, ...], int]:

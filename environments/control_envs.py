@@ -36,9 +36,17 @@ from rbve.errors import ConfigError
 CONTROL_PREFIX = "control/"
 EPISODE_STEPS = 1000
 # RL Unplugged's rlu_control_suite configs (TFDS), '<domain>_<task>'.
-RLU_CONFIGS: tuple[str, ...] = ("cartpole_swingup", "cheetah_run", "finger_turn_hard", "fish_swim",
-                                "humanoid_run", "manipulator_insert_ball", "manipulator_insert_peg",
-                                "walker_stand", "walker_walk")
+RLU_CONFIGS: tuple[str, ...] = (
+  "cartpole_swingup",
+  "cheetah_run",
+  "finger_turn_hard",
+  "fish_swim",
+  "humanoid_run",
+  "manipulator_insert_ball",
+  "manipulator_insert_peg",
+  "walker_stand",
+  "walker_walk",
+)
 _INSTALL = "pip install -e '.[control]' (dm-control, which installs MuJoCo)"
 
 
@@ -48,8 +56,7 @@ def _suite():
   try:
     from dm_control import suite  # optional heavy dependency (MuJoCo): the `control` extra
   except ImportError as e:
-    raise ConfigError(f"the control-suite tasks need dm_control ({type(e).__name__}: {e}). Fix: {_INSTALL}"
-                      ) from None
+    raise ConfigError(f"the control-suite tasks need dm_control ({type(e).__name__}: {e}). Fix: {_INSTALL}") from None
   return suite
 
 
@@ -60,7 +67,7 @@ def suite_tasks() -> tuple[str, ...]:
 
 def split_task(name: str) -> tuple[str, str]:
   """'cartpole/swingup', 'control/cartpole/swingup' or 'cartpole_swingup' -> ('cartpole', 'swingup')."""
-  text = name[len(CONTROL_PREFIX):] if name.startswith(CONTROL_PREFIX) else name
+  text = name[len(CONTROL_PREFIX) :] if name.startswith(CONTROL_PREFIX) else name
   pairs = [tuple(t.split("/")) for t in suite_tasks()]
   if "/" in text:
     pair = tuple(text.split("/", 1))
@@ -70,9 +77,11 @@ def split_task(name: str) -> tuple[str, str]:
     for d, t in pairs:
       if f"{d}_{t}" == text:
         return d, t
-  raise ConfigError(f"unknown control task {name!r}: expected '<domain>/<task>' of dm_control.suite, e.g. "
-                    f"cartpole/swingup, or an RL Unplugged config such as cartpole_swingup (tasks: "
-                    f"{', '.join(suite_tasks())})")
+  raise ConfigError(
+    f"unknown control task {name!r}: expected '<domain>/<task>' of dm_control.suite, e.g. "
+    f"cartpole/swingup, or an RL Unplugged config such as cartpole_swingup (tasks: "
+    f"{', '.join(suite_tasks())})"
+  )
 
 
 def rlu_config(domain: str, task: str) -> str:
@@ -136,8 +145,9 @@ class ControlEnvironment(dm_env.Environment):
     return specs.Array(shape=(self._obs_size,), dtype=np.float32, name="observation")
 
   def action_spec(self) -> specs.BoundedArray:
-    return specs.BoundedArray(shape=self._minimum.shape, dtype=np.float32, minimum=self._minimum,
-                              maximum=self._maximum, name="action")
+    return specs.BoundedArray(
+      shape=self._minimum.shape, dtype=np.float32, minimum=self._minimum, maximum=self._maximum, name="action"
+    )
 
   def dict_observation_spec(self):
     """The suite's own observation dict spec (before flattening)."""

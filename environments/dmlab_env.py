@@ -32,29 +32,49 @@ from dm_env import specs
 
 from rbve.errors import ConfigError
 
-ACTION_DIMENSIONS = ("LOOK_LEFT_RIGHT_PIXELS_PER_FRAME", "LOOK_DOWN_UP_PIXELS_PER_FRAME",
-                     "STRAFE_LEFT_RIGHT", "MOVE_BACK_FORWARD", "FIRE", "JUMP", "CROUCH")
-ACTION_SET: tuple[tuple[int, ...], ...] = (
-    (0, 0, 0, 1, 0, 0, 0),  # forward
-    (0, 0, 0, -1, 0, 0, 0),  # backward
-    (0, 0, -1, 0, 0, 0, 0),  # strafe left
-    (0, 0, 1, 0, 0, 0, 0),  # strafe right
-    (-10, 0, 0, 0, 0, 0, 0),  # small look left
-    (10, 0, 0, 0, 0, 0, 0),  # small look right
-    (-60, 0, 0, 0, 0, 0, 0),  # large look left
-    (60, 0, 0, 0, 0, 0, 0),  # large look right
-    (0, 10, 0, 0, 0, 0, 0),  # look down
-    (0, -10, 0, 0, 0, 0, 0),  # look up
-    (-10, 0, 0, 1, 0, 0, 0),  # forward + small look left
-    (10, 0, 0, 1, 0, 0, 0),  # forward + small look right
-    (-60, 0, 0, 1, 0, 0, 0),  # forward + large look left
-    (60, 0, 0, 1, 0, 0, 0),  # forward + large look right
-    (0, 0, 0, 0, 1, 0, 0),  # fire
+ACTION_DIMENSIONS = (
+  "LOOK_LEFT_RIGHT_PIXELS_PER_FRAME",
+  "LOOK_DOWN_UP_PIXELS_PER_FRAME",
+  "STRAFE_LEFT_RIGHT",
+  "MOVE_BACK_FORWARD",
+  "FIRE",
+  "JUMP",
+  "CROUCH",
 )
-ACTION_NAMES = ("forward", "backward", "strafe_left", "strafe_right", "look_left_small",
-                "look_right_small", "look_left_large", "look_right_large", "look_down", "look_up",
-                "forward_look_left_small", "forward_look_right_small", "forward_look_left_large",
-                "forward_look_right_large", "fire")
+ACTION_SET: tuple[tuple[int, ...], ...] = (
+  (0, 0, 0, 1, 0, 0, 0),  # forward
+  (0, 0, 0, -1, 0, 0, 0),  # backward
+  (0, 0, -1, 0, 0, 0, 0),  # strafe left
+  (0, 0, 1, 0, 0, 0, 0),  # strafe right
+  (-10, 0, 0, 0, 0, 0, 0),  # small look left
+  (10, 0, 0, 0, 0, 0, 0),  # small look right
+  (-60, 0, 0, 0, 0, 0, 0),  # large look left
+  (60, 0, 0, 0, 0, 0, 0),  # large look right
+  (0, 10, 0, 0, 0, 0, 0),  # look down
+  (0, -10, 0, 0, 0, 0, 0),  # look up
+  (-10, 0, 0, 1, 0, 0, 0),  # forward + small look left
+  (10, 0, 0, 1, 0, 0, 0),  # forward + small look right
+  (-60, 0, 0, 1, 0, 0, 0),  # forward + large look left
+  (60, 0, 0, 1, 0, 0, 0),  # forward + large look right
+  (0, 0, 0, 0, 1, 0, 0),  # fire
+)
+ACTION_NAMES = (
+  "forward",
+  "backward",
+  "strafe_left",
+  "strafe_right",
+  "look_left_small",
+  "look_right_small",
+  "look_left_large",
+  "look_right_large",
+  "look_down",
+  "look_up",
+  "forward_look_left_small",
+  "forward_look_right_small",
+  "forward_look_left_large",
+  "forward_look_right_large",
+  "fire",
+)
 NUM_ACTIONS = len(ACTION_SET)
 ACTION_REPEAT = 4
 HEIGHT, WIDTH = 72, 96
@@ -63,18 +83,20 @@ RGB = "RGB_INTERLEAVED"
 INSTRUCTION = "INSTR"
 # DMLab-30 levels live below contributed/dmlab30/; seekavoid_arena_01 is one of DMLab's own levels.
 LEVEL_SCRIPTS = {
-    "seekavoid_arena_01": "seekavoid_arena_01",
-    "explore_object_rewards_few": "contributed/dmlab30/explore_object_rewards_few",
-    "explore_object_rewards_many": "contributed/dmlab30/explore_object_rewards_many",
-    "rooms_select_nonmatching_object": "contributed/dmlab30/rooms_select_nonmatching_object",
-    "rooms_watermaze": "contributed/dmlab30/rooms_watermaze",
+  "seekavoid_arena_01": "seekavoid_arena_01",
+  "explore_object_rewards_few": "contributed/dmlab30/explore_object_rewards_few",
+  "explore_object_rewards_many": "contributed/dmlab30/explore_object_rewards_many",
+  "rooms_select_nonmatching_object": "contributed/dmlab30/rooms_select_nonmatching_object",
+  "rooms_watermaze": "contributed/dmlab30/rooms_watermaze",
 }
 
-_HOW_TO_GET = ("DeepMind Lab's Python module `deepmind_lab` is not installed (it is not on PyPI). Build it "
-               "from DeepMind Lab's repository (deepmind/lab on GitHub) with Bazel: `bazel build -c opt "
-               "//python/pip_package:build_pip_package`, run the built script to make a wheel, and pip "
-               "install that wheel into this environment. The offline datasets (rlu_dmlab_*) do not need "
-               "it: only evaluation in the live environment does.")
+_HOW_TO_GET = (
+  "DeepMind Lab's Python module `deepmind_lab` is not installed (it is not on PyPI). Build it "
+  "from DeepMind Lab's repository (deepmind/lab on GitHub) with Bazel: `bazel build -c opt "
+  "//python/pip_package:build_pip_package`, run the built script to make a wheel, and pip "
+  "install that wheel into this environment. The offline datasets (rlu_dmlab_*) do not need "
+  "it: only evaluation in the live environment does."
+)
 
 
 def action_array(action: int) -> np.ndarray:
@@ -88,12 +110,14 @@ def action_array(action: int) -> np.ndarray:
 def convert_observation(observations: Mapping[str, Any]) -> np.ndarray:
   """DMLab's observation dict -> uint8 pixels [72, 96, 3] (RGB_INTERLEAVED; INSTR and others dropped)."""
   if RGB not in observations:
-    raise ConfigError(f"DMLab observations lack {RGB!r} (found {sorted(observations)}); make the Lab with "
-                      f"observations=[{RGB!r}]")
+    raise ConfigError(
+      f"DMLab observations lack {RGB!r} (found {sorted(observations)}); make the Lab with observations=[{RGB!r}]"
+    )
   pixels = np.asarray(observations[RGB])
   if pixels.shape != OBSERVATION_SHAPE:
-    raise ConfigError(f"DMLab {RGB} has shape {pixels.shape}; expected {OBSERVATION_SHAPE} (config width="
-                      f"{WIDTH}, height={HEIGHT})")
+    raise ConfigError(
+      f"DMLab {RGB} has shape {pixels.shape}; expected {OBSERVATION_SHAPE} (config width={WIDTH}, height={HEIGHT})"
+    )
   if pixels.dtype != np.uint8:
     if pixels.min() < 0 or pixels.max() > 255:
       raise ConfigError(f"DMLab {RGB} values outside [0, 255] (dtype {pixels.dtype})")
@@ -124,9 +148,16 @@ class DMLabEnvironment(dm_env.Environment):
   `lab_module` replaces the `deepmind_lab` module (tests pass a stand-in); `config` adds Lab settings.
   """
 
-  def __init__(self, level: str, *, seed: int = 0, action_repeat: int = ACTION_REPEAT,
-               renderer: str = "hardware", config: Mapping[str, str] | None = None,
-               lab_module: Any = None):
+  def __init__(
+    self,
+    level: str,
+    *,
+    seed: int = 0,
+    action_repeat: int = ACTION_REPEAT,
+    renderer: str = "hardware",
+    config: Mapping[str, str] | None = None,
+    lab_module: Any = None,
+  ):
     if int(action_repeat) < 1:
       raise ConfigError(f"action_repeat={action_repeat}: expected >= 1")
     lab = lab_module if lab_module is not None else import_deepmind_lab()

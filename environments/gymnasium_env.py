@@ -28,8 +28,10 @@ def _gymnasium():
   try:
     import gymnasium  # an optional dependency (it comes with the `minari` extra)
   except ImportError as e:
-    raise ConfigError(f"task '{GYM_PREFIX}<id>' needs the gymnasium package ({e}). Fix: pip install "
-                      f"gymnasium (or the `minari` extra of rbve)") from None
+    raise ConfigError(
+      f"task '{GYM_PREFIX}<id>' needs the gymnasium package ({e}). Fix: pip install "
+      f"gymnasium (or the `minari` extra of rbve)"
+    ) from None
   return gymnasium
 
 
@@ -41,12 +43,16 @@ class GymnasiumEnvironment(dm_env.Environment):
     try:
       self._env = gym.make(env_id, **kwargs)
     except gym.error.Error as e:
-      raise ConfigError(f"task {GYM_PREFIX}{env_id}: gymnasium cannot make it ({e}). Fix: pass a "
-                        f"registered environment id, e.g. {GYM_PREFIX}CartPole-v1") from None
+      raise ConfigError(
+        f"task {GYM_PREFIX}{env_id}: gymnasium cannot make it ({e}). Fix: pass a "
+        f"registered environment id, e.g. {GYM_PREFIX}CartPole-v1"
+      ) from None
     space = self._env.action_space
     if type(space).__name__ != "Discrete" or int(getattr(space, "start", 0)) != 0:
-      raise ConfigError(f"task {GYM_PREFIX}{env_id}: action space {space}; expected Discrete(n) starting "
-                        f"at 0 (the agents here choose among discrete actions)")
+      raise ConfigError(
+        f"task {GYM_PREFIX}{env_id}: action space {space}; expected Discrete(n) starting "
+        f"at 0 (the agents here choose among discrete actions)"
+      )
     obs_space = self._env.observation_space
     if not getattr(obs_space, "shape", None):
       raise ConfigError(f"task {GYM_PREFIX}{env_id}: observation space {obs_space}; expected a Box")

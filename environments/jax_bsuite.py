@@ -156,8 +156,16 @@ class CartpoleState(NamedTuple):
 
 def _cartpole_observation(s: CartpoleState) -> jax.Array:
   time_obs = jnp.asarray(CARTPOLE_TIME_OBS)[jnp.minimum(s.t, CARTPOLE_MAX_STEPS)]
-  return jnp.stack([s.x / CARTPOLE_X_THRESHOLD, s.x_dot / CARTPOLE_X_THRESHOLD, jnp.sin(s.theta),
-                    jnp.cos(s.theta), s.theta_dot, time_obs]).astype(jnp.float32)
+  return jnp.stack(
+    [
+      s.x / CARTPOLE_X_THRESHOLD,
+      s.x_dot / CARTPOLE_X_THRESHOLD,
+      jnp.sin(s.theta),
+      jnp.cos(s.theta),
+      s.theta_dot,
+      time_obs,
+    ]
+  ).astype(jnp.float32)
 
 
 def _cartpole_reset_to(initial: jax.Array) -> tuple[CartpoleState, TimeStep]:
@@ -178,11 +186,11 @@ def _cartpole_step(s: CartpoleState, action: jax.Array) -> tuple[CartpoleState, 
   x_acc = temp - pl * theta_acc * cos / m_total
   dt = CARTPOLE_TIMESCALE
   s = CartpoleState(
-      x=s.x + dt * s.x_dot,
-      x_dot=s.x_dot + dt * x_acc,
-      theta=jnp.remainder(s.theta + dt * s.theta_dot, 2 * np.pi).astype(jnp.float32),
-      theta_dot=s.theta_dot + dt * theta_acc,
-      t=s.t + 1,
+    x=s.x + dt * s.x_dot,
+    x_dot=s.x_dot + dt * x_acc,
+    theta=jnp.remainder(s.theta + dt * s.theta_dot, 2 * np.pi).astype(jnp.float32),
+    theta_dot=s.theta_dot + dt * theta_acc,
+    t=s.t + 1,
   )
   is_reward = (jnp.cos(s.theta) > CARTPOLE_HEIGHT_THRESHOLD) & (jnp.abs(s.x) < CARTPOLE_X_THRESHOLD)
   last = (s.t >= CARTPOLE_MAX_STEPS) | ~is_reward
@@ -207,8 +215,7 @@ class MountainCarState(NamedTuple):
 
 
 def _mc_observation(s: MountainCarState) -> jax.Array:
-  return jnp.stack([s.position, s.velocity,
-                    s.t.astype(jnp.float32) / MC_MAX_STEPS]).astype(jnp.float32)
+  return jnp.stack([s.position, s.velocity, s.t.astype(jnp.float32) / MC_MAX_STEPS]).astype(jnp.float32)
 
 
 def _mc_reset_to(position: jax.Array) -> tuple[MountainCarState, TimeStep]:
@@ -223,8 +230,7 @@ def _mc_step(s: MountainCarState, action: jax.Array) -> tuple[MountainCarState, 
   velocity = s.velocity + (force + jnp.cos(3 * s.position) * -_MC_GRAVITY)
   velocity = jnp.clip(velocity, -_MC_MAX_SPEED, _MC_MAX_SPEED)
   position = jnp.clip(s.position + velocity, _MC_MIN_POS, _MC_MAX_POS)
-  velocity = jnp.where(position == jnp.float32(_MC_MIN_POS), jnp.clip(velocity, 0.0, _MC_MAX_SPEED),
-                       velocity)
+  velocity = jnp.where(position == jnp.float32(_MC_MIN_POS), jnp.clip(velocity, 0.0, _MC_MAX_SPEED), velocity)
   s = MountainCarState(position.astype(jnp.float32), velocity.astype(jnp.float32), s.t + 1)
   last = (s.position >= _MC_GOAL) | (s.t >= MC_MAX_STEPS)
   return s, _next(_mc_observation(s), jnp.float32(-1.0), last)
@@ -237,12 +243,23 @@ def _mc_sample(key: jax.Array) -> jax.Array:
 # --- by task name ----------------------------------------------------------------------------------
 
 ENVIRONMENTS: dict[str, JaxEnvironment] = {
-    "catch": JaxEnvironment("catch", 3, (CATCH_ROWS * CATCH_COLUMNS,), CATCH_ROWS - 1, (), jnp.int32,
-                            _catch_sample, _catch_reset_to, _catch_step),
-    "cartpole": JaxEnvironment("cartpole", 3, (6,), CARTPOLE_MAX_STEPS, (4,), jnp.float32,
-                               _cartpole_sample, _cartpole_reset_to, _cartpole_step),
-    "mountain_car": JaxEnvironment("mountain_car", 3, (3,), MC_MAX_STEPS, (), jnp.float32,
-                                   _mc_sample, _mc_reset_to, _mc_step),
+  "catch": JaxEnvironment(
+    "catch",
+    3,
+    (CATCH_ROWS * CATCH_COLUMNS,),
+    CATCH_ROWS - 1,
+    (),
+    jnp.int32,
+    _catch_sample,
+    _catch_reset_to,
+    _catch_step,
+  ),
+  "cartpole": JaxEnvironment(
+    "cartpole", 3, (6,), CARTPOLE_MAX_STEPS, (4,), jnp.float32, _cartpole_sample, _cartpole_reset_to, _cartpole_step
+  ),
+  "mountain_car": JaxEnvironment(
+    "mountain_car", 3, (3,), MC_MAX_STEPS, (), jnp.float32, _mc_sample, _mc_reset_to, _mc_step
+  ),
 }
 
 
@@ -266,5 +283,4 @@ def bsuite_initial_states(task: str, seed: int, num_episodes: int) -> np.ndarray
     r = CARTPOLE_INIT_RANGE
     draws = [[rng.uniform(low=-r, high=r) for _ in range(4)] for _ in range(num_episodes)]
     return np.asarray(draws, np.float64).reshape(num_episodes, 4).astype(np.float32)
-  return np.asarray([rng.uniform(-0.6, -0.4) for _ in range(num_episodes)], np.float64).astype(
-      np.float32)
+  return np.asarray([rng.uniform(-0.6, -0.4) for _ in range(num_episodes)], np.float64).astype(np.float32)

@@ -49,8 +49,10 @@ def _seed(seed: int, stream: int) -> int:
 
 def check_settings(memory_length: int, num_bits: int) -> tuple[int, int]:
   if int(memory_length) != memory_length or memory_length < 2:
-    raise ConfigError(f"memory_length={memory_length}: expected an integer >= 2 (at 1 the context is "
-                      "still visible at the decision, so no memory is needed)")
+    raise ConfigError(
+      f"memory_length={memory_length}: expected an integer >= 2 (at 1 the context is "
+      "still visible at the decision, so no memory is needed)"
+    )
   if int(num_bits) != num_bits or num_bits < 1:
     raise ConfigError(f"num_bits={num_bits}: expected an integer >= 1")
   return int(memory_length), int(num_bits)
@@ -59,8 +61,7 @@ def check_settings(memory_length: int, num_bits: int) -> tuple[int, int]:
 class MemoryEnvironment(dm_env.Environment):
   """bsuite's MemoryChain with flat float32 observations [num_bits + 2]."""
 
-  def __init__(self, memory_length: int = DEFAULT_MEMORY_LENGTH, num_bits: int = DEFAULT_NUM_BITS,
-               seed: int = 0):
+  def __init__(self, memory_length: int = DEFAULT_MEMORY_LENGTH, num_bits: int = DEFAULT_NUM_BITS, seed: int = 0):
     from bsuite.environments import memory_chain
 
     self.memory_length, self.num_bits = check_settings(memory_length, num_bits)
@@ -87,8 +88,9 @@ class MemoryEnvironment(dm_env.Environment):
     return self.memory_length + 1
 
 
-def make_environment(memory_length: int = DEFAULT_MEMORY_LENGTH, num_bits: int = DEFAULT_NUM_BITS,
-                     seed: int = 0) -> MemoryEnvironment:
+def make_environment(
+  memory_length: int = DEFAULT_MEMORY_LENGTH, num_bits: int = DEFAULT_NUM_BITS, seed: int = 0
+) -> MemoryEnvironment:
   """The noise-free memory chain (the evaluation environment)."""
   return MemoryEnvironment(memory_length, num_bits, seed)
 

@@ -47,8 +47,9 @@ def flat_sizes(observation: Mapping[str, Any], *, batched: bool = True) -> dict[
   return out
 
 
-def flatten_observation(observation: Mapping[str, Any], source: str = "observation", *,
-                        batched: bool = True) -> np.ndarray:
+def flatten_observation(
+  observation: Mapping[str, Any], source: str = "observation", *, batched: bool = True
+) -> np.ndarray:
   """[L, D] (or [D] unbatched) concatenation of the leaves in `observation_keys` order.
 
   Leaves of rank > 1 per step (images) are refused: a flat vector of pixels beside a few scalars is not
@@ -62,9 +63,11 @@ def flatten_observation(observation: Mapping[str, Any], source: str = "observati
     value = np.asarray(_leaf(observation, key))
     per_step = value.shape[1:] if batched else value.shape
     if len(per_step) > 1:
-      raise DatasetError(f"{source}: observation entry {key!r} has per-step shape {per_step}; a dict "
-                         f"observation is flattened into one vector only when each entry is a scalar or a "
-                         f"vector. Fix: read image dicts with the rlu_dmlab or sequences loader")
+      raise DatasetError(
+        f"{source}: observation entry {key!r} has per-step shape {per_step}; a dict "
+        f"observation is flattened into one vector only when each entry is a scalar or a "
+        f"vector. Fix: read image dicts with the rlu_dmlab or sequences loader"
+      )
     if value.dtype.kind not in "biuf":
       raise DatasetError(f"{source}: observation entry {key!r} has dtype {value.dtype}; expected numbers")
     parts.append(value.reshape((value.shape[0], -1) if batched else (-1,)))

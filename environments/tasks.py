@@ -19,19 +19,13 @@ evaluator actor takes so that every evaluation builds a freshly seeded environme
 
 from __future__ import annotations
 
-from typing import Any, Callable
-
 import importlib.util
+from typing import Any, Callable
 
 import dm_env
 
-from rbve.environments import bsuite_envs
+from rbve.environments import atari_envs, bsuite_envs, control_envs, dmlab_env, gymnasium_env, memory_envs
 from rbve.errors import ConfigError
-from rbve.environments import atari_envs
-from rbve.environments import control_envs
-from rbve.environments import dmlab_env
-from rbve.environments import gymnasium_env
-from rbve.environments import memory_envs
 
 ATARI_PREFIX = "atari/"
 MEMORY_PREFIX = "memory/"
@@ -46,37 +40,40 @@ def bsuite_tasks() -> tuple[str, ...]:
 def environment_factory(task: str, **kwargs: Any) -> EnvironmentFactory:
   """seed -> evaluation environment of `task`; kwargs go to the environment constructor."""
   if task.startswith(control_envs.CONTROL_PREFIX):
-    name = task[len(control_envs.CONTROL_PREFIX):]
+    name = task[len(control_envs.CONTROL_PREFIX) :]
     return lambda seed: control_envs.make_environment(name, seed=seed, **kwargs)
   if task.startswith(ATARI_PREFIX):
-    game = task[len(ATARI_PREFIX):]
+    game = task[len(ATARI_PREFIX) :]
     game = atari_envs.canonical_game(game)
     return lambda seed: atari_envs.make_environment(game, seed=seed, **kwargs)
   if task.startswith(MEMORY_PREFIX):
-    length = task[len(MEMORY_PREFIX):]
+    length = task[len(MEMORY_PREFIX) :]
     if not length.isdigit():
-      raise ConfigError(f"task {task!r}: expected '{MEMORY_PREFIX}<memory length>', e.g. "
-                        f"{MEMORY_PREFIX}{memory_envs.DEFAULT_MEMORY_LENGTH}")
+      raise ConfigError(
+        f"task {task!r}: expected '{MEMORY_PREFIX}<memory length>', e.g. "
+        f"{MEMORY_PREFIX}{memory_envs.DEFAULT_MEMORY_LENGTH}"
+      )
     num_bits = int(kwargs.pop("num_bits", memory_envs.DEFAULT_NUM_BITS))
     if kwargs:
       raise ConfigError(f"memory task {task!r} takes no options besides num_bits, got {sorted(kwargs)}")
     memory_envs.check_settings(int(length), num_bits)
     return lambda seed: memory_envs.make_environment(int(length), num_bits, seed=seed)
   if task.startswith(DMLAB_PREFIX):
-    level = task[len(DMLAB_PREFIX):]
+    level = task[len(DMLAB_PREFIX) :]
     return lambda seed: dmlab_env.DMLabEnvironment(level, seed=seed, **kwargs)
   if task.startswith(gymnasium_env.GYM_PREFIX):
-    env_id = task[len(gymnasium_env.GYM_PREFIX):]
+    env_id = task[len(gymnasium_env.GYM_PREFIX) :]
     return lambda seed: gymnasium_env.make_environment(env_id, seed=seed, **kwargs)
   tasks = bsuite_tasks()
   if task not in tasks:
-    raise ConfigError(f"unknown task {task!r}: expected a bsuite task ({', '.join(tasks)}), "
-                      f"'{ATARI_PREFIX}<Game>' (e.g. {ATARI_PREFIX}Pong), '{MEMORY_PREFIX}<L>' or "
-                      f"'{DMLAB_PREFIX}<level>'")
+    raise ConfigError(
+      f"unknown task {task!r}: expected a bsuite task ({', '.join(tasks)}), "
+      f"'{ATARI_PREFIX}<Game>' (e.g. {ATARI_PREFIX}Pong), '{MEMORY_PREFIX}<L>' or "
+      f"'{DMLAB_PREFIX}<level>'"
+    )
   epsilon = float(kwargs.pop("epsilon", 0.0))
   if kwargs:
-    raise ConfigError(f"bsuite task {task!r} takes no options besides epsilon, got "
-                      f"{sorted(kwargs)}")
+    raise ConfigError(f"bsuite task {task!r} takes no options besides epsilon, got {sorted(kwargs)}")
   return lambda seed: bsuite_envs.make_environment(task, epsilon=epsilon, seed=seed)
 
 

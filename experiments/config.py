@@ -94,8 +94,7 @@ class ExperimentConfig:
 
   @property
   def checkpoint_interval(self) -> int:
-    return self.checkpoint_every if self.checkpoint_every is not None else (
-        self.eval_every or self.num_steps)
+    return self.checkpoint_every if self.checkpoint_every is not None else (self.eval_every or self.num_steps)
 
   @property
   def log_interval(self) -> int:
@@ -111,17 +110,21 @@ class ExperimentConfig:
   def validate(self, updates_per_call: int | None = None) -> None:
     """Checks the fields; with `updates_per_call`, that every cadence is a multiple of it."""
     if self.dataset is None and self.dataset_factory is None:
-      raise ConfigError("ExperimentConfig needs a dataset: set dataset=<path of an RLDS directory> "
-                        "or dataset_factory=<callable returning one> (e.g. "
-                        "rbve.datasets.bsuite_generation.ensure_dataset)")
+      raise ConfigError(
+        "ExperimentConfig needs a dataset: set dataset=<path of an RLDS directory> "
+        "or dataset_factory=<callable returning one> (e.g. "
+        "rbve.datasets.bsuite_generation.ensure_dataset)"
+      )
     if self.dataset is not None and self.dataset_factory is not None:
       raise ConfigError("ExperimentConfig: set only one of dataset and dataset_factory")
     if self.dataset is not None:
       # A name that is not a path is a TFDS dataset name; that needs load_kwargs['data_dir'].
       if not Path(self.dataset).expanduser().exists() and self.load_kwargs.get("data_dir") is None:
-        raise ConfigError(f"dataset {str(self.dataset)!r} does not exist: pass the directory of an "
-                          f"RLDS dataset (e.g. one written by `rbve dataset bsuite --out DIR`), "
-                          f"or a TFDS name together with load_kwargs['data_dir']")
+        raise ConfigError(
+          f"dataset {str(self.dataset)!r} does not exist: pass the directory of an "
+          f"RLDS dataset (e.g. one written by `rbve dataset bsuite --out DIR`), "
+          f"or a TFDS name together with load_kwargs['data_dir']"
+        )
     for name in ("num_steps", "eval_episodes", "eval_envs"):
       value = getattr(self, name)
       if not isinstance(value, int) or value < 1:
@@ -135,30 +138,40 @@ class ExperimentConfig:
     if self.keep_checkpoints < 1:
       raise ConfigError(f"keep_checkpoints must be >= 1, got {self.keep_checkpoints}")
     if self.eval_backend not in EVAL_BACKENDS:
-      raise ConfigError(f"eval_backend must be one of {', '.join(EVAL_BACKENDS)}, got "
-                        f"{self.eval_backend!r} (--eval-backend python|jax)")
-    if self.eval_backend == "jax" and (self.environment_factory is not None or self.task_kwargs
-                                       or self.task not in jax_bsuite.ENVIRONMENTS):
-      raise ConfigError(f"eval_backend='jax' evaluates the JAX bsuite tasks "
-                        f"({', '.join(jax_bsuite.ENVIRONMENTS)}) without task_kwargs or an "
-                        f"environment_factory; task {self.task!r} needs --eval-backend python")
+      raise ConfigError(
+        f"eval_backend must be one of {', '.join(EVAL_BACKENDS)}, got {self.eval_backend!r} (--eval-backend python|jax)"
+      )
+    if self.eval_backend == "jax" and (
+      self.environment_factory is not None or self.task_kwargs or self.task not in jax_bsuite.ENVIRONMENTS
+    ):
+      raise ConfigError(
+        f"eval_backend='jax' evaluates the JAX bsuite tasks "
+        f"({', '.join(jax_bsuite.ENVIRONMENTS)}) without task_kwargs or an "
+        f"environment_factory; task {self.task!r} needs --eval-backend python"
+      )
     accepted = loaders.kwargs_of(self.loader)
     unknown = sorted(set(self.load_kwargs) - set(accepted))
     if unknown:
-      raise ConfigError(f"load_kwargs has unknown keys {unknown} for loader {self.loader!r}: "
-                        f"expected some of {', '.join(accepted)}")
+      raise ConfigError(
+        f"load_kwargs has unknown keys {unknown} for loader {self.loader!r}: expected some of {', '.join(accepted)}"
+      )
     if updates_per_call is not None:
       k = int(updates_per_call)
-      cadences = {"num_steps": self.num_steps, "eval_every": self.eval_every,
-                  "checkpoint_every": self.checkpoint_interval, "log_every": self.log_interval}
+      cadences = {
+        "num_steps": self.num_steps,
+        "eval_every": self.eval_every,
+        "checkpoint_every": self.checkpoint_interval,
+        "log_every": self.log_interval,
+      }
       for name, value in cadences.items():
         if value and value % k:
           lower, upper = (value // k) * k, (value // k + 1) * k
           suggestion = f"{lower} or {upper}" if lower else f"{upper}"
           raise ConfigError(
-              f"{name}={value} is not a multiple of the agent's updates_per_call={k} (updates run "
-              f"{k} per compiled call): use {name}={suggestion}, or set updates_per_call to a "
-              f"divisor of {value} (e.g. --set updates_per_call=... / agent_overrides)")
+            f"{name}={value} is not a multiple of the agent's updates_per_call={k} (updates run "
+            f"{k} per compiled call): use {name}={suggestion}, or set updates_per_call to a "
+            f"divisor of {value} (e.g. --set updates_per_call=... / agent_overrides)"
+          )
 
 
 def round_to_multiple(value: int, multiple: int) -> int:

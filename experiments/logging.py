@@ -124,10 +124,12 @@ class TensorBoardLogger:
 
   def __init__(self, logdir: str | os.PathLike):
     from tensorflow.core.framework import summary_pb2
+
     tf = tf_module()
     self._tf = tf
     self._metadata = summary_pb2.SummaryMetadata(
-        plugin_data=summary_pb2.SummaryMetadata.PluginData(plugin_name="scalars"))
+      plugin_data=summary_pb2.SummaryMetadata.PluginData(plugin_name="scalars")
+    )
     self._writer = tf.summary.create_file_writer(str(logdir))
 
   def write(self, label: str, row: Mapping[str, Any]) -> None:
@@ -154,14 +156,23 @@ class TensorBoardLogger:
 class ProgressBar:
   """A tqdm bar over learner updates showing updates/s and the latest evaluation score."""
 
-  def __init__(self, total: int, *, initial: int = 0, enabled: bool = True,
-               desc: str | None = None):
+  def __init__(self, total: int, *, initial: int = 0, enabled: bool = True, desc: str | None = None):
     self._bar = None
     self._postfix: dict[str, str] = {}
     if enabled:
       from tqdm.auto import tqdm
-      self._bar = tqdm(total=total, initial=initial, desc=desc, unit="upd", unit_scale=True,
-                       dynamic_ncols=True, file=sys.stderr, smoothing=0.1, mininterval=0.5)
+
+      self._bar = tqdm(
+        total=total,
+        initial=initial,
+        desc=desc,
+        unit="upd",
+        unit_scale=True,
+        dynamic_ncols=True,
+        file=sys.stderr,
+        smoothing=0.1,
+        mininterval=0.5,
+      )
 
   def update(self, n: int, **postfix: Any) -> None:
     if self._bar is None:

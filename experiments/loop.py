@@ -158,8 +158,16 @@ class LoopEnd:
   paused: bool  # stopped by stop_after before num_steps
 
 
-def train(learner: Any, source: DataSource, state: Any, *, step: int, cadence: Cadence,
-          hooks: Hooks = Hooks(), stop_after: int | None = None) -> LoopEnd:
+def train(
+  learner: Any,
+  source: DataSource,
+  state: Any,
+  *,
+  step: int,
+  cadence: Cadence,
+  hooks: Hooks = Hooks(),
+  stop_after: int | None = None,
+) -> LoopEnd:
   """Runs the loop of the module docstring from `step` to cadence.num_steps (or a pause at the first
   step >= stop_after, checkpointed there)."""
   k = int(cadence.updates_per_call)
@@ -172,8 +180,9 @@ def train(learner: Any, source: DataSource, state: Any, *, step: int, cadence: C
       hooks.log(step, metrics)
     if hooks.evaluate is not None and cadence.evaluate_at(step):
       hooks.evaluate(step, state)
-    if hooks.checkpoint is not None and (cadence.checkpoint_at(step) or (
-        stop_after is not None and step >= stop_after)):
+    if hooks.checkpoint is not None and (
+      cadence.checkpoint_at(step) or (stop_after is not None and step >= stop_after)
+    ):
       hooks.checkpoint(step, state)
     for hook in hooks.after_call:
       hook(step, state)

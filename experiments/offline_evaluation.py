@@ -42,38 +42,56 @@ class OfflineEvaluation:
   result: fqe.FQEResult
 
   def to_dict(self) -> dict[str, Any]:
-    return {"run": str(self.run_dir), "checkpoint_step": self.checkpoint_step,
-            "agent": self.agent, "dataset": self.dataset, "epsilon": self.epsilon,
-            **self.result.to_dict()}
+    return {
+      "run": str(self.run_dir),
+      "checkpoint_step": self.checkpoint_step,
+      "agent": self.agent,
+      "dataset": self.dataset,
+      "epsilon": self.epsilon,
+      **self.result.to_dict(),
+    }
 
   def summary(self) -> str:
     r = self.result
-    return (f"FQE estimate of {self.agent} ({self.run_dir}, step {self.checkpoint_step}) on "
-            f"{self.dataset}: V^pi = {r.estimate:.4f}, {100 * r.confidence:g}% bootstrap interval "
-            f"[{r.low:.4f}, {r.high:.4f}] ({r.num_episodes} initial states, {r.num_seeds} FQE "
-            f"seed{'s' if r.num_seeds != 1 else ''}, {r.num_steps} updates, epsilon {self.epsilon:g})")
+    return (
+      f"FQE estimate of {self.agent} ({self.run_dir}, step {self.checkpoint_step}) on "
+      f"{self.dataset}: V^pi = {r.estimate:.4f}, {100 * r.confidence:g}% bootstrap interval "
+      f"[{r.low:.4f}, {r.high:.4f}] ({r.num_episodes} initial states, {r.num_seeds} FQE "
+      f"seed{'s' if r.num_seeds != 1 else ''}, {r.num_steps} updates, epsilon {self.epsilon:g})"
+    )
 
 
-def evaluate_run(run: str | Path, dataset: str = RUN_DATASET, *, num_steps: int = fqe.DEFAULT_STEPS,
-                 seeds: Sequence[int] = (0,), epsilon: Optional[float] = None,
-                 step: Optional[int] = None, loader: Optional[str] = None,
-                 learning_rate: float = fqe.DEFAULT_LEARNING_RATE,
-                 batch_size: int = fqe.DEFAULT_BATCH_SIZE,
-                 target_update_period: int = fqe.DEFAULT_TARGET_UPDATE_PERIOD,
-                 bootstrap: int = fqe.DEFAULT_BOOTSTRAP,
-                 confidence: float = fqe.DEFAULT_CONFIDENCE) -> OfflineEvaluation:
+def evaluate_run(
+  run: str | Path,
+  dataset: str = RUN_DATASET,
+  *,
+  num_steps: int = fqe.DEFAULT_STEPS,
+  seeds: Sequence[int] = (0,),
+  epsilon: Optional[float] = None,
+  step: Optional[int] = None,
+  loader: Optional[str] = None,
+  learning_rate: float = fqe.DEFAULT_LEARNING_RATE,
+  batch_size: int = fqe.DEFAULT_BATCH_SIZE,
+  target_update_period: int = fqe.DEFAULT_TARGET_UPDATE_PERIOD,
+  bootstrap: int = fqe.DEFAULT_BOOTSTRAP,
+  confidence: float = fqe.DEFAULT_CONFIDENCE,
+) -> OfflineEvaluation:
   """FQE of the run's policy on `dataset` ('run': the run's own training dataset)."""
   restored = restore_agent(run, step)
   agent = restored.config
   record_data = restored.record["data"]
   if record_data.get("batches", "transitions") != "transitions":
-    raise ConfigError(f"{restored.run_dir}: agent {agent.name} trains on sequences (recurrent); "
-                      f"offline evaluation supports feed-forward agents only")
+    raise ConfigError(
+      f"{restored.run_dir}: agent {agent.name} trains on sequences (recurrent); "
+      f"offline evaluation supports feed-forward agents only"
+    )
   source = str(record_data["dataset"]) if dataset == RUN_DATASET else str(dataset)
   loader = loader or ("rlds" if dataset != RUN_DATASET else record_data.get("loader", "rlds"))
   if loaders.batches_of(loader) != "transitions":
-    raise ConfigError(f"--loader {loader!r} yields sequences; offline evaluation reads transitions "
-                      f"(rlds, rlu_atari, rlu_control, minari)")
+    raise ConfigError(
+      f"--loader {loader!r} yields sequences; offline evaluation reads transitions "
+      f"(rlds, rlu_atari, rlu_control, minari)"
+    )
   kwargs: dict[str, Any] = {"discount": float(agent.discount), "n_step": 1}
   frame_stack = (record_data.get("load_kwargs") or {}).get("frame_stack")
   if frame_stack:
@@ -83,20 +101,41 @@ def evaluate_run(run: str | Path, dataset: str = RUN_DATASET, *, num_steps: int 
   spec = restored.spec
   found = store.observation_spec
   if tuple(found.shape) != tuple(spec.observation_shape) or int(store.num_actions) > int(spec.num_actions):
-    raise ConfigError(f"{source}: observations {tuple(found.shape)} with {store.num_actions} actions; "
-                      f"the run {restored.run_dir} was trained on {tuple(spec.observation_shape)} "
-                      f"with {spec.num_actions}. Pass a dataset of the run's task")
+    raise ConfigError(
+      f"{source}: observations {tuple(found.shape)} with {store.num_actions} actions; "
+      f"the run {restored.run_dir} was trained on {tuple(spec.observation_shape)} "
+      f"with {spec.num_actions}. Pass a dataset of the run's task"
+    )
   eps = float(agent.evaluation_epsilon if epsilon is None else epsilon)
   if not 0.0 <= eps <= 1.0:
     raise ConfigError(f"--epsilon must lie in [0, 1], found {eps}")
   target_probs = fqe.target_probabilities(restored.networks, restored.policy_params, eps)
-  config = fqe.critic_config(network=agent.network, hidden_sizes=agent.hidden_sizes,
-                             discount=agent.discount, learning_rate=learning_rate,
-                             batch_size=batch_size, target_update_period=target_update_period)
-  result = fqe.fitted_q_evaluation(target_probs, store, spec, config=config, num_steps=num_steps,
-                                   seeds=seeds, bootstrap=bootstrap, confidence=confidence)
-  return OfflineEvaluation(run_dir=Path(restored.run_dir), checkpoint_step=int(restored.step),
-                           agent=agent.name, dataset=source, epsilon=eps, result=result)
+  config = fqe.critic_config(
+    network=agent.network,
+    hidden_sizes=agent.hidden_sizes,
+    discount=agent.discount,
+    learning_rate=learning_rate,
+    batch_size=batch_size,
+    target_update_period=target_update_period,
+  )
+  result = fqe.fitted_q_evaluation(
+    target_probs,
+    store,
+    spec,
+    config=config,
+    num_steps=num_steps,
+    seeds=seeds,
+    bootstrap=bootstrap,
+    confidence=confidence,
+  )
+  return OfflineEvaluation(
+    run_dir=Path(restored.run_dir),
+    checkpoint_step=int(restored.step),
+    agent=agent.name,
+    dataset=source,
+    epsilon=eps,
+    result=result,
+  )
 
 
 def write_result(evaluation: OfflineEvaluation, path: str | Path) -> tuple[Path, Path]:
@@ -126,7 +165,7 @@ def rank_correlation(x: Sequence[float], y: Sequence[float]) -> float:
     return float("nan")
   rx, ry = _ranks(x), _ranks(y)
   rx, ry = rx - rx.mean(), ry - ry.mean()
-  denom = np.sqrt(np.sum(rx ** 2) * np.sum(ry ** 2))
+  denom = np.sqrt(np.sum(rx**2) * np.sum(ry**2))
   return float(np.sum(rx * ry) / denom) if denom > 0 else float("nan")
 
 

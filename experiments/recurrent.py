@@ -67,15 +67,13 @@ class ReseedingActor:
   seed `seed` (a fresh environment per evaluation, so a resumed run evaluates as an uninterrupted
   one), its policy compiled once."""
 
-  def __init__(self, make_actor: Callable[[dm_env.Environment], Any],
-               environment_factory: Callable[[int], Any]):
+  def __init__(self, make_actor: Callable[[dm_env.Environment], Any], environment_factory: Callable[[int], Any]):
     self._environment = _Reseedable(environment_factory)
     self._actor = make_actor(self._environment)
 
   def run_episodes(self, params: Any, num_episodes: int, *, seed: int = 0, num_envs: int = 1) -> Any:
     if int(num_envs) != 1:
-      raise ConfigError(f"recurrent agents evaluate one environment at a time; found eval_envs="
-                        f"{num_envs} (use 1)")
+      raise ConfigError(f"recurrent agents evaluate one environment at a time; found eval_envs={num_envs} (use 1)")
     self._environment.reseed(seed)
     return self._actor.run_episodes(params, num_episodes, seed=seed)
 
@@ -87,8 +85,7 @@ def is_recurrent(builder: Any) -> bool:
 
 def evaluation_actor(builder: Any, policy: Any, environment_factory: Callable[[int], Any]) -> Any:
   """The ReseedingActor of a recurrent agent's evaluation policy."""
-  return ReseedingActor(lambda environment: builder.make_actor(policy, environment),
-                        environment_factory)
+  return ReseedingActor(lambda environment: builder.make_actor(policy, environment), environment_factory)
 
 
 class _Stacked:

@@ -43,21 +43,17 @@ from typing import Any, Callable, Mapping, Sequence
 import jax
 import numpy as np
 
+from rbve import environments
+from rbve import io as rbve_io
+
 # rbve.agents before anything that loads TensorFlow (rlax -> distrax -> tfp breaks otherwise).
-from rbve.agents import builders
-from rbve.agents import ingraph_eval
+from rbve.agents import builders, ingraph_eval
 from rbve.agents.config import AGENTS, agent_config, atari_config, for_float_actions
 from rbve.agents.learning import default_updates_per_call
-from rbve import environments
+from rbve.datasets import loaders, rlu_dmlab, sequences
 from rbve.environments import jax_bsuite
-from rbve import io as rbve_io
-from rbve.datasets import loaders
-from rbve.datasets import rlu_dmlab
-from rbve.datasets import sequences
 from rbve.errors import ConfigError
-from rbve.experiments import checkpointing
-from rbve.experiments import loop
-from rbve.experiments import recurrent
+from rbve.experiments import checkpointing, loop, recurrent
 from rbve.experiments import restore as restore_lib
 from rbve.experiments.config import ExperimentConfig
 from rbve.experiments.logging import ExperimentLogger, ProgressBar
@@ -95,13 +91,21 @@ class ExperimentResult:
   def summary(self) -> dict[str, Any]:
     """JSON-able summary (what experiment.json holds)."""
     return {
-        "agent": self.config.agent, "agent_overrides": dict(self.config.agent_overrides),
-        "task": self.config.task, "seed": self.config.seed,
-        "dataset": self.dataset, "num_steps": self.config.num_steps, "final_step": self.final_step,
-        "final_score": self.final_score, "final_overestimation": self.final_overestimation,
-        "score_window": self.config.score_window, "updates_per_call": self.updates_per_call,
-        "wall_time_s": self.wall_time_s, "completed": self.completed,
-        "resumed_from": self.resumed_from, "evaluations": list(self.evaluations),
+      "agent": self.config.agent,
+      "agent_overrides": dict(self.config.agent_overrides),
+      "task": self.config.task,
+      "seed": self.config.seed,
+      "dataset": self.dataset,
+      "num_steps": self.config.num_steps,
+      "final_step": self.final_step,
+      "final_score": self.final_score,
+      "final_overestimation": self.final_overestimation,
+      "score_window": self.config.score_window,
+      "updates_per_call": self.updates_per_call,
+      "wall_time_s": self.wall_time_s,
+      "completed": self.completed,
+      "resumed_from": self.resumed_from,
+      "evaluations": list(self.evaluations),
     }
 
 
@@ -110,8 +114,9 @@ def evaluation_seed(seed: int, step: int) -> int:
   return int(np.random.SeedSequence([int(seed), int(step), EVAL_STREAM]).generate_state(1)[0] >> 1)
 
 
-def final_score(evaluations: Sequence[Mapping[str, float]], num_steps: int, window: float,
-                key: str = "mean_return") -> float:
+def final_score(
+  evaluations: Sequence[Mapping[str, float]], num_steps: int, window: float, key: str = "mean_return"
+) -> float:
   """Mean of `key` over evaluations at step >= (1 - window) num_steps (the last one if none)."""
   if not evaluations:
     return float("nan")
@@ -155,20 +160,20 @@ def _streaming_spec(builder: Any, dataset: str, config: ExperimentConfig, env_sp
   """The observation spec of a streamed dataset, from its features (nothing is read: the stream
   itself opens at the first update), and the environment's action count."""
   spec = loaders.get(config.loader).spec(dataset, **builder.load_kwargs(**config.load_kwargs))
-  return builders.EnvironmentSpec(tuple(spec.shape), np.dtype(spec.dtype), env_spec.num_actions,
-                                  env_spec.action_minimum, env_spec.action_maximum)
+  return builders.EnvironmentSpec(
+    tuple(spec.shape), np.dtype(spec.dtype), env_spec.num_actions, env_spec.action_minimum, env_spec.action_maximum
+  )
 
 
-def _stream_opener(builder: Any, dataset: str, config: ExperimentConfig,
-                   k: int) -> Callable[[], Any]:
+def _stream_opener(builder: Any, dataset: str, config: ExperimentConfig, k: int) -> Callable[[], Any]:
   """opens batches stacked [K, B, ...] from the streaming iterator, seeded by the run's seed (or by
   load_kwargs' seed, which then picks the episode subset as it does for a store)."""
   kwargs = {"seed": config.seed, **dict(config.load_kwargs)}
 
   def open_stream() -> Any:
-    return builder.make_dataset_iterator(dataset, streaming=True, updates_per_call=k,
-                                         loader=config.loader, shuffle_buffer=config.shuffle_buffer,
-                                         **kwargs)
+    return builder.make_dataset_iterator(
+      dataset, streaming=True, updates_per_call=k, loader=config.loader, shuffle_buffer=config.shuffle_buffer, **kwargs
+    )
 
   return open_stream
 
@@ -177,8 +182,11 @@ def cached_store(builder: Any, dataset: str, load_kwargs: Mapping[str, Any], loa
   """The DeviceStore of (dataset, loader, load kwargs). The latest two small stores (< 256 MiB) are
   cached in-process, so the demo's agents and repeated runs read a bsuite dataset once."""
   kwargs = builder.load_kwargs(**load_kwargs)
-  key = (os.path.abspath(dataset) if os.path.exists(dataset) else dataset, loader,
-         json.dumps(kwargs, sort_keys=True, default=repr))
+  key = (
+    os.path.abspath(dataset) if os.path.exists(dataset) else dataset,
+    loader,
+    json.dumps(kwargs, sort_keys=True, default=repr),
+  )
   if key in _STORE_CACHE:
     return _STORE_CACHE[key]
   store = builder.make_dataset_iterator(dataset, loader=loader, **load_kwargs)
@@ -194,8 +202,9 @@ _ACTORS: "collections.OrderedDict[tuple, Any]" = collections.OrderedDict()
 _MAX_ACTORS = 8
 
 
-def evaluation_actor(builder: Any, policy: Any, env_key: Any, env_factory: Any, *,
-                     backend: str = "python", task: str | None = None) -> Any:
+def evaluation_actor(
+  builder: Any, policy: Any, env_key: Any, env_factory: Any, *, backend: str = "python", task: str | None = None
+) -> Any:
   """The evaluator actor of an evaluation policy in an environment, reused in-process (the policy
   compiles once per program). backend 'jax': an InGraphEvaluator of JAX bsuite `task` (the same
   run_episodes, all episodes in one compiled call; docs/decisions/0110)."""
@@ -205,9 +214,11 @@ def evaluation_actor(builder: Any, policy: Any, env_key: Any, env_factory: Any, 
     return _ACTORS[key][1]
   if backend == "jax":
     if recurrent.is_recurrent(builder) or task not in jax_bsuite.ENVIRONMENTS:
-      raise ConfigError(f"eval_backend 'jax' plays feed-forward agents in the JAX bsuite tasks "
-                        f"({', '.join(jax_bsuite.ENVIRONMENTS)}); task {task!r} needs "
-                        f"--eval-backend python")
+      raise ConfigError(
+        f"eval_backend 'jax' plays feed-forward agents in the JAX bsuite tasks "
+        f"({', '.join(jax_bsuite.ENVIRONMENTS)}); task {task!r} needs "
+        f"--eval-backend python"
+      )
     actor = ingraph_eval.InGraphEvaluator(policy, task, discount=builder.config.discount)
   elif recurrent.is_recurrent(builder):
     actor = recurrent.evaluation_actor(builder, policy, env_factory)
@@ -223,16 +234,16 @@ def task_key(task: str, task_kwargs: Mapping[str, Any]) -> tuple:
   return (task, json.dumps(dict(task_kwargs), sort_keys=True, default=repr))
 
 
-def evaluation_row(actor: Any, policy_params: Any, step: int, *, seed: int, episodes: int,
-                   envs: int, has_values: bool = True) -> dict[str, Any]:
+def evaluation_row(
+  actor: Any, policy_params: Any, step: int, *, seed: int, episodes: int, envs: int, has_values: bool = True
+) -> dict[str, Any]:
   """Evaluation `step` of a run seeded `seed`: `episodes` episodes seeded by evaluation_seed(seed,
   step), `envs` in lockstep. In-process evaluation and the separate evaluator both call this."""
   lockstep = {} if int(envs) == 1 else {"num_envs": int(envs)}  # actors without lockstep play 1
   result = actor.run_episodes(policy_params, episodes, seed=evaluation_seed(seed, step), **lockstep)
   row = {"step": int(step), **result.summary()}
   if not has_values:  # BC's policy reports logits, not action values: no value errors
-    row.update(overestimation_error=float("nan"), value_error=float("nan"),
-               squared_value_error=float("nan"))
+    row.update(overestimation_error=float("nan"), value_error=float("nan"), squared_value_error=float("nan"))
   return row
 
 
@@ -250,44 +261,52 @@ def resolve_agent(config: ExperimentConfig) -> Any:
   if loaders.batches_of(config.loader) == "sequences":
     return recurrent.resolve_config(config.agent, config.agent_overrides)
   if config.agent in recurrent.RECURRENT_AGENTS and config.agent not in AGENTS:
-    raise ConfigError(f"{config.agent} is a recurrent agent: it trains on sequences; pass a sequence "
-                      f"loader (--loader {' or '.join(k for k, v in loaders.BATCHES.items() if v == 'sequences')})")
+    raise ConfigError(
+      f"{config.agent} is a recurrent agent: it trains on sequences; pass a sequence "
+      f"loader (--loader {' or '.join(k for k, v in loaders.BATCHES.items() if v == 'sequences')})"
+    )
   atari = config.task.startswith(environments.ATARI_PREFIX)
   make = atari_config if atari else agent_config
   return make(config.agent, **dict(config.agent_overrides))
 
 
-def _sequence_data(agent: Any, dataset: str, config: ExperimentConfig, k: int,
-                   env_spec: Any) -> tuple[Any, Any, Callable[[], Any] | None]:
+def _sequence_data(
+  agent: Any, dataset: str, config: ExperimentConfig, k: int, env_spec: Any
+) -> tuple[Any, Any, Callable[[], Any] | None]:
   """(device sequence store or None, spec, stream opener or None) of a sequence run."""
   read = loaders.get(config.loader)
   kwargs = {"discount": agent.discount, "n_step": agent.n_step, **dict(config.load_kwargs)}
   if not config.streaming:
     store = read.load(dataset, **kwargs)
-    spec = builders.EnvironmentSpec(tuple(store.observation_spec.shape),
-                                    np.dtype(store.observation_spec.dtype), int(store.num_actions))
+    spec = builders.EnvironmentSpec(
+      tuple(store.observation_spec.shape), np.dtype(store.observation_spec.dtype), int(store.num_actions)
+    )
     return sequences.device_sequence_store(store), spec, None
   obs = read.spec(dataset, **kwargs)
-  num_actions = (env_spec.num_actions if env_spec is not None else
-                 rlu_dmlab.NUM_ACTIONS if config.loader == "rlu_dmlab" else None)
+  num_actions = (
+    env_spec.num_actions if env_spec is not None else rlu_dmlab.NUM_ACTIONS if config.loader == "rlu_dmlab" else None
+  )
   if num_actions is None:
-    raise ConfigError(f"a streamed sequence dataset on task {config.task!r}: the action count comes "
-                      f"from the environment, which is not available; drop --streaming")
+    raise ConfigError(
+      f"a streamed sequence dataset on task {config.task!r}: the action count comes "
+      f"from the environment, which is not available; drop --streaming"
+    )
   spec = builders.EnvironmentSpec(tuple(obs.shape), np.dtype(obs.dtype), int(num_actions))
 
   def open_stream() -> Any:
-    stream = read.stream(dataset, agent.sample_batch_size,
-                         **{"seed": config.seed, "shuffle_buffer": config.shuffle_buffer, **kwargs})
+    stream = read.stream(
+      dataset, agent.sample_batch_size, **{"seed": config.seed, "shuffle_buffer": config.shuffle_buffer, **kwargs}
+    )
     return recurrent.stacked(stream, k)
 
   return None, spec, open_stream
 
 
 def run_experiment(
-    config: ExperimentConfig,
-    *,
-    stop_after: int | None = None,
-    callbacks: Sequence[Callback] = (),
+  config: ExperimentConfig,
+  *,
+  stop_after: int | None = None,
+  callbacks: Sequence[Callback] = (),
 ) -> ExperimentResult:
   """Trains `config.agent` on the dataset, evaluating, logging and checkpointing; resumes if it can.
 
@@ -302,20 +321,22 @@ def run_experiment(
   config.validate()
   agent = resolve_agent(config)
   builder = restore_lib.builder_of(agent)
-  k = choose_updates_per_call(config, agent.updates_per_call,
-                              default_updates_per_call(agent.network))
+  k = choose_updates_per_call(config, agent.updates_per_call, default_updates_per_call(agent.network))
   for name in ("n_step", "discount", "frame_stack"):
     if name in config.load_kwargs and config.load_kwargs[name] != getattr(agent, name):
-      raise ConfigError(f"load_kwargs[{name!r}]={config.load_kwargs[name]!r} differs from the "
-                        f"agent's {name}={getattr(agent, name)!r}: set it once, as an agent "
-                        f"override (agent_overrides / --set {name}=...)")
+      raise ConfigError(
+        f"load_kwargs[{name!r}]={config.load_kwargs[name]!r} differs from the "
+        f"agent's {name}={getattr(agent, name)!r}: set it once, as an agent "
+        f"override (agent_overrides / --set {name}=...)"
+      )
   dataset = _resolve_dataset(config)
   batches = loaders.batches_of(config.loader)
   skipped = None if config.environment_factory is not None else environments.unavailable(config.task)
   env_factory = None
   if skipped is None:
     env_factory = config.environment_factory or environments.environment_factory(
-        config.task, **dict(config.task_kwargs))
+      config.task, **dict(config.task_kwargs)
+    )
   env_spec = builders.EnvironmentSpec.from_environment(env_factory(0)) if env_factory else None
   opener = None
   if batches == "sequences":
@@ -328,16 +349,18 @@ def run_experiment(
     spec = builders.EnvironmentSpec.from_store(store)
   if env_spec is None:
     env_spec = spec  # no environment here: the dataset's spec is the one recorded
-  if (tuple(env_spec.observation_shape) != tuple(spec.observation_shape)
-      or env_spec.num_actions < spec.num_actions):
+  if tuple(env_spec.observation_shape) != tuple(spec.observation_shape) or env_spec.num_actions < spec.num_actions:
     raise ConfigError(
-        f"dataset {dataset} (observations {tuple(spec.observation_shape)}, {spec.num_actions} "
-        f"actions) does not fit task {config.task!r} (observations "
-        f"{tuple(env_spec.observation_shape)}, {env_spec.num_actions} actions): pass the --task "
-        f"the dataset was recorded in")
-  spec = spec._replace(num_actions=env_spec.num_actions,  # float actions: the task's bounds
-                      action_minimum=env_spec.action_minimum or spec.action_minimum,
-                      action_maximum=env_spec.action_maximum or spec.action_maximum)
+      f"dataset {dataset} (observations {tuple(spec.observation_shape)}, {spec.num_actions} "
+      f"actions) does not fit task {config.task!r} (observations "
+      f"{tuple(env_spec.observation_shape)}, {env_spec.num_actions} actions): pass the --task "
+      f"the dataset was recorded in"
+    )
+  spec = spec._replace(
+    num_actions=env_spec.num_actions,  # float actions: the task's bounds
+    action_minimum=env_spec.action_minimum or spec.action_minimum,
+    action_maximum=env_spec.action_maximum or spec.action_maximum,
+  )
   if spec.continuous:  # float action vectors: the head's float-action form (docs/control.md)
     agent = for_float_actions(agent)
 
@@ -345,15 +368,20 @@ def run_experiment(
     agent = recurrent.configure(agent, spec, config.agent_overrides)
   made = restore_lib.program(agent, spec, k)
   learner = made.learner
-  env_key = (task_key(config.task, config.task_kwargs) if config.environment_factory is None
-             else ("factory", id(env_factory)))
+  env_key = (
+    task_key(config.task, config.task_kwargs) if config.environment_factory is None else ("factory", id(env_factory))
+  )
   actor = None
   if env_factory is not None:
-    actor = evaluation_actor(made.builder, made.policy, env_key, env_factory,
-                             backend=config.eval_backend, task=config.task)
+    actor = evaluation_actor(
+      made.builder, made.policy, env_key, env_factory, backend=config.eval_backend, task=config.task
+    )
   else:
-    print(f"rbve: {config.agent} on {config.task}: evaluation skipped ({skipped}); the run trains, "
-          f"checkpoints and logs as usual", flush=True)
+    print(
+      f"rbve: {config.agent} on {config.task}: evaluation skipped ({skipped}); the run trains, "
+      f"checkpoints and logs as usual",
+      flush=True,
+    )
   if store is not None:
     source: loop.DataSource = loop.StoreSource(store)
   else:
@@ -382,15 +410,20 @@ def run_experiment(
       wall_before = float(restored.runner_state.get("wall_time_s", 0.0))
       resumed_from = step
       if step > config.num_steps:
-        raise ConfigError(f"{found} is at step {step}, beyond num_steps={config.num_steps}: raise "
-                          f"num_steps or use a new workdir")
+        raise ConfigError(
+          f"{found} is at step {step}, beyond num_steps={config.num_steps}: raise num_steps or use a new workdir"
+        )
       if int(np.asarray(state.step)) != step:
-        raise ConfigError(f"{found}: learner state step {int(np.asarray(state.step))} != runner "
-                          f"step {step}; the checkpoint is inconsistent, delete it")
+        raise ConfigError(
+          f"{found}: learner state step {int(np.asarray(state.step))} != runner "
+          f"step {step}; the checkpoint is inconsistent, delete it"
+        )
       if not source.restore_state(found / STREAM_STATE) and config.streaming and step > 0:
-        warnings.warn(f"{found} has no saved stream position: the stream restarts from its "
-                      "beginning (the resumed run will not match an uninterrupted one)",
-                      stacklevel=2)
+        warnings.warn(
+          f"{found} has no saved stream position: the stream restarts from its "
+          "beginning (the resumed run will not match an uninterrupted one)",
+          stacklevel=2,
+        )
 
   if state is None:
     state = learner.init(jax.random.PRNGKey(config.seed))
@@ -409,16 +442,24 @@ def run_experiment(
   timer = {"t": time.perf_counter(), "step": step}  # the last timing row: its time and step
 
   def evaluate(at: int, state: Any) -> None:
-    row = evaluation_row(actor, learner.policy_params(state), at, seed=config.seed,
-                         episodes=config.eval_episodes, envs=config.eval_envs,
-                         has_values=has_values)
+    row = evaluation_row(
+      actor,
+      learner.policy_params(state),
+      at,
+      seed=config.seed,
+      episodes=config.eval_episodes,
+      envs=config.eval_envs,
+      has_values=has_values,
+    )
     evaluations.append(row)
     if logger is not None:
       logger.write("eval", row)
     bar.update(0, eval=row["mean_return"], overest=row["overestimation_error"])
     if config.print_evaluations:
-      line = (f"[{config.agent}] step {at}: return {row['mean_return']:.3f}, over-estimation "
-              f"{row['overestimation_error']:.4g}, value error {row['value_error']:.4g}")
+      line = (
+        f"[{config.agent}] step {at}: return {row['mean_return']:.3f}, over-estimation "
+        f"{row['overestimation_error']:.4g}, value error {row['value_error']:.4g}"
+      )
       if config.progress:
         bar.write(line)
       else:
@@ -428,46 +469,58 @@ def run_experiment(
     if ckpt_root is None:
       return
     runner_state = {
-        "step": int(at), "evaluations": evaluations,
-        "wall_time_s": wall_before + time.perf_counter() - t_start,
-        "csv_rows": ({label: logger.csv(label).num_rows for label in CSV_LABELS}
-                     if logger is not None else {}),
+      "step": int(at),
+      "evaluations": evaluations,
+      "wall_time_s": wall_before + time.perf_counter() - t_start,
+      "csv_rows": ({label: logger.csv(label).num_rows for label in CSV_LABELS} if logger is not None else {}),
     }
 
     def extra(directory: Path) -> None:  # the stream's position: a resumed run reads the same batches
       source.save_state(directory / STREAM_STATE)
 
-    checkpointing.save(ckpt_root, at, {"learner": state}, runner_state,
-                       keep=config.keep_checkpoints,
-                       extra=extra if isinstance(source, loop.StreamSource) and source.can_save
-                       else None)
+    checkpointing.save(
+      ckpt_root,
+      at,
+      {"learner": state},
+      runner_state,
+      keep=config.keep_checkpoints,
+      extra=extra if isinstance(source, loop.StreamSource) and source.can_save else None,
+    )
 
   def log(at: int, metrics: Mapping[str, Any]) -> None:
     if logger is not None:
       logger.write("train", _metrics_row(at, metrics))
       elapsed = time.perf_counter() - timer["t"]
-      logger.write("timing", {"step": at,
-                              "updates_per_s": (at - timer["step"]) / max(elapsed, 1e-9),
-                              "wall_time_s": wall_before + time.perf_counter() - t_start})
+      logger.write(
+        "timing",
+        {
+          "step": at,
+          "updates_per_s": (at - timer["step"]) / max(elapsed, 1e-9),
+          "wall_time_s": wall_before + time.perf_counter() - t_start,
+        },
+      )
     timer["t"], timer["step"] = time.perf_counter(), at
 
   def count(at: int, state: Any) -> None:
     bar.update(k)
 
-  if (actor is not None and step == 0 and config.eval_at_start
-      and not any(e["step"] == 0 for e in evaluations)):
+  if actor is not None and step == 0 and config.eval_at_start and not any(e["step"] == 0 for e in evaluations):
     evaluate(0, state)
     save(0, state)
 
-  cadence = loop.Cadence(num_steps=config.num_steps, updates_per_call=k,
-                         log_every=config.log_interval, eval_every=config.eval_every,
-                         checkpoint_every=config.checkpoint_interval)
-  hooks = loop.Hooks(log=log, evaluate=evaluate if actor is not None else None, checkpoint=save,
-                     after_call=(count, *callbacks))
+  cadence = loop.Cadence(
+    num_steps=config.num_steps,
+    updates_per_call=k,
+    log_every=config.log_interval,
+    eval_every=config.eval_every,
+    checkpoint_every=config.checkpoint_interval,
+  )
+  hooks = loop.Hooks(
+    log=log, evaluate=evaluate if actor is not None else None, checkpoint=save, after_call=(count, *callbacks)
+  )
   timer["t"] = time.perf_counter()
   try:
-    end = loop.train(learner, source, state, step=step, cadence=cadence, hooks=hooks,
-                     stop_after=stop_after)
+    end = loop.train(learner, source, state, step=step, cadence=cadence, hooks=hooks, stop_after=stop_after)
   finally:
     bar.close()
     if logger is not None:
@@ -476,14 +529,19 @@ def run_experiment(
 
   completed = step >= config.num_steps and not end.paused
   result = ExperimentResult(
-      config=config, final_step=step, evaluations=tuple(evaluations),
-      final_score=final_score(evaluations, config.num_steps, config.score_window),
-      final_overestimation=final_score(evaluations, config.num_steps, config.score_window,
-                                       key="overestimation_error"),
-      wall_time_s=wall_before + time.perf_counter() - t_start, updates_per_call=k,
-      completed=completed, resumed_from=resumed_from, dataset=dataset, state=state,
-      policy_params=learner.policy_params(state))
+    config=config,
+    final_step=step,
+    evaluations=tuple(evaluations),
+    final_score=final_score(evaluations, config.num_steps, config.score_window),
+    final_overestimation=final_score(evaluations, config.num_steps, config.score_window, key="overestimation_error"),
+    wall_time_s=wall_before + time.perf_counter() - t_start,
+    updates_per_call=k,
+    completed=completed,
+    resumed_from=resumed_from,
+    dataset=dataset,
+    state=state,
+    policy_params=learner.policy_params(state),
+  )
   if workdir is not None and completed:
     rbve_io.atomic_write_json(workdir / RESULT_FILE, result.summary())
   return result
-

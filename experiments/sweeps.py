@@ -30,8 +30,12 @@ COEFFICIENTS: tuple[float, ...] = (0.005, 0.01, 0.05, 0.1, 1.0)
 # BCQ's only regularising knob is the action-filter threshold tau (a ratio of BC probabilities in
 # [0, 1]); it is swept over the same values: 0.005 is nearly unconstrained, 1 keeps the BC argmax.
 COEFFICIENT_FIELD: dict[str, str] = {
-    "BR": "ranking_coef", "BRr": "ranking_coef", "QR": "ranking_coef", "QRr": "ranking_coef",
-    "CQL": "cql_coef", "BCQ": "bcq_threshold",
+  "BR": "ranking_coef",
+  "BRr": "ranking_coef",
+  "QR": "ranking_coef",
+  "QRr": "ranking_coef",
+  "CQL": "cql_coef",
+  "BCQ": "bcq_threshold",
 }
 
 
@@ -64,8 +68,7 @@ class Preset:
     return dataclasses.replace(self, **changes)
 
 
-PAPER = Preset(name="paper", num_steps=2_000_000, batch_size=128, eval_every=20_000,
-               eval_episodes=10)
+PAPER = Preset(name="paper", num_steps=2_000_000, batch_size=128, eval_every=20_000, eval_episodes=10)
 
 # 2 CPU cores, under an hour: 3 tasks x 3 noise levels x 2 seeds, one learning rate (the paper's
 # chosen 1e-4, appendix D) and the paper's chosen coefficients (ranking 0.05, CQL 0.01, BCQ
@@ -73,10 +76,19 @@ PAPER = Preset(name="paper", num_steps=2_000_000, batch_size=128, eval_every=20_
 # datasets (all episodes of a short online run). A point on the protocol's curve, not the paper's
 # numbers.
 REDUCED = Preset(
-    name="reduced", num_steps=5_000, batch_size=128, eval_every=2_500, eval_episodes=5,
-    score_window=0.5, epsilons=(0.0, 0.2, 0.4), seeds=(0, 1),
-    learning_rates=(1e-4,), coefficients=(0.05,), dataset_fraction=1.0,
-    dataset_episodes={"cartpole": 60, "catch": 200, "mountain_car": 20})
+  name="reduced",
+  num_steps=5_000,
+  batch_size=128,
+  eval_every=2_500,
+  eval_episodes=5,
+  score_window=0.5,
+  epsilons=(0.0, 0.2, 0.4),
+  seeds=(0, 1),
+  learning_rates=(1e-4,),
+  coefficients=(0.05,),
+  dataset_fraction=1.0,
+  dataset_episodes={"cartpole": 60, "catch": 200, "mountain_car": 20},
+)
 
 # Coefficient per method where a preset fixes a single one (the paper's tuned values, appendix D).
 SINGLE_COEFFICIENT: dict[str, float] = {"CQL": 0.01, "BCQ": 0.3}
@@ -136,8 +148,7 @@ class RunSpec:
     """Stable across processes and machines: readable fields + 8 hex digits of the full config."""
     digest = hashlib.sha1(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:8]
     coef = "none" if self.coefficient is None else f"{self.coefficient:g}"
-    return (f"{self.method}_{self.task}_eps{self.epsilon:g}_seed{self.seed}"
-            f"_lr{self.learning_rate:g}_coef{coef}_{digest}")
+    return f"{self.method}_{self.task}_eps{self.epsilon:g}_seed{self.seed}_lr{self.learning_rate:g}_coef{coef}_{digest}"
 
   def agent_overrides(self) -> dict[str, Any]:
     """AgentConfig overrides: learning rate, batch size, the coefficient's field, `extra`."""
@@ -146,9 +157,10 @@ class RunSpec:
       field = COEFFICIENT_FIELD.get(self.method)
       if field is None:
         raise errors.ConfigError(
-            f"run {self.method}: a coefficient {self.coefficient} was given but {self.method} has "
-            f"no regularisation coefficient (methods with one: {sorted(COEFFICIENT_FIELD)}); pass "
-            f"None")
+          f"run {self.method}: a coefficient {self.coefficient} was given but {self.method} has "
+          f"no regularisation coefficient (methods with one: {sorted(COEFFICIENT_FIELD)}); pass "
+          f"None"
+        )
       overrides[field] = self.coefficient
     overrides.update(dict(self.extra))
     return overrides
@@ -161,19 +173,30 @@ class RunSpec:
   @classmethod
   def from_dict(cls, d: dict[str, Any]) -> "RunSpec":
     """Inverse of to_dict, also from CSV strings."""
+
     def num(x: Any, kind: type) -> Any:
       return None if x in (None, "", "None") else kind(float(x)) if kind is int else kind(x)
+
     extra = d.get("extra") or ""
     extra_t = tuple(sorted(json.loads(extra).items())) if isinstance(extra, str) and extra else ()
     return cls(
-        study=str(d["study"]), method=str(d["method"]), task=str(d["task"]),
-        epsilon=float(d["epsilon"]), seed=int(float(d["seed"])),
-        learning_rate=float(d["learning_rate"]), coefficient=num(d.get("coefficient"), float),
-        num_steps=int(float(d["num_steps"])), batch_size=int(float(d["batch_size"])),
-        eval_every=int(float(d["eval_every"])), eval_episodes=int(float(d["eval_episodes"])),
-        score_window=float(d["score_window"]), dataset_fraction=float(d["dataset_fraction"]),
-        dataset_episodes=num(d.get("dataset_episodes"), int),
-        load_fraction=float(d.get("load_fraction", 1.0) or 1.0), extra=extra_t)
+      study=str(d["study"]),
+      method=str(d["method"]),
+      task=str(d["task"]),
+      epsilon=float(d["epsilon"]),
+      seed=int(float(d["seed"])),
+      learning_rate=float(d["learning_rate"]),
+      coefficient=num(d.get("coefficient"), float),
+      num_steps=int(float(d["num_steps"])),
+      batch_size=int(float(d["batch_size"])),
+      eval_every=int(float(d["eval_every"])),
+      eval_episodes=int(float(d["eval_episodes"])),
+      score_window=float(d["score_window"]),
+      dataset_fraction=float(d["dataset_fraction"]),
+      dataset_episodes=num(d.get("dataset_episodes"), int),
+      load_fraction=float(d.get("load_fraction", 1.0) or 1.0),
+      extra=extra_t,
+    )
 
 
 def method_grid(method: str, preset: Preset) -> list[tuple[float, float | None]]:
@@ -187,9 +210,15 @@ def method_grid(method: str, preset: Preset) -> list[tuple[float, float | None]]
   return [(lr, c) for lr in preset.learning_rates for c in coefs]
 
 
-def make_runs(preset: Preset, *, tasks: Iterable[str] | None = None,
-              methods: Iterable[str] | None = None, epsilons: Iterable[float] | None = None,
-              seeds: Iterable[int] | None = None, study: str = "bsuite") -> list[RunSpec]:
+def make_runs(
+  preset: Preset,
+  *,
+  tasks: Iterable[str] | None = None,
+  methods: Iterable[str] | None = None,
+  epsilons: Iterable[float] | None = None,
+  seeds: Iterable[int] | None = None,
+  study: str = "bsuite",
+) -> list[RunSpec]:
   """The run list: methods x grid x tasks x epsilons x seeds, in that nesting order."""
   tasks = tuple(tasks) if tasks else preset.tasks
   methods = tuple(methods) if methods else preset.methods
@@ -197,8 +226,7 @@ def make_runs(preset: Preset, *, tasks: Iterable[str] | None = None,
   seeds = tuple(seeds) if seeds is not None and len(tuple(seeds)) else preset.seeds
   for t in tasks:
     if t not in TASKS:
-      raise errors.ConfigError(f"--tasks: {t!r} is not a bsuite task of the study; expected "
-                               f"{TASKS}")
+      raise errors.ConfigError(f"--tasks: {t!r} is not a bsuite task of the study; expected {TASKS}")
   for m in methods:
     if m not in METHODS and m not in ("Q", "BRr", "IQN"):
       raise errors.ConfigError(f"--methods: {m!r} unknown; expected names from {METHODS}")
@@ -209,12 +237,24 @@ def make_runs(preset: Preset, *, tasks: Iterable[str] | None = None,
         for eps in epsilons:
           for seed in seeds:
             episodes = (preset.dataset_episodes or {}).get(task)
-            runs.append(RunSpec(
-                study=study, method=method, task=task, epsilon=float(eps), seed=int(seed),
-                learning_rate=lr, coefficient=coef, num_steps=preset.num_steps,
-                batch_size=preset.batch_size, eval_every=preset.eval_every,
-                eval_episodes=preset.eval_episodes, score_window=preset.score_window,
-                dataset_fraction=preset.dataset_fraction, dataset_episodes=episodes))
+            runs.append(
+              RunSpec(
+                study=study,
+                method=method,
+                task=task,
+                epsilon=float(eps),
+                seed=int(seed),
+                learning_rate=lr,
+                coefficient=coef,
+                num_steps=preset.num_steps,
+                batch_size=preset.batch_size,
+                eval_every=preset.eval_every,
+                eval_episodes=preset.eval_episodes,
+                score_window=preset.score_window,
+                dataset_fraction=preset.dataset_fraction,
+                dataset_episodes=episodes,
+              )
+            )
   return runs
 
 
@@ -234,8 +274,7 @@ def protocol_score(history: Sequence[tuple[int, float]], num_steps: int, window:
   lies inside the window. Raises ConfigError on an empty history.
   """
   if not history:
-    raise errors.ConfigError("protocol score: the run has no evaluations; set eval_every <= "
-                             "num_steps")
+    raise errors.ConfigError("protocol score: the run has no evaluations; set eval_every <= num_steps")
   start = (1.0 - window) * num_steps
   inside = [r for s, r in history if s >= start - 1e-9]
   if not inside:

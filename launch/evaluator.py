@@ -33,11 +33,9 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-from rbve import environments
-from rbve import errors
+from rbve import environments, errors
 from rbve import io as rbve_io
-from rbve.experiments import checkpointing
-from rbve.experiments import restore
+from rbve.experiments import checkpointing, restore
 from rbve.experiments import run as run_lib
 
 EVAL_CSV = "evaluator/eval.csv"
@@ -64,8 +62,15 @@ def checkpoint_step(path: Path) -> int:
 class Evaluator:
   """Evaluates each complete checkpoint under `checkpoint_dir` once; rows go to `csv_path`."""
 
-  def __init__(self, checkpoint_dir: str | Path, evaluate_fn: EvaluateFn, csv_path: str | Path, *,
-               list_fn: ListFn = default_list_fn, log: Callable[[str], None] | None = None):
+  def __init__(
+    self,
+    checkpoint_dir: str | Path,
+    evaluate_fn: EvaluateFn,
+    csv_path: str | Path,
+    *,
+    list_fn: ListFn = default_list_fn,
+    log: Callable[[str], None] | None = None,
+  ):
     self.checkpoint_dir = Path(checkpoint_dir)
     self.evaluate_fn = evaluate_fn
     self.csv_path = Path(csv_path)
@@ -104,14 +109,17 @@ class Evaluator:
       try:
         metrics = self.evaluate_fn(Path(path), step)
       except FileNotFoundError:  # pruned by the learner between listing and reading
-        self.log(f"[evaluator] checkpoint {Path(path).name} disappeared before it was read; "
-                 f"skipped")
+        self.log(f"[evaluator] checkpoint {Path(path).name} disappeared before it was read; skipped")
         self.evaluated.add(step)
         self.missed.append(step)
         continue
-      row = {"step": step, "checkpoint": Path(path).name, **metrics,
-             "eval_wall_s": round(time.perf_counter() - t0, 4),
-             "evaluated_at": round(time.time(), 3)}
+      row = {
+        "step": step,
+        "checkpoint": Path(path).name,
+        **metrics,
+        "eval_wall_s": round(time.perf_counter() - t0, 4),
+        "evaluated_at": round(time.time(), 3),
+      }
       self._append(row)
       self.evaluated.add(step)
       new_rows.append(row)
@@ -120,8 +128,14 @@ class Evaluator:
       self.log(f"[evaluator] step {step}: {text}")
     return new_rows
 
-  def run(self, *, done: Callable[[], bool] = lambda: False, final_step: int | None = None,
-          poll_interval: float = 1.0, timeout: float | None = None) -> list[dict[str, Any]]:
+  def run(
+    self,
+    *,
+    done: Callable[[], bool] = lambda: False,
+    final_step: int | None = None,
+    poll_interval: float = 1.0,
+    timeout: float | None = None,
+  ) -> list[dict[str, Any]]:
     """Polls until `done()` (then polls once more), `final_step` is evaluated, or `timeout` s."""
     start = time.monotonic()
     rows: list[dict[str, Any]] = []
@@ -132,8 +146,7 @@ class Evaluator:
       if finished or (final_step is not None and final_step in self.evaluated):
         return rows
       if timeout is not None and time.monotonic() - start > timeout:
-        self.log(f"[evaluator] timeout after {timeout:.0f}s; {len(self.evaluated)} checkpoints "
-                 f"evaluated")
+        self.log(f"[evaluator] timeout after {timeout:.0f}s; {len(self.evaluated)} checkpoints evaluated")
         return rows
       time.sleep(poll_interval)
 
@@ -142,30 +155,43 @@ class Evaluator:
 # The real evaluation: restore a learner checkpoint, play the greedy policy without action noise.
 
 
-def check_flags(record: Mapping[str, Any], run_dir: Path, *, agent: str | None = None,
-                overrides: Mapping[str, Any] | None = None) -> None:
+def check_flags(
+  record: Mapping[str, Any], run_dir: Path, *, agent: str | None = None, overrides: Mapping[str, Any] | None = None
+) -> None:
   """ConfigError when --agent / --set disagree with the agent the run record holds."""
   path = restore.record_path(run_dir)
   recorded = record["agent"]
   names = {recorded.get("name"), record["requested"].get("agent")}
   if agent is not None and agent not in names:
-    raise errors.ConfigError(f"--agent {agent} conflicts with {path} (agent "
-                             f"{record['requested'].get('agent')}): the agent is rebuilt from the "
-                             f"record; drop --agent")
+    raise errors.ConfigError(
+      f"--agent {agent} conflicts with {path} (agent "
+      f"{record['requested'].get('agent')}): the agent is rebuilt from the "
+      f"record; drop --agent"
+    )
   for field, value in dict(overrides or {}).items():
     if field not in recorded:
-      raise errors.ConfigError(f"--set {field}=...: {field!r} is not an AgentConfig field (fields: "
-                               f"{', '.join(sorted(recorded))})")
+      raise errors.ConfigError(
+        f"--set {field}=...: {field!r} is not an AgentConfig field (fields: {', '.join(sorted(recorded))})"
+      )
     if restore.jsonable(value) != recorded[field]:
-      raise errors.ConfigError(f"--set {field}={value!r} conflicts with {path} ({field}="
-                               f"{recorded[field]!r}): the agent is rebuilt from the record; drop "
-                               f"--set {field}")
+      raise errors.ConfigError(
+        f"--set {field}={value!r} conflicts with {path} ({field}="
+        f"{recorded[field]!r}): the agent is rebuilt from the record; drop "
+        f"--set {field}"
+      )
 
 
-def checkpoint_evaluate_fn(run_dir: str | Path, *, task: str | None = None, seed: int | None = None,
-                           eval_episodes: int | None = None, eval_envs: int | None = None,
-                           agent: str | None = None, overrides: Mapping[str, Any] | None = None,
-                           environment_factory: Callable[[int], Any] | None = None) -> EvaluateFn:
+def checkpoint_evaluate_fn(
+  run_dir: str | Path,
+  *,
+  task: str | None = None,
+  seed: int | None = None,
+  eval_episodes: int | None = None,
+  eval_envs: int | None = None,
+  agent: str | None = None,
+  overrides: Mapping[str, Any] | None = None,
+  environment_factory: Callable[[int], Any] | None = None,
+) -> EvaluateFn:
   """evaluate(path, step) for the checkpoints of run directory `run_dir`.
 
   restore.restore_agent(path) rebuilds the agent from the run record and the checkpoint; the
@@ -185,24 +211,36 @@ def checkpoint_evaluate_fn(run_dir: str | Path, *, task: str | None = None, seed
       if factory is None and task is not None and task != ev["task"]:
         factory = environments.environment_factory(task)
       settings.update(
-          record=record, task=task or ev["task"],
-          factory=restore.environment_factory(record, factory),
-          seed=int(record["training"]["seed"] if seed is None else seed),
-          episodes=int(ev["episodes"] if eval_episodes is None else eval_episodes),
-          envs=int(ev.get("envs", 1) if eval_envs is None else eval_envs),
-          backend=restore.eval_backend(record) if factory is None else "python")
+        record=record,
+        task=task or ev["task"],
+        factory=restore.environment_factory(record, factory),
+        seed=int(record["training"]["seed"] if seed is None else seed),
+        episodes=int(ev["episodes"] if eval_episodes is None else eval_episodes),
+        envs=int(ev.get("envs", 1) if eval_envs is None else eval_envs),
+        backend=restore.eval_backend(record) if factory is None else "python",
+      )
     return settings
 
   def evaluate(path: Path, step: int) -> dict[str, Any]:
     s = resolve()
     restored = restore.restore_agent(path, run_dir=run_dir)
-    actor = run_lib.evaluation_actor(restored.builder, restored.policy,
-                                     run_lib.task_key(s["task"], {}) if environment_factory is None
-                                     else ("factory", id(environment_factory)), s["factory"],
-                                     backend=s["backend"], task=s["task"])
-    row = run_lib.evaluation_row(actor, restored.policy_params, step, seed=s["seed"],
-                                 episodes=s["episodes"], envs=s["envs"],
-                                 has_values=restore.has_values(restored.builder))
+    actor = run_lib.evaluation_actor(
+      restored.builder,
+      restored.policy,
+      run_lib.task_key(s["task"], {}) if environment_factory is None else ("factory", id(environment_factory)),
+      s["factory"],
+      backend=s["backend"],
+      task=s["task"],
+    )
+    row = run_lib.evaluation_row(
+      actor,
+      restored.policy_params,
+      step,
+      seed=s["seed"],
+      episodes=s["episodes"],
+      envs=s["envs"],
+      has_values=restore.has_values(restored.builder),
+    )
     row.pop("step")
     return row
 
@@ -219,17 +257,20 @@ def _learner_entry(config: Any) -> None:
   done.write_text(json.dumps({"num_steps": int(config.num_steps), "finished_at": time.time()}))
 
 
-def _evaluator_entry(workdir: str, poll_interval: float, timeout: float | None,
-                     final_step: int | None) -> None:
+def _evaluator_entry(workdir: str, poll_interval: float, timeout: float | None, final_step: int | None) -> None:
   workdir_p = Path(workdir)
-  ev = Evaluator(workdir_p / CHECKPOINT_SUBDIR, checkpoint_evaluate_fn(workdir_p),
-                 workdir_p / EVAL_CSV)
-  ev.run(done=lambda: (workdir_p / LEARNER_DONE).exists(), final_step=final_step,
-         poll_interval=poll_interval, timeout=timeout)
+  ev = Evaluator(workdir_p / CHECKPOINT_SUBDIR, checkpoint_evaluate_fn(workdir_p), workdir_p / EVAL_CSV)
+  ev.run(
+    done=lambda: (workdir_p / LEARNER_DONE).exists(),
+    final_step=final_step,
+    poll_interval=poll_interval,
+    timeout=timeout,
+  )
 
 
-def run_learner_and_evaluator(config: Any, *, poll_interval: float = 0.5,
-                              timeout: float | None = None) -> list[dict[str, str]]:
+def run_learner_and_evaluator(
+  config: Any, *, poll_interval: float = 0.5, timeout: float | None = None
+) -> list[dict[str, str]]:
   """Trains `config` in one process while another evaluates its checkpoints; returns the eval rows.
 
   The learner runs with periodic in-process evaluation off (eval_every=0), a checkpoint every
@@ -238,14 +279,14 @@ def run_learner_and_evaluator(config: Any, *, poll_interval: float = 0.5,
   if config.workdir is None:
     raise errors.ConfigError("learner + evaluator processes need ExperimentConfig.workdir")
   every = int(config.eval_every) or int(config.num_steps)
-  learner_config = config.replace(eval_every=0, checkpoint_every=every,
-                                  keep_checkpoints=int(config.num_steps) // every + 2)
+  learner_config = config.replace(
+    eval_every=0, checkpoint_every=every, keep_checkpoints=int(config.num_steps) // every + 2
+  )
   workdir = Path(config.workdir)
   (workdir / LEARNER_DONE).unlink(missing_ok=True)
   ctx = mp.get_context("spawn")
   learner = ctx.Process(target=_learner_entry, args=(learner_config,), name="learner")
-  evaluator = ctx.Process(target=_evaluator_entry,
-                          args=(str(workdir), poll_interval, timeout, None), name="evaluator")
+  evaluator = ctx.Process(target=_evaluator_entry, args=(str(workdir), poll_interval, timeout, None), name="evaluator")
   learner.start()
   evaluator.start()
   learner.join()

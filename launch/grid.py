@@ -16,7 +16,7 @@ params, each run with its evaluator's keys and bsuite initial states); with 'pyt
 parameters go to its evaluator actor. Rows go to every run's <workdir>/logs/{train,eval}.csv.
 
 The numbers equal the same runs done one by one (run_experiment) within float rounding: the grid
-batches the runs' matrix products (tests/test_grid.py states the tolerance). Checkpointing: with
+batches the runs' matrix products (tests/launch/test_grid.py states the tolerance). Checkpointing: with
 `workdir`, the stacked state is checkpointed every checkpoint_every updates (and at the end) with
 rbve.experiments.checkpointing, with the evaluations so far; grid.json records the runs, and a grid
 started again with the same configs resumes from its newest checkpoint exactly (a different grid in
@@ -37,14 +37,11 @@ import numpy as np
 
 from rbve import errors
 from rbve import io as rbve_io
-from rbve.agents import actors
-from rbve.agents import ingraph_eval
-from rbve.agents.learning import Learner, default_updates_per_call
+from rbve.agents import actors, ingraph_eval
 from rbve.agents.builders import EnvironmentSpec
+from rbve.agents.learning import Learner, default_updates_per_call
 from rbve.environments import jax_bsuite
-from rbve.experiments import checkpointing
-from rbve.experiments import loop
-from rbve.experiments import restore
+from rbve.experiments import checkpointing, loop, restore
 from rbve.experiments import run as run_lib
 from rbve.experiments.logging import CsvLogger
 from rbve.launch import local
@@ -57,8 +54,11 @@ CHECKPOINTS = "checkpoints"
 
 def grid_key(config: Any) -> tuple:
   """What the runs of one grid share: every field but seed, dataset, workdir and GRID_FIELDS."""
-  d = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)
-       if f.name not in ("seed", "dataset", "workdir", "load_kwargs", "agent_overrides")}
+  d = {
+    f.name: getattr(config, f.name)
+    for f in dataclasses.fields(config)
+    if f.name not in ("seed", "dataset", "workdir", "load_kwargs", "agent_overrides")
+  }
   overrides = {k: v for k, v in dict(config.agent_overrides).items() if k not in GRID_FIELDS}
   varied = sorted(k for k in dict(config.agent_overrides) if k in GRID_FIELDS)
   lk = dict(config.load_kwargs)
@@ -75,10 +75,16 @@ def grid_groups(configs: Sequence[Any]) -> list[list[int]]:
 
 
 def _config_id(c: Any) -> dict[str, Any]:
-  return restore.jsonable({"agent": c.agent, "seed": c.seed, "dataset": str(c.dataset),
-                           "workdir": None if c.workdir is None else str(c.workdir),
-                           "agent_overrides": dict(c.agent_overrides),
-                           "num_steps": c.num_steps})
+  return restore.jsonable(
+    {
+      "agent": c.agent,
+      "seed": c.seed,
+      "dataset": str(c.dataset),
+      "workdir": None if c.workdir is None else str(c.workdir),
+      "agent_overrides": dict(c.agent_overrides),
+      "num_steps": c.num_steps,
+    }
+  )
 
 
 _CACHE: dict[tuple, Any] = {}
@@ -96,30 +102,31 @@ def _cached(key: tuple, make: Callable[[], Any]) -> Any:
 
 def grid_learner(made: Any, agent: Any, k: int, traced: tuple) -> Learner:
   """The Learner of a grid: the program's networks and loss, `traced` held in the state."""
-  return _cached(("learner", id(made.networks), agent, k, traced),
-                 lambda: Learner(made.networks, agent, loss=made.builder.head.make_loss(agent),
-                                 updates_per_call=k, traced=traced))
+  return _cached(
+    ("learner", id(made.networks), agent, k, traced),
+    lambda: Learner(made.networks, agent, loss=made.builder.head.make_loss(agent), updates_per_call=k, traced=traced),
+  )
 
 
-def grid_evaluate_fn(policy: Any, task: str, discount: float, episodes: int,
-                     envs: int) -> Callable[[Any, Sequence[int]], list[actors.EvalResult]]:
+def grid_evaluate_fn(
+  policy: Any, task: str, discount: float, episodes: int, envs: int
+) -> Callable[[Any, Sequence[int]], list[actors.EvalResult]]:
   """evaluate(stacked policy params [R], evaluation seeds [R]) -> R EvalResults, one compiled call:
   run r plays InGraphEvaluator.run_episodes(params_r, episodes, seed=seeds[r], num_envs=envs)."""
   env = jax_bsuite.make_environment(task)
 
   def one(params, key_seed, initial):
-    return ingraph_eval.evaluate(policy, params, jax.random.PRNGKey(key_seed), env=env,
-                                 discount=discount, initial_states=initial)
+    return ingraph_eval.evaluate(
+      policy, params, jax.random.PRNGKey(key_seed), env=env, discount=discount, initial_states=initial
+    )
 
   run = jax.jit(jax.vmap(one))
 
   def evaluate(params: Any, seeds: Sequence[int]) -> list[actors.EvalResult]:
     key_seeds = np.asarray([actors.episode_seed(s, 0) for s in seeds], np.int32)
-    initial = np.stack([ingraph_eval.evaluator_initial_states(task, s, episodes, envs)
-                        for s in seeds])
+    initial = np.stack([ingraph_eval.evaluator_initial_states(task, s, episodes, envs) for s in seeds])
     out = jax.device_get(run(params, key_seeds, initial))
-    return [ingraph_eval.to_eval_result(jax.tree.map(lambda x, r=r: x[r], out), discount)
-            for r in range(len(seeds))]
+    return [ingraph_eval.to_eval_result(jax.tree.map(lambda x, r=r: x[r], out), discount) for r in range(len(seeds))]
 
   return evaluate
 
@@ -135,16 +142,17 @@ class GridResult(NamedTuple):
   traced: tuple
 
 
-def run_grid(configs: Sequence[Any], *, workdir: str | Path | None = None,
-             stop_after: int | None = None) -> GridResult:
+def run_grid(configs: Sequence[Any], *, workdir: str | Path | None = None, stop_after: int | None = None) -> GridResult:
   """Trains and evaluates `configs` (one grid: see grid_groups) as one vmapped program; with
   `workdir` checkpointed there and resumed from it; stop_after pauses (checkpointed) as
   run_experiment's does."""
   if not configs:
     return []
   if len({grid_key(c) for c in configs}) != 1:
-    raise errors.ConfigError("run_grid: the configs differ in more than seed, dataset, workdir and "
-                             f"the grid fields {', '.join(GRID_FIELDS)}; split them with grid_groups")
+    raise errors.ConfigError(
+      "run_grid: the configs differ in more than seed, dataset, workdir and "
+      f"the grid fields {', '.join(GRID_FIELDS)}; split them with grid_groups"
+    )
   t0 = time.perf_counter()
   c0 = configs[0]
   for c in configs:
@@ -155,17 +163,19 @@ def run_grid(configs: Sequence[Any], *, workdir: str | Path | None = None,
   traced = tuple(["learning_rate"] + [k for k in varied if k != "learning_rate"])
   for a, c in zip(agents, configs):
     if dataclasses.replace(a, **{k: getattr(base, k) for k in traced}) != base:
-      raise errors.ConfigError(f"run_grid: run {_config_id(c)} resolves to an agent that differs "
-                               f"from the first run's beyond {list(traced)}")
+      raise errors.ConfigError(
+        f"run_grid: run {_config_id(c)} resolves to an agent that differs from the first run's beyond {list(traced)}"
+      )
   for n in traced[1:]:
     zero = [c.seed for a, c in zip(agents, configs) if not getattr(a, n) > 0]
     if zero:
-      raise errors.ConfigError(f"run_grid: {n} = 0 leaves its term out of the loss, so it cannot be "
-                               f"traced in a grid (runs of seeds {zero}): train those runs alone "
-                               f"(without --fuse), or give {n} a positive value")
+      raise errors.ConfigError(
+        f"run_grid: {n} = 0 leaves its term out of the loss, so it cannot be "
+        f"traced in a grid (runs of seeds {zero}): train those runs alone "
+        f"(without --fuse), or give {n} a positive value"
+      )
   builder = restore.builder_of(base)
-  k = run_lib.choose_updates_per_call(c0, base.updates_per_call,
-                                      default_updates_per_call(base.network))
+  k = run_lib.choose_updates_per_call(c0, base.updates_per_call, default_updates_per_call(base.network))
   sources = [str(c.dataset if c.dataset is not None else c.dataset_factory()) for c in configs]
   loaded: dict[str, Any] = {}  # a dataset the grid's runs share is loaded once
   stores = []
@@ -185,22 +195,28 @@ def run_grid(configs: Sequence[Any], *, workdir: str | Path | None = None,
     state = learner.init(jax.random.PRNGKey(c.seed))
     return learner.with_hyperparams(state, {n: float(getattr(a, n)) for n in traced})
 
-  states = jax.tree.map(lambda *xs: jnp.stack(xs),
-                        *[initial_state(c, a) for c, a in zip(configs, agents)])
+  states = jax.tree.map(lambda *xs: jnp.stack(xs), *[initial_state(c, a) for c, a in zip(configs, agents)])
   step = 0
   evaluations: list[list[dict[str, float]]] = [[] for _ in configs]
   ckpt_root = None
   if workdir is not None:
     workdir = Path(workdir)
     ckpt_root = workdir / CHECKPOINTS
-    record = {"format": "rbve.grid", "version": 1, "traced": list(traced),
-              "updates_per_call": k, "runs": [_config_id(c) for c in configs]}
+    record = {
+      "format": "rbve.grid",
+      "version": 1,
+      "traced": list(traced),
+      "updates_per_call": k,
+      "runs": [_config_id(c) for c in configs],
+    }
     path = workdir / GRID_RECORD
     if path.exists():
       saved = json.loads(path.read_text())
       if saved != record:
-        raise errors.ConfigError(f"{path} records another grid (runs, traced fields or K differ): "
-                                 f"run the same configs to resume, or use a new grid workdir")
+        raise errors.ConfigError(
+          f"{path} records another grid (runs, traced fields or K differ): "
+          f"run the same configs to resume, or use a new grid workdir"
+        )
     workdir.mkdir(parents=True, exist_ok=True)
     rbve_io.atomic_write_json(path, record)
     found = checkpointing.latest_checkpoint(ckpt_root)
@@ -222,17 +238,20 @@ def run_grid(configs: Sequence[Any], *, workdir: str | Path | None = None,
     loggers.append(pair)
 
   if c0.eval_backend == "jax":
-    play = _cached(("eval", id(made.policy), c0.task, base.discount, c0.eval_episodes,
-                    c0.eval_envs), lambda: grid_evaluate_fn(made.policy, c0.task, base.discount,
-                                                           c0.eval_episodes, c0.eval_envs))
+    play = _cached(
+      ("eval", id(made.policy), c0.task, base.discount, c0.eval_episodes, c0.eval_envs),
+      lambda: grid_evaluate_fn(made.policy, c0.task, base.discount, c0.eval_episodes, c0.eval_envs),
+    )
   else:
     env_key = run_lib.task_key(c0.task, c0.task_kwargs)
     actor = run_lib.evaluation_actor(made.builder, made.policy, env_key, env_factory)
     lockstep = {} if c0.eval_envs == 1 else {"num_envs": c0.eval_envs}
 
     def play(params: Any, seeds: Sequence[int]) -> list[actors.EvalResult]:
-      return [actor.run_episodes(jax.tree.map(lambda x, i=i: x[i], params), c0.eval_episodes,
-                                 seed=s, **lockstep) for i, s in enumerate(seeds)]
+      return [
+        actor.run_episodes(jax.tree.map(lambda x, i=i: x[i], params), c0.eval_episodes, seed=s, **lockstep)
+        for i, s in enumerate(seeds)
+      ]
 
   def log(at: int, metrics: dict[str, Any]) -> None:
     for i, lg in enumerate(loggers):
@@ -244,30 +263,46 @@ def run_grid(configs: Sequence[Any], *, workdir: str | Path | None = None,
     for i, result in enumerate(play(learner.policy_params(states), seeds)):
       row = {"step": int(at), **result.summary()}
       if not has_values:
-        row.update(overestimation_error=float("nan"), value_error=float("nan"),
-                   squared_value_error=float("nan"))
+        row.update(overestimation_error=float("nan"), value_error=float("nan"), squared_value_error=float("nan"))
       evaluations[i].append(row)
       if loggers[i] is not None:
         loggers[i][1].write(row)
 
   def save(at: int, states: Any) -> None:
     if ckpt_root is not None:
-      checkpointing.save(ckpt_root, at, {"grid": states},
-                         {"step": int(at), "evaluations": evaluations}, keep=c0.keep_checkpoints)
+      checkpointing.save(
+        ckpt_root, at, {"grid": states}, {"step": int(at), "evaluations": evaluations}, keep=c0.keep_checkpoints
+      )
 
   if step == 0 and c0.eval_at_start and not any(evaluations):
     evaluate(0, states)
     save(0, states)
-  cadence = loop.Cadence(num_steps=c0.num_steps, updates_per_call=k, log_every=c0.log_interval,
-                         eval_every=c0.eval_every, checkpoint_every=c0.checkpoint_interval)
-  end = loop.train(learner, loop.SeedStoresSource(local.stack_stores(stores)), states, step=step,
-                   cadence=cadence, hooks=loop.Hooks(log=log, evaluate=evaluate, checkpoint=save),
-                   stop_after=stop_after)
+  cadence = loop.Cadence(
+    num_steps=c0.num_steps,
+    updates_per_call=k,
+    log_every=c0.log_interval,
+    eval_every=c0.eval_every,
+    checkpoint_every=c0.checkpoint_interval,
+  )
+  end = loop.train(
+    learner,
+    loop.SeedStoresSource(local.stack_stores(stores)),
+    states,
+    step=step,
+    cadence=cadence,
+    hooks=loop.Hooks(log=log, evaluate=evaluate, checkpoint=save),
+    stop_after=stop_after,
+  )
   wall = time.perf_counter() - t0
-  runs = [local.SeedResult(
-      config=c, evaluations=tuple(ev),
+  runs = [
+    local.SeedResult(
+      config=c,
+      evaluations=tuple(ev),
       final_score=run_lib.final_score(ev, c.num_steps, c.score_window),
-      final_overestimation=run_lib.final_score(ev, c.num_steps, c.score_window,
-                                               key="overestimation_error"),
-      wall_time_s=wall, updates_per_call=k) for c, ev in zip(configs, evaluations)]
+      final_overestimation=run_lib.final_score(ev, c.num_steps, c.score_window, key="overestimation_error"),
+      wall_time_s=wall,
+      updates_per_call=k,
+    )
+    for c, ev in zip(configs, evaluations)
+  ]
   return GridResult(runs, end.state, end.step, end.paused, traced)

@@ -29,8 +29,7 @@ from rbve import errors
 from rbve import io as rbve_io
 from rbve.agents.builders import EnvironmentSpec
 from rbve.agents.learning import default_updates_per_call
-from rbve.experiments import loop
-from rbve.experiments import restore
+from rbve.experiments import loop, restore
 from rbve.experiments import run as run_lib
 from rbve.experiments.logging import CsvLogger
 from rbve.experiments.sweeps import RunSpec, group_by_seeds
@@ -39,8 +38,19 @@ from rbve.experiments.sweeps import RunSpec, group_by_seeds
 RunFn = Callable[[RunSpec, Path], dict[str, Any]]
 GroupRunFn = Callable[[Sequence[RunSpec], Sequence[Path]], list[dict[str, Any]]]
 
-LEADING_COLUMNS = ("run_id", "study", "method", "task", "epsilon", "seed", "setting",
-                   "learning_rate", "coefficient", "score", "wall_time_s")
+LEADING_COLUMNS = (
+  "run_id",
+  "study",
+  "method",
+  "task",
+  "epsilon",
+  "seed",
+  "setting",
+  "learning_rate",
+  "coefficient",
+  "score",
+  "wall_time_s",
+)
 
 
 class ResultsStore:
@@ -112,11 +122,9 @@ def _cell(v: Any) -> Any:
   return "" if v is None else v
 
 
-def make_row(spec: RunSpec, metrics: dict[str, Any], wall_time_s: float,
-             launcher: str) -> dict[str, Any]:
+def make_row(spec: RunSpec, metrics: dict[str, Any], wall_time_s: float, launcher: str) -> dict[str, Any]:
   if "score" not in metrics:
-    raise errors.ConfigError(f"run {spec.run_id}: the run function returned no 'score' "
-                             f"({sorted(metrics)})")
+    raise errors.ConfigError(f"run {spec.run_id}: the run function returned no 'score' ({sorted(metrics)})")
   row: dict[str, Any] = {"run_id": spec.run_id, "setting": spec.setting}
   row.update(spec.to_dict())
   row.update(metrics)
@@ -134,8 +142,7 @@ def finish_run(out_dir: str | Path, row: dict[str, Any]) -> dict[str, Any]:
   return row
 
 
-def execute_run(spec: RunSpec, run_fn: RunFn, out_dir: str | Path,
-                launcher: str = "local") -> dict[str, Any]:
+def execute_run(spec: RunSpec, run_fn: RunFn, out_dir: str | Path, launcher: str = "local") -> dict[str, Any]:
   """Runs one spec in its run directory, writes its done marker, returns its CSV row."""
   store = ResultsStore(out_dir)
   run_dir = store.run_dir(spec.run_id)
@@ -144,13 +151,13 @@ def execute_run(spec: RunSpec, run_fn: RunFn, out_dir: str | Path,
   t0 = time.perf_counter()
   metrics = run_fn(spec, run_dir)
   row = make_row(spec, metrics, time.perf_counter() - t0, launcher)
-  print(f"[run] done  {spec.run_id} score={float(row['score']):.3f} wall={row['wall_time_s']:.1f}s",
-        flush=True)
+  print(f"[run] done  {spec.run_id} score={float(row['score']):.3f} wall={row['wall_time_s']:.1f}s", flush=True)
   return finish_run(out_dir, row)
 
 
-def execute_group(specs: Sequence[RunSpec], group_fn: GroupRunFn, out_dir: str | Path,
-                  launcher: str = "local-vmap") -> list[dict[str, Any]]:
+def execute_group(
+  specs: Sequence[RunSpec], group_fn: GroupRunFn, out_dir: str | Path, launcher: str = "local-vmap"
+) -> list[dict[str, Any]]:
   """Runs seeds of one cell as one program; wall time of the program is split evenly over them."""
   store = ResultsStore(out_dir)
   dirs = [store.run_dir(s.run_id) for s in specs]
@@ -181,15 +188,20 @@ def progress_bar(total: int, initial: int, desc: str, enabled: bool, unit: str =
   if not enabled:
     return None
   from tqdm import tqdm
-  return tqdm(total=total, initial=initial, desc=desc, unit=unit, file=sys.stderr,
-              dynamic_ncols=True)
+
+  return tqdm(total=total, initial=initial, desc=desc, unit=unit, file=sys.stderr, dynamic_ncols=True)
 
 
-def run_sweep(specs: Sequence[RunSpec], run_fn: RunFn, out_dir: str | Path, *,
-              group_fn: GroupRunFn | None = None, progress: bool = True,
-              stop_on_error: bool = False,
-              group_by: Callable[[Sequence[RunSpec]], list[list[RunSpec]]] | None = None
-              ) -> SweepResult:
+def run_sweep(
+  specs: Sequence[RunSpec],
+  run_fn: RunFn,
+  out_dir: str | Path,
+  *,
+  group_fn: GroupRunFn | None = None,
+  progress: bool = True,
+  stop_on_error: bool = False,
+  group_by: Callable[[Sequence[RunSpec]], list[list[RunSpec]]] | None = None,
+) -> SweepResult:
   """Runs every unfinished spec in this process, in order; with group_fn a cell's seeds at once
   (or the groups `group_by` forms, default sweeps.group_by_seeds)."""
   store = ResultsStore(out_dir)
@@ -197,8 +209,7 @@ def run_sweep(specs: Sequence[RunSpec], run_fn: RunFn, out_dir: str | Path, *,
   skipped = len(specs) - len(pending)
   bar = progress_bar(len(specs), skipped, "sweep", progress)
   rows, failures = [], []
-  units: list[list[RunSpec]] = ((group_by or group_by_seeds)(pending) if group_fn
-                                else [[s] for s in pending])
+  units: list[list[RunSpec]] = (group_by or group_by_seeds)(pending) if group_fn else [[s] for s in pending]
   for unit in units:
     try:
       if group_fn is not None and len(unit) > 1:
@@ -248,8 +259,9 @@ def stack_stores(stores: Sequence[Any]) -> PaddedStore:
   first = stores[0]
   for s in stores[1:]:
     if s.observation_spec != first.observation_spec:
-      raise errors.ConfigError(f"vmapped seeds need datasets of one observation shape; found "
-                               f"{first.observation_spec} and {s.observation_spec}")
+      raise errors.ConfigError(
+        f"vmapped seeds need datasets of one observation shape; found {first.observation_spec} and {s.observation_spec}"
+      )
   fields = first._fields
   padded = []
   for name in fields:
@@ -274,8 +286,11 @@ class SeedResult:
 
 
 def _group_key(config: Any) -> tuple:
-  d = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)
-       if f.name not in ("seed", "dataset", "workdir", "load_kwargs")}
+  d = {
+    f.name: getattr(config, f.name)
+    for f in dataclasses.fields(config)
+    if f.name not in ("seed", "dataset", "workdir", "load_kwargs")
+  }
   lk = dict(config.load_kwargs)
   lk.pop("seed", None)
   return (json.dumps(d, sort_keys=True, default=repr), json.dumps(lk, sort_keys=True, default=repr))
@@ -293,31 +308,34 @@ def run_seeds_vmapped(configs: Sequence[Any]) -> list[SeedResult]:
     return []
   keys = {_group_key(c) for c in configs}
   if len(keys) != 1:
-    raise errors.ConfigError("run_seeds_vmapped: the configs differ in more than seed, dataset and "
-                             "workdir; group them with group_configs first")
+    raise errors.ConfigError(
+      "run_seeds_vmapped: the configs differ in more than seed, dataset and "
+      "workdir; group them with group_configs first"
+    )
   t0 = time.perf_counter()
   c0 = configs[0]
   for c in configs:
     c.validate()
   agent = run_lib.resolve_agent(c0)
   builder = restore.builder_of(agent)
-  k = run_lib.choose_updates_per_call(c0, agent.updates_per_call,
-                                      default_updates_per_call(agent.network))
+  k = run_lib.choose_updates_per_call(c0, agent.updates_per_call, default_updates_per_call(agent.network))
   sources = [str(c.dataset if c.dataset is not None else c.dataset_factory()) for c in configs]
-  stores = [builder.make_dataset_iterator(src, loader=c.loader, **dict(c.load_kwargs))
-            for src, c in zip(sources, configs)]
-  env_factory = c0.environment_factory or run_lib.environments.environment_factory(
-      c0.task, **dict(c0.task_kwargs))
+  stores = [
+    builder.make_dataset_iterator(src, loader=c.loader, **dict(c.load_kwargs)) for src, c in zip(sources, configs)
+  ]
+  env_factory = c0.environment_factory or run_lib.environments.environment_factory(c0.task, **dict(c0.task_kwargs))
   spec = EnvironmentSpec.from_store(stores[0])
   env_spec = EnvironmentSpec.from_environment(env_factory(0))
   spec = spec._replace(num_actions=env_spec.num_actions)
   made = restore.program(agent, spec, k)
   learner = made.learner
   # One actor (one compiled policy) for every seed: each evaluation passes its own seed.
-  env_key = (run_lib.task_key(c0.task, c0.task_kwargs) if c0.environment_factory is None
-             else ("factory", id(env_factory)))
-  actor = run_lib.evaluation_actor(made.builder, made.policy, env_key, env_factory,
-                                   backend=c0.eval_backend, task=c0.task)
+  env_key = (
+    run_lib.task_key(c0.task, c0.task_kwargs) if c0.environment_factory is None else ("factory", id(env_factory))
+  )
+  actor = run_lib.evaluation_actor(
+    made.builder, made.policy, env_key, env_factory, backend=c0.eval_backend, task=c0.task
+  )
   states = learner.init_seeds(jnp.stack([jax.random.PRNGKey(c.seed) for c in configs]))
   loggers = []
   for c in configs:
@@ -340,25 +358,41 @@ def run_seeds_vmapped(configs: Sequence[Any]) -> list[SeedResult]:
   def evaluate(step: int, states: Any) -> None:
     for i, c in enumerate(configs):
       state_i = jax.tree.map(lambda x, i=i: x[i], states)
-      row = run_lib.evaluation_row(actor, learner.policy_params(state_i), step, seed=c.seed,
-                                   episodes=c.eval_episodes, envs=c.eval_envs)
+      row = run_lib.evaluation_row(
+        actor, learner.policy_params(state_i), step, seed=c.seed, episodes=c.eval_episodes, envs=c.eval_envs
+      )
       evaluations[i].append(row)
       if loggers[i] is not None:
         loggers[i][1].write(row)
 
-  cadence = loop.Cadence(num_steps=c0.num_steps, updates_per_call=k, log_every=c0.log_interval,
-                         eval_every=c0.eval_every, checkpoint_every=c0.num_steps)
-  loop.train(learner, loop.SeedStoresSource(stack_stores(stores)), states, step=0,
-             cadence=cadence, hooks=loop.Hooks(log=log, evaluate=evaluate))
+  cadence = loop.Cadence(
+    num_steps=c0.num_steps,
+    updates_per_call=k,
+    log_every=c0.log_interval,
+    eval_every=c0.eval_every,
+    checkpoint_every=c0.num_steps,
+  )
+  loop.train(
+    learner,
+    loop.SeedStoresSource(stack_stores(stores)),
+    states,
+    step=0,
+    cadence=cadence,
+    hooks=loop.Hooks(log=log, evaluate=evaluate),
+  )
   wall = time.perf_counter() - t0
   out = []
   for c, ev in zip(configs, evaluations):
-    out.append(SeedResult(
-        config=c, evaluations=tuple(ev),
+    out.append(
+      SeedResult(
+        config=c,
+        evaluations=tuple(ev),
         final_score=run_lib.final_score(ev, c.num_steps, c.score_window),
-        final_overestimation=run_lib.final_score(ev, c.num_steps, c.score_window,
-                                                 key="overestimation_error"),
-        wall_time_s=wall, updates_per_call=k))
+        final_overestimation=run_lib.final_score(ev, c.num_steps, c.score_window, key="overestimation_error"),
+        wall_time_s=wall,
+        updates_per_call=k,
+      )
+    )
   return out
 
 

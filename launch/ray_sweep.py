@@ -28,18 +28,20 @@ from rbve.experiments.sweeps import RunSpec
 from rbve.launch import local
 
 # Eigen's multi-threading off in each task keeps concurrent tasks from oversubscribing the cores.
-_WORKER_ENV = {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
-               "TF_CPP_MIN_LOG_LEVEL": "2"}
+_WORKER_ENV = {
+  "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
+  "TF_CPP_MIN_LOG_LEVEL": "2",
+}
 
 
-def init_ray(address: str | None = None, num_cpus: int | None = None, *,
-             worker_env: dict[str, str] | None = None) -> bool:
+def init_ray(
+  address: str | None = None, num_cpus: int | None = None, *, worker_env: dict[str, str] | None = None
+) -> bool:
   """Starts (address None) or joins Ray; True when this call started it (and should stop it)."""
   try:
     import ray
   except ImportError as e:
-    raise errors.ConfigError("the Ray launcher needs ray: pip install 'rbve[ray]' (or pip install "
-                             "ray)") from e
+    raise errors.ConfigError("the Ray launcher needs ray: pip install 'rbve[ray]' (or pip install ray)") from e
   if ray.is_initialized():
     return False
   env = dict(_WORKER_ENV if worker_env is None else worker_env)
@@ -47,8 +49,9 @@ def init_ray(address: str | None = None, num_cpus: int | None = None, *,
   if address:
     ray.init(address=address, runtime_env=runtime_env, log_to_driver=True)
   else:
-    ray.init(num_cpus=num_cpus or os.cpu_count() or 1, include_dashboard=False,
-             runtime_env=runtime_env, log_to_driver=True)
+    ray.init(
+      num_cpus=num_cpus or os.cpu_count() or 1, include_dashboard=False, runtime_env=runtime_env, log_to_driver=True
+    )
   return True
 
 
@@ -64,27 +67,33 @@ def _worker_died(e: Exception) -> bool:
   """Whether a ray.get error means the worker process was lost (not an exception of the run)."""
   import ray.exceptions  # optional heavy dependency, imported only when a sweep runs on Ray
 
-  lost = tuple(getattr(ray.exceptions, n) for n in ("WorkerCrashedError", "NodeDiedError",
-                                                    "OutOfMemoryError", "LocalRayletDiedError")
-               if hasattr(ray.exceptions, n))
+  lost = tuple(
+    getattr(ray.exceptions, n)
+    for n in ("WorkerCrashedError", "NodeDiedError", "OutOfMemoryError", "LocalRayletDiedError")
+    if hasattr(ray.exceptions, n)
+  )
   return isinstance(e, lost)
 
 
 def add_ray_arguments(parser: Any) -> None:
   """--ray-address and --num-cpus, shared by every command that can launch on Ray."""
-  parser.add_argument("--ray-address", default=None,
-                      help="existing Ray cluster (e.g. auto or ray://host:10001); default: start a "
-                           "local Ray")
+  parser.add_argument(
+    "--ray-address",
+    default=None,
+    help="existing Ray cluster (e.g. auto or ray://host:10001); default: start a local Ray",
+  )
   parser.add_argument("--num-cpus", type=int, default=None, help="local Ray CPUs (default: all)")
 
 
-def map_tasks(fn: Callable[[Any], Any], items: Sequence[Any], *, num_cpus: float = 1.0,
-              desc: str = "tasks", progress: bool = True) -> list[Any]:
+def map_tasks(
+  fn: Callable[[Any], Any], items: Sequence[Any], *, num_cpus: float = 1.0, desc: str = "tasks", progress: bool = True
+) -> list[Any]:
   """Runs fn(item) for every item as Ray tasks (Ray already initialised); results in input order.
 
   fn may be any picklable callable (a functools.partial, an instance with __call__).
   """
   import ray
+
   remote = ray.remote(num_cpus=num_cpus, max_retries=0)(_apply)
   fn_ref = ray.put(fn)
   refs = [remote.remote(fn_ref, x) for x in items]
@@ -99,10 +108,20 @@ def map_tasks(fn: Callable[[Any], Any], items: Sequence[Any], *, num_cpus: float
   return ray.get(refs)
 
 
-def run_sweep(specs: Sequence[RunSpec], run_fn: local.RunFn, out_dir: str | Path, *,
-              address: str | None = None, num_cpus: int | None = None, cpus_per_run: float = 1.0,
-              gpus_per_run: float = 0.0, progress: bool = True, shutdown: bool = True,
-              worker_env: dict[str, str] | None = None, worker_retries: int = 1) -> local.SweepResult:
+def run_sweep(
+  specs: Sequence[RunSpec],
+  run_fn: local.RunFn,
+  out_dir: str | Path,
+  *,
+  address: str | None = None,
+  num_cpus: int | None = None,
+  cpus_per_run: float = 1.0,
+  gpus_per_run: float = 0.0,
+  progress: bool = True,
+  shutdown: bool = True,
+  worker_env: dict[str, str] | None = None,
+  worker_retries: int = 1,
+) -> local.SweepResult:
   """Runs every unfinished spec as a Ray task; rows go to <out_dir>/runs.csv as tasks finish.
 
   Each task reserves `cpus_per_run` CPUs and `gpus_per_run` GPUs (1 on a GPU cluster, so runs never
@@ -120,10 +139,12 @@ def run_sweep(specs: Sequence[RunSpec], run_fn: local.RunFn, out_dir: str | Path
     return local.SweepResult(rows, skipped, failures)
   started = init_ray(address, num_cpus, worker_env=worker_env)
   import ray
+
   try:
     # max_retries counts system failures only (a dead worker), not exceptions of the run
-    remote = ray.remote(num_cpus=cpus_per_run, num_gpus=gpus_per_run, max_retries=worker_retries,
-                        retry_exceptions=False)(_ray_execute)
+    remote = ray.remote(
+      num_cpus=cpus_per_run, num_gpus=gpus_per_run, max_retries=worker_retries, retry_exceptions=False
+    )(_ray_execute)
     fn_ref = ray.put(run_fn)
     refs = {remote.remote(spec, fn_ref, str(Path(out_dir).resolve())): spec for spec in pending}
     bar = local.progress_bar(len(specs), skipped, "sweep (ray)", progress)
@@ -136,16 +157,17 @@ def run_sweep(specs: Sequence[RunSpec], run_fn: local.RunFn, out_dir: str | Path
         except Exception as e:  # noqa: BLE001 - RayTaskError wraps the run's exception
           text = f"{type(e).__name__}: {e}"
           if _worker_died(e):
-            text = (f"its worker process died ({type(e).__name__}) {worker_retries + 1} time(s): killed, "
-                    f"out of memory or its node lost; the finished runs are kept and rerunning the sweep "
-                    f"resumes this one from its newest checkpoint")
+            text = (
+              f"its worker process died ({type(e).__name__}) {worker_retries + 1} time(s): killed, "
+              f"out of memory or its node lost; the finished runs are kept and rerunning the sweep "
+              f"resumes this one from its newest checkpoint"
+            )
           failures.append((spec.run_id, text))
           print(f"[ray] FAILED {spec.run_id}: {text}", file=sys.stderr, flush=True)
         else:
           store.append(row)
           rows.append(row)
-          msg = (f"[ray] {spec.run_id} score={float(row['score']):.3f} "
-                 f"wall={row['wall_time_s']:.1f}s")
+          msg = f"[ray] {spec.run_id} score={float(row['score']):.3f} wall={row['wall_time_s']:.1f}s"
           (bar.write(msg, file=sys.stderr) if bar else print(msg, flush=True))
         if bar:
           bar.update(1)

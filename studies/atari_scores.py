@@ -21,9 +21,9 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from rbve.errors import ConfigError
 from rbve import io as rbve_io
 from rbve.environments.atari_envs import canonical_game, snake_case
+from rbve.errors import ConfigError
 
 BASELINES: tuple[str, ...] = ("BC", "BCQ", "DQN", "IQN", "REM")
 REFERENCE_FILE = "data/rlu_atari_reference_scores.json"
@@ -68,8 +68,7 @@ def normalized_score(game: str, score: float | np.ndarray) -> float | np.ndarray
 
 def normalized_scores(scores: Mapping[str, float | Sequence[float]]) -> dict[str, np.ndarray]:
   """{game: raw score or per-run scores} -> {snake game: normalised scores (array of runs)}."""
-  return {game_key(g): np.atleast_1d(normalized_score(g, np.asarray(s, np.float64)))
-          for g, s in scores.items()}
+  return {game_key(g): np.atleast_1d(normalized_score(g, np.asarray(s, np.float64))) for g, s in scores.items()}
 
 
 def _as_matrix(per_game: Mapping[str, Any] | np.ndarray | Sequence[float]) -> np.ndarray:
@@ -92,12 +91,12 @@ def median_score(per_game: Mapping[str, Any] | np.ndarray | Sequence[float]) -> 
 
 
 def bootstrap_interval(
-    per_game: Mapping[str, Any] | np.ndarray | Sequence[float],
-    *,
-    percentiles: tuple[float, float] = (25.0, 75.0),
-    reps: int = 2000,
-    seed: int = 0,
-    statistic=median_score,
+  per_game: Mapping[str, Any] | np.ndarray | Sequence[float],
+  *,
+  percentiles: tuple[float, float] = (25.0, 75.0),
+  reps: int = 2000,
+  seed: int = 0,
+  statistic=median_score,
 ) -> tuple[float, float]:
   """Percentile bootstrap of `statistic` (default the median over games).
 
@@ -120,7 +119,10 @@ def bootstrap_interval(
 
 
 def median_with_interval(
-    per_game: Mapping[str, Any] | np.ndarray | Sequence[float], *, reps: int = 2000, seed: int = 0,
+  per_game: Mapping[str, Any] | np.ndarray | Sequence[float],
+  *,
+  reps: int = 2000,
+  seed: int = 0,
 ) -> tuple[float, float, float]:
   """(median, 25th, 75th percentile of its bootstrap): the paper's median normalised score and error bar."""
   lo, hi = bootstrap_interval(per_game, reps=reps, seed=seed)
@@ -131,13 +133,13 @@ def median_with_interval(
 
 
 def score_table(
-    agent_scores: Mapping[str, Mapping[str, float | Sequence[float]]],
-    *,
-    selection: str | Sequence[str] = "offline",
-    baselines: Sequence[str] = BASELINES,
-    normalized: bool = False,
-    reps: int = 2000,
-    seed: int = 0,
+  agent_scores: Mapping[str, Mapping[str, float | Sequence[float]]],
+  *,
+  selection: str | Sequence[str] = "offline",
+  baselines: Sequence[str] = BASELINES,
+  normalized: bool = False,
+  reps: int = 2000,
+  seed: int = 0,
 ) -> tuple[list[str], list[list[Any]]]:
   """Per-game scores of our agents beside the RLU baselines, plus a median-normalised row.
 
@@ -153,8 +155,9 @@ def score_table(
     over the games each column has.
   """
   keys = games(selection) if isinstance(selection, str) else [game_key(g) for g in selection]
-  ours = {a: {game_key(g): np.atleast_1d(np.asarray(v, np.float64)) for g, v in s.items()}
-          for a, s in agent_scores.items()}
+  ours = {
+    a: {game_key(g): np.atleast_1d(np.asarray(v, np.float64)) for g, v in s.items()} for a, s in agent_scores.items()
+  }
   for a, s in ours.items():
     unknown = sorted(set(s) - set(games("all")))
     if unknown:
@@ -170,7 +173,7 @@ def score_table(
       if c in ours:
         raw = float(np.mean(ours[c][g])) if g in ours[c] else None
       else:
-        raw = ref.get(c[len("RLU "):])
+        raw = ref.get(c[len("RLU ") :])
       if raw is None:
         row.append(None)
         continue
@@ -214,18 +217,24 @@ def to_csv(header: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:
   w = csv.writer(buf)
   w.writerow(header)
   for r in rows:
-    w.writerow(["" if x is None else (";".join(f"{v:g}" for v in x) if isinstance(x, tuple) else
-                                      (f"{x:.6g}" if isinstance(x, float) else x)) for x in r])
+    w.writerow(
+      [
+        ""
+        if x is None
+        else (";".join(f"{v:g}" for v in x) if isinstance(x, tuple) else (f"{x:.6g}" if isinstance(x, float) else x))
+        for x in r
+      ]
+    )
   return buf.getvalue()
 
 
 def write_tables(
-    agent_scores: Mapping[str, Mapping[str, float | Sequence[float]]],
-    out_dir: str | os.PathLike,
-    *,
-    normalized: bool = False,
-    reps: int = 2000,
-    seed: int = 0,
+  agent_scores: Mapping[str, Mapping[str, float | Sequence[float]]],
+  out_dir: str | os.PathLike,
+  *,
+  normalized: bool = False,
+  reps: int = 2000,
+  seed: int = 0,
 ) -> dict[str, Path]:
   """Writes {offline,online}_selection.{md,csv} under `out_dir`; returns the paths."""
   out = Path(out_dir)
@@ -238,4 +247,3 @@ def write_tables(
       rbve_io.atomic_write(p, fmt(header, rows))
       paths[f"{sel}_{ext}"] = p
   return paths
-

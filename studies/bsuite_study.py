@@ -33,20 +33,14 @@ from typing import Any, Sequence
 
 from rbve import errors
 from rbve import io as rbve_io
-from rbve.launch import ray_sweep
-from rbve.experiments import sweeps
-from rbve.experiments.sweeps import RunSpec
 from rbve.datasets import bsuite_generation as gen
-from rbve.experiments.config import EVAL_BACKENDS, ExperimentConfig
 from rbve.experiments import run as run_lib
-from rbve.launch import evaluator
-from rbve.launch import grid
+from rbve.experiments import sweeps
+from rbve.experiments.config import EVAL_BACKENDS, ExperimentConfig
 from rbve.experiments.run import run_experiment
-from rbve.launch import local
-from rbve.studies import figures
-from rbve.studies import fqe_selection
-from rbve.studies import statistics
-from rbve.studies import tables
+from rbve.experiments.sweeps import RunSpec
+from rbve.launch import evaluator, grid, local, ray_sweep
+from rbve.studies import figures, fqe_selection, statistics, tables
 
 LAUNCHERS = ("local", "ray", "processes")
 DatasetKey = tuple[str, float, int, float, int | None]  # task, epsilon, seed, fraction, episodes
@@ -78,20 +72,19 @@ def dataset_path(key: DatasetKey, data_root: str | None = None) -> Path:
   return base / name / gen.dataset_relpath(task, eps, seed)
 
 
-def ensure_study_dataset(key: DatasetKey, data_root: str | None = None,
-                         progress: bool = False) -> str:
+def ensure_study_dataset(key: DatasetKey, data_root: str | None = None, progress: bool = False) -> str:
   """Generates (once) and returns the dataset of `key`; safe when several processes race for it."""
   import_agents_first()
   task, eps, seed, fraction, episodes = key
   path = dataset_path(key, data_root)
   if episodes is None:
-    return str(gen.ensure_dataset(task, eps, seed, fraction, root=path.parents[2],
-                                  progress=progress))
+    return str(gen.ensure_dataset(task, eps, seed, fraction, root=path.parents[2], progress=progress))
   if not gen.is_complete(path):
     gen.remove_stale_temporaries(path)
     try:
-      gen.generate_dataset(task, eps, seed, path, episodes=episodes, fraction=fraction,
-                           overwrite=path.exists(), progress=progress)
+      gen.generate_dataset(
+        task, eps, seed, path, episodes=episodes, fraction=fraction, overwrite=path.exists(), progress=progress
+      )
     except (errors.DatasetError, OSError):
       if not gen.is_complete(path):
         raise
@@ -102,35 +95,46 @@ def ensure_study_dataset(key: DatasetKey, data_root: str | None = None,
 # One run
 
 
-def experiment_config(spec: RunSpec, run_dir: Path, dataset: str, *, progress: bool = False,
-                      eval_backend: str = "python") -> Any:
+def experiment_config(
+  spec: RunSpec, run_dir: Path, dataset: str, *, progress: bool = False, eval_backend: str = "python"
+) -> Any:
   load_kwargs: dict[str, Any] = {}
   if spec.load_fraction != 1.0:
     load_kwargs = {"fraction": spec.load_fraction, "subsample": "episodes", "seed": spec.seed}
   return ExperimentConfig(
-      agent=spec.method, dataset=dataset, task=spec.task, num_steps=spec.num_steps,
-      agent_overrides=spec.agent_overrides(), eval_every=spec.eval_every,
-      eval_episodes=spec.eval_episodes, score_window=spec.score_window, seed=spec.seed,
-      workdir=str(run_dir), progress=progress, tensorboard=False, load_kwargs=load_kwargs,
-      keep_checkpoints=2, eval_backend=eval_backend)
+    agent=spec.method,
+    dataset=dataset,
+    task=spec.task,
+    num_steps=spec.num_steps,
+    agent_overrides=spec.agent_overrides(),
+    eval_every=spec.eval_every,
+    eval_episodes=spec.eval_episodes,
+    score_window=spec.score_window,
+    seed=spec.seed,
+    workdir=str(run_dir),
+    progress=progress,
+    tensorboard=False,
+    load_kwargs=load_kwargs,
+    keep_checkpoints=2,
+    eval_backend=eval_backend,
+  )
 
 
 def _window_mean(evaluations: Sequence[dict[str, Any]], spec: RunSpec, key: str) -> float:
   return run_lib.final_score(list(evaluations), spec.num_steps, spec.score_window, key=key)
 
 
-def _metrics(spec: RunSpec, evaluations: Sequence[dict[str, Any]],
-             extra: dict[str, Any]) -> dict[str, Any]:
+def _metrics(spec: RunSpec, evaluations: Sequence[dict[str, Any]], extra: dict[str, Any]) -> dict[str, Any]:
   evaluations = sorted(evaluations, key=lambda e: float(e["step"]))
   evals = [{k: float(v) for k, v in e.items() if _is_number(v)} for e in evaluations]
   history = [(int(e["step"]), e["mean_return"]) for e in evals]
   return {
-      "score": sweeps.protocol_score(history, spec.num_steps, spec.score_window),
-      "overestimation_error": _window_mean(evals, spec, "overestimation_error"),
-      "value_error": _window_mean(evals, spec, "value_error"),
-      "final_return": evals[-1]["mean_return"],
-      "num_evaluations": len(evals),
-      **extra,
+    "score": sweeps.protocol_score(history, spec.num_steps, spec.score_window),
+    "overestimation_error": _window_mean(evals, spec, "overestimation_error"),
+    "value_error": _window_mean(evals, spec, "value_error"),
+    "final_return": evals[-1]["mean_return"],
+    "num_evaluations": len(evals),
+    **extra,
   }
 
 
@@ -142,8 +146,7 @@ def _is_number(v: Any) -> bool:
     return False
 
 
-def _train_metrics(run_dir: Path,
-                   keys: Sequence[str] = ("action_gap", "mean_q", "alpha")) -> dict[str, float]:
+def _train_metrics(run_dir: Path, keys: Sequence[str] = ("action_gap", "mean_q", "alpha")) -> dict[str, float]:
   """The last logged training metrics of a run (logs/train.csv), for analyses."""
   rows = rbve_io.read_csv(run_dir / "logs" / "train.csv")
   if not rows:
@@ -152,13 +155,19 @@ def _train_metrics(run_dir: Path,
   return {f"train_{k}": float(last[k]) for k in keys if last.get(k) not in (None, "")}
 
 
-def run_spec(spec: RunSpec, run_dir: Path, *, data_root: str | None = None, progress: bool = False,
-             evaluator_process: bool = False, eval_backend: str = "python") -> dict[str, Any]:
+def run_spec(
+  spec: RunSpec,
+  run_dir: Path,
+  *,
+  data_root: str | None = None,
+  progress: bool = False,
+  evaluator_process: bool = False,
+  eval_backend: str = "python",
+) -> dict[str, Any]:
   """Trains and evaluates one run; returns its metrics (score: D.1.1's final-window mean return)."""
   import_agents_first()
   dataset = ensure_study_dataset(dataset_key(spec), data_root)
-  config = experiment_config(spec, Path(run_dir), dataset, progress=progress,
-                             eval_backend=eval_backend)
+  config = experiment_config(spec, Path(run_dir), dataset, progress=progress, eval_backend=eval_backend)
   t0 = time.perf_counter()
   if evaluator_process:
     evaluations = evaluator.run_learner_and_evaluator(config)
@@ -174,20 +183,38 @@ def run_spec(spec: RunSpec, run_dir: Path, *, data_root: str | None = None, prog
   return _metrics(spec, evaluations, extra)
 
 
-def run_group(specs: Sequence[RunSpec], run_dirs: Sequence[Path], *, data_root: str | None = None,
-              progress: bool = False, eval_backend: str = "python") -> list[dict[str, Any]]:
+def run_group(
+  specs: Sequence[RunSpec],
+  run_dirs: Sequence[Path],
+  *,
+  data_root: str | None = None,
+  progress: bool = False,
+  eval_backend: str = "python",
+) -> list[dict[str, Any]]:
   """The seeds of one cell (same method, setting, task, epsilon) as one vmapped program."""
   import_agents_first()
-  configs = [experiment_config(s, Path(d), ensure_study_dataset(dataset_key(s), data_root),
-                               progress=progress, eval_backend=eval_backend)
-             for s, d in zip(specs, run_dirs)]
+  configs = [
+    experiment_config(
+      s, Path(d), ensure_study_dataset(dataset_key(s), data_root), progress=progress, eval_backend=eval_backend
+    )
+    for s, d in zip(specs, run_dirs)
+  ]
   t0 = time.perf_counter()
   results = local.run_seeds_vmapped(configs)
   wall = round(time.perf_counter() - t0, 3)
-  return [_metrics(s, list(r.evaluations),
-                   {"evaluator": "in-process", "updates_per_call": r.updates_per_call,
-                    "train_wall_s": wall, **_train_metrics(Path(d))})
-          for s, r, d in zip(specs, results, run_dirs)]
+  return [
+    _metrics(
+      s,
+      list(r.evaluations),
+      {
+        "evaluator": "in-process",
+        "updates_per_call": r.updates_per_call,
+        "train_wall_s": wall,
+        **_train_metrics(Path(d)),
+      },
+    )
+    for s, r, d in zip(specs, results, run_dirs)
+  ]
 
 
 def group_by_grid(specs: Sequence[RunSpec]) -> list[list[RunSpec]]:
@@ -195,28 +222,46 @@ def group_by_grid(specs: Sequence[RunSpec]) -> list[list[RunSpec]]:
   and data shape), each group in input order: the units of --fuse."""
   groups: dict[RunSpec, list[RunSpec]] = {}
   for s in specs:
-    key = dataclasses.replace(s, seed=0, learning_rate=0.0,
-                              coefficient=None if s.coefficient is None else 0.0)
+    key = dataclasses.replace(s, seed=0, learning_rate=0.0, coefficient=None if s.coefficient is None else 0.0)
     groups.setdefault(key, []).append(s)
   return list(groups.values())
 
 
-def run_fused(specs: Sequence[RunSpec], run_dirs: Sequence[Path], *, data_root: str | None = None,
-              progress: bool = False, eval_backend: str = "python") -> list[dict[str, Any]]:
+def run_fused(
+  specs: Sequence[RunSpec],
+  run_dirs: Sequence[Path],
+  *,
+  data_root: str | None = None,
+  progress: bool = False,
+  eval_backend: str = "python",
+) -> list[dict[str, Any]]:
   """One grid (seeds x settings of a cell group, group_by_grid) as one vmapped program
   (rbve.launch.grid.run_grid), checkpointed under OUT/grids/<id> so a killed study resumes it."""
   import_agents_first()
-  configs = [experiment_config(s, Path(d), ensure_study_dataset(dataset_key(s), data_root),
-                               progress=progress, eval_backend=eval_backend)
-             for s, d in zip(specs, run_dirs)]
+  configs = [
+    experiment_config(
+      s, Path(d), ensure_study_dataset(dataset_key(s), data_root), progress=progress, eval_backend=eval_backend
+    )
+    for s, d in zip(specs, run_dirs)
+  ]
   name = hashlib.sha1("\n".join(s.run_id for s in specs).encode()).hexdigest()[:16]
   t0 = time.perf_counter()
   result = grid.run_grid(configs, workdir=Path(run_dirs[0]).parent.parent / "grids" / name)
   wall = round(time.perf_counter() - t0, 3)
-  return [_metrics(s, list(r.evaluations),
-                   {"evaluator": "in-process", "updates_per_call": r.updates_per_call,
-                    "train_wall_s": wall, "grid_size": len(specs), **_train_metrics(Path(d))})
-          for s, r, d in zip(specs, result.runs, run_dirs)]
+  return [
+    _metrics(
+      s,
+      list(r.evaluations),
+      {
+        "evaluator": "in-process",
+        "updates_per_call": r.updates_per_call,
+        "train_wall_s": wall,
+        "grid_size": len(specs),
+        **_train_metrics(Path(d)),
+      },
+    )
+    for s, r, d in zip(specs, result.runs, run_dirs)
+  ]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -235,8 +280,9 @@ class StudyResult:
   wall_time_s: float
 
 
-def prepare_datasets(specs: Sequence[RunSpec], *, launcher: str, data_root: str | None,
-                     progress: bool = True) -> list[str]:
+def prepare_datasets(
+  specs: Sequence[RunSpec], *, launcher: str, data_root: str | None, progress: bool = True
+) -> list[str]:
   """Generates every dataset the runs need, before training (in parallel under Ray)."""
   import_agents_first()
   keys = sorted({dataset_key(s) for s in specs}, key=repr)
@@ -255,8 +301,9 @@ def _dataset_ready(key: tuple, data_root: str | None) -> bool:
   return gen.is_complete(dataset_path(key, data_root))
 
 
-def write_outputs(out: Path, *, select: str = "cell", method_order: Sequence[str] = sweeps.METHODS,
-                  prefix: str = "score_vs_epsilon") -> tuple[Path | None, list[Path]]:
+def write_outputs(
+  out: Path, *, select: str = "cell", method_order: Sequence[str] = sweeps.METHODS, prefix: str = "score_vs_epsilon"
+) -> tuple[Path | None, list[Path]]:
   csv_path = out / "runs.csv"
   if not csv_path.exists():
     return None, []
@@ -265,21 +312,34 @@ def write_outputs(out: Path, *, select: str = "cell", method_order: Sequence[str
     return None, []
   table_path = out / "table.md"
   tables.write_table(csv_path, table_path, select=select, method_order=method_order)
-  figs = figures.score_vs_epsilon(rows, out / "figures", select=select, method_order=method_order,
-                                  prefix=prefix)
+  figs = figures.score_vs_epsilon(rows, out / "figures", select=select, method_order=method_order, prefix=prefix)
   report = statistics.write_report(
-      out, statistics.bsuite_scores(rows, select=select, method_order=method_order), gamma=1.0,
-      score_label="bsuite-normalised score", figure_dir=out / "figures")
+    out,
+    statistics.bsuite_scores(rows, select=select, method_order=method_order),
+    gamma=1.0,
+    score_label="bsuite-normalised score",
+    figure_dir=out / "figures",
+  )
   figs += [report["profile_png"]] if report else []
   return table_path, figs
 
 
-def run_study(specs: Sequence[RunSpec], out: str | Path, *, launcher: str = "local",
-              ray_address: str | None = None, num_cpus: int | None = None,
-              data_root: str | None = None, progress: bool = True, select: str = "cell",
-              run_progress: bool = False, outputs: bool = True,
-              vmap_seeds: bool = False, eval_backend: str = "python",
-              fuse: bool = False) -> StudyResult:
+def run_study(
+  specs: Sequence[RunSpec],
+  out: str | Path,
+  *,
+  launcher: str = "local",
+  ray_address: str | None = None,
+  num_cpus: int | None = None,
+  data_root: str | None = None,
+  progress: bool = True,
+  select: str = "cell",
+  run_progress: bool = False,
+  outputs: bool = True,
+  vmap_seeds: bool = False,
+  eval_backend: str = "python",
+  fuse: bool = False,
+) -> StudyResult:
   """Datasets, then every unfinished run on `launcher`, then the table and figures."""
   if launcher not in LAUNCHERS:
     raise errors.ConfigError(f"--launcher {launcher!r}: expected one of {LAUNCHERS}")
@@ -291,36 +351,38 @@ def run_study(specs: Sequence[RunSpec], out: str | Path, *, launcher: str = "loc
     started = ray_sweep.init_ray(ray_address, num_cpus)
     try:
       prepare_datasets(pending, launcher=launcher, data_root=data_root, progress=progress)
-      fn = functools.partial(run_spec, data_root=data_root, progress=run_progress,
-                             eval_backend=eval_backend)
+      fn = functools.partial(run_spec, data_root=data_root, progress=run_progress, eval_backend=eval_backend)
       res = ray_sweep.run_sweep(specs, fn, out, progress=progress, shutdown=False)
     finally:
       if started:
         import ray
+
         ray.shutdown()
   else:
     if pending:
       prepare_datasets(pending, launcher=launcher, data_root=data_root, progress=progress)
-    fn = functools.partial(run_spec, data_root=data_root, progress=run_progress,
-                           evaluator_process=launcher == "processes", eval_backend=eval_backend)
+    fn = functools.partial(
+      run_spec,
+      data_root=data_root,
+      progress=run_progress,
+      evaluator_process=launcher == "processes",
+      eval_backend=eval_backend,
+    )
     group_fn = group_by = None
     if fuse:
       if launcher == "processes" or vmap_seeds:
-        raise errors.ConfigError("--fuse runs a whole grid in one process: use --launcher local "
-                                 "without --vmap-seeds")
-      group_fn = functools.partial(run_fused, data_root=data_root, progress=run_progress,
-                                   eval_backend=eval_backend)
+        raise errors.ConfigError("--fuse runs a whole grid in one process: use --launcher local without --vmap-seeds")
+      group_fn = functools.partial(run_fused, data_root=data_root, progress=run_progress, eval_backend=eval_backend)
       group_by = group_by_grid
     elif vmap_seeds:
       if launcher == "processes":
-        raise errors.ConfigError("--vmap-seeds runs a cell's seeds in one process: use "
-                                 "--launcher local")
-      group_fn = functools.partial(run_group, data_root=data_root, progress=run_progress,
-                                   eval_backend=eval_backend)
+        raise errors.ConfigError("--vmap-seeds runs a cell's seeds in one process: use --launcher local")
+      group_fn = functools.partial(run_group, data_root=data_root, progress=run_progress, eval_backend=eval_backend)
     res = local.run_sweep(specs, fn, out, progress=progress, group_fn=group_fn, group_by=group_by)
   table_path, figs = write_outputs(out, select=select) if outputs else (None, [])
-  return StudyResult(out / "runs.csv", table_path, figs, len(specs), len(res.rows), res.skipped,
-                     res.failures, time.perf_counter() - t0)
+  return StudyResult(
+    out / "runs.csv", table_path, figs, len(specs), len(res.rows), res.skipped, res.failures, time.perf_counter() - t0
+  )
 
 
 # ------------------------------------------------------------------------------------------------
@@ -329,40 +391,51 @@ def run_study(specs: Sequence[RunSpec], out: str | Path, *, launcher: str = "loc
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--preset", choices=sorted(sweeps.PRESETS), default="reduced")
-  parser.add_argument("--out", required=True,
-                      help="output directory (runs.csv, table.md, figures/)")
-  parser.add_argument("--launcher", choices=LAUNCHERS, default="local",
-                      help="local: one process; processes: learner + evaluator processes per run; "
-                           "ray: Ray tasks (local Ray, or --ray-address)")
+  parser.add_argument("--out", required=True, help="output directory (runs.csv, table.md, figures/)")
+  parser.add_argument(
+    "--launcher",
+    choices=LAUNCHERS,
+    default="local",
+    help="local: one process; processes: learner + evaluator processes per run; "
+    "ray: Ray tasks (local Ray, or --ray-address)",
+  )
   ray_sweep.add_ray_arguments(parser)
   parser.add_argument("--tasks", nargs="+", default=None, choices=sweeps.TASKS)
-  parser.add_argument("--methods", nargs="+", default=None,
-                      help=f"default: {' '.join(sweeps.METHODS)}")
+  parser.add_argument("--methods", nargs="+", default=None, help=f"default: {' '.join(sweeps.METHODS)}")
   parser.add_argument("--epsilons", nargs="+", type=float, default=None)
   parser.add_argument("--seeds", nargs="+", type=int, default=None)
   parser.add_argument("--learning-rates", nargs="+", type=float, default=None)
   parser.add_argument("--coefficients", nargs="+", type=float, default=None)
-  parser.add_argument("--num-steps", type=int, default=None,
-                      help="override the preset's learner steps")
+  parser.add_argument("--num-steps", type=int, default=None, help="override the preset's learner steps")
   parser.add_argument("--eval-every", type=int, default=None)
   parser.add_argument("--eval-episodes", type=int, default=None)
-  parser.add_argument("--data-root", default=None,
-                      help="dataset cache root (default $RBVE_CACHE/datasets)")
-  parser.add_argument("--select", choices=("cell", "task", "global", "fqe"), default="cell",
-                      help="best setting per method chosen per (task, epsilon) cell, per task or "
-                           "overall; fqe: the cell table, then FQE's choice beside it "
-                           "(rbve.studies.fqe_selection)")
-  parser.add_argument("--fqe-steps", type=int, default=20_000,
-                      help="--select fqe: FQE updates per run (default 20000)")
-  parser.add_argument("--fuse", action="store_true",
-                      help="train each grid (runs of one method, task and epsilon: seeds x "
-                           "learning rates x coefficients) as one vmapped program, checkpointed "
-                           "(rbve.launch.grid; docs/decisions/0110)")
-  parser.add_argument("--vmap-seeds", action="store_true",
-                      help="local launcher: train the seeds of each cell as one vmapped program")
-  parser.add_argument("--eval-backend", choices=EVAL_BACKENDS, default="python",
-                      help="evaluate in bsuite's Python environments (default) or the JAX ones, "
-                           "all episodes in one compiled call (the same numbers; docs/decisions/0110)")
+  parser.add_argument("--data-root", default=None, help="dataset cache root (default $RBVE_CACHE/datasets)")
+  parser.add_argument(
+    "--select",
+    choices=("cell", "task", "global", "fqe"),
+    default="cell",
+    help="best setting per method chosen per (task, epsilon) cell, per task or "
+    "overall; fqe: the cell table, then FQE's choice beside it "
+    "(rbve.studies.fqe_selection)",
+  )
+  parser.add_argument("--fqe-steps", type=int, default=20_000, help="--select fqe: FQE updates per run (default 20000)")
+  parser.add_argument(
+    "--fuse",
+    action="store_true",
+    help="train each grid (runs of one method, task and epsilon: seeds x "
+    "learning rates x coefficients) as one vmapped program, checkpointed "
+    "(rbve.launch.grid; docs/decisions/0110)",
+  )
+  parser.add_argument(
+    "--vmap-seeds", action="store_true", help="local launcher: train the seeds of each cell as one vmapped program"
+  )
+  parser.add_argument(
+    "--eval-backend",
+    choices=EVAL_BACKENDS,
+    default="python",
+    help="evaluate in bsuite's Python environments (default) or the JAX ones, "
+    "all episodes in one compiled call (the same numbers; docs/decisions/0110)",
+  )
   parser.add_argument("--list", action="store_true", help="print the run list and exit")
   parser.add_argument("--run-progress", action="store_true", help="show each run's progress bar")
   parser.add_argument("--no-progress", action="store_true")
@@ -371,8 +444,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def preset_from_args(args: argparse.Namespace) -> sweeps.Preset:
   preset = sweeps.get_preset(args.preset)
   changes: dict[str, Any] = {}
-  for attr, field in (("num_steps", "num_steps"), ("eval_every", "eval_every"),
-                      ("eval_episodes", "eval_episodes")):
+  for attr, field in (("num_steps", "num_steps"), ("eval_every", "eval_every"), ("eval_episodes", "eval_episodes")):
     if getattr(args, attr) is not None:
       changes[field] = int(getattr(args, attr))
   if args.learning_rates:
@@ -385,8 +457,7 @@ def preset_from_args(args: argparse.Namespace) -> sweeps.Preset:
 def run(args: argparse.Namespace) -> int:
   preset = preset_from_args(args)
   table_select = "cell" if args.select == "fqe" else args.select
-  specs = sweeps.make_runs(preset, tasks=args.tasks, methods=args.methods, epsilons=args.epsilons,
-                           seeds=args.seeds)
+  specs = sweeps.make_runs(preset, tasks=args.tasks, methods=args.methods, epsilons=args.epsilons, seeds=args.seeds)
   if args.list:
     for s in specs:
       print(s.run_id)
@@ -394,24 +465,44 @@ def run(args: argparse.Namespace) -> int:
     return 0
   out = Path(args.out)
   out.mkdir(parents=True, exist_ok=True)
-  (out / "sweep.json").write_text(json.dumps(
-      {"preset": dataclasses.asdict(preset), "args": {k: v for k, v in vars(args).items()},
-       "num_runs": len(specs), "cpu_count": os.cpu_count()}, indent=1, default=str))
+  (out / "sweep.json").write_text(
+    json.dumps(
+      {
+        "preset": dataclasses.asdict(preset),
+        "args": {k: v for k, v in vars(args).items()},
+        "num_runs": len(specs),
+        "cpu_count": os.cpu_count(),
+      },
+      indent=1,
+      default=str,
+    )
+  )
   print(f"bsuite study, preset {preset.name}: {len(specs)} runs -> {out}", flush=True)
-  res = run_study(specs, out, launcher=args.launcher, ray_address=args.ray_address,
-                  num_cpus=args.num_cpus, data_root=args.data_root, progress=not args.no_progress,
-                  select=table_select, run_progress=args.run_progress, vmap_seeds=args.vmap_seeds,
-                  fuse=args.fuse,
-                  eval_backend=args.eval_backend)
+  res = run_study(
+    specs,
+    out,
+    launcher=args.launcher,
+    ray_address=args.ray_address,
+    num_cpus=args.num_cpus,
+    data_root=args.data_root,
+    progress=not args.no_progress,
+    select=table_select,
+    run_progress=args.run_progress,
+    vmap_seeds=args.vmap_seeds,
+    fuse=args.fuse,
+    eval_backend=args.eval_backend,
+  )
   if res.table_path is not None:
     print(res.table_path.read_text())
     if (out / "aggregates.md").exists():
       print((out / "aggregates.md").read_text())
   if args.select == "fqe":  # a post-pass over the finished runs' directories
     print(fqe_selection.fqe_selection(out, num_steps=args.fqe_steps)["md"].read_text())
-  print(f"{res.ran} runs ran, {res.skipped} already finished, {len(res.failures)} failed; "
-        f"{res.wall_time_s:.0f} s. CSV {res.csv_path}, table {res.table_path}, "
-        f"figures {', '.join(str(p) for p in res.figures)}")
+  print(
+    f"{res.ran} runs ran, {res.skipped} already finished, {len(res.failures)} failed; "
+    f"{res.wall_time_s:.0f} s. CSV {res.csv_path}, table {res.table_path}, "
+    f"figures {', '.join(str(p) for p in res.figures)}"
+  )
   for rid, err in res.failures:
     print(f"  FAILED {rid}: {err}")
   return 1 if res.failures else 0

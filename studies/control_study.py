@@ -20,8 +20,8 @@
 
 Presets: `tiny` (tests: 1 task, 2 agents, 1 noise level, 1 seed, 200 updates, 100-step episodes),
 `reduced` (2 tasks x 8 agents x 3 noise levels x 2 seeds, 1000-step episodes; about 33 minutes on
-2 CPU cores, estimated from measured per-run and per-dataset times in docs/control.md), `paper` (2 tasks x 10 agents x 3 noise levels x 5 seeds,
-500k updates).
+2 CPU cores, estimated from measured per-run and per-dataset times in docs/control.md), `paper` (2 tasks x
+10 agents x 3 noise levels x 5 seeds, 500k updates).
 """
 
 from __future__ import annotations
@@ -40,19 +40,15 @@ import numpy as np
 
 from rbve import errors
 from rbve.datasets import bsuite_generation as gen
-from rbve.datasets import control_behaviour
-from rbve.datasets import control_generation
+from rbve.datasets import control_behaviour, control_generation
 from rbve.environments import control_envs
 from rbve.experiments import run as run_lib
 from rbve.experiments import sweeps
 from rbve.experiments.config import ExperimentConfig
 from rbve.experiments.run import run_experiment
 from rbve.experiments.sweeps import RunSpec
-from rbve.launch import local
-from rbve.launch import ray_sweep
-from rbve.studies import figures
-from rbve.studies import statistics
-from rbve.studies import tables
+from rbve.launch import local, ray_sweep
+from rbve.studies import figures, statistics, tables
 
 LAUNCHERS = ("local", "ray")
 METHODS: tuple[str, ...] = ("B", "BR", "BRr", "Q", "QR", "QRr", "DDQN", "CQL", "MC", "BC")
@@ -91,26 +87,46 @@ class ControlPreset:
     if self.policy == "random":
       return f"random-ep{self.episodes}-T{self.episode_steps}"
     settings = dataclasses.replace(self.behaviour, episode_steps=self.episode_steps)
-    digest = hashlib.sha1(json.dumps(dataclasses.asdict(settings), sort_keys=True,
-                                     default=str).encode()).hexdigest()[:8]
+    digest = hashlib.sha1(json.dumps(dataclasses.asdict(settings), sort_keys=True, default=str).encode()).hexdigest()[
+      :8
+    ]
     return f"dqn-{digest}"
 
 
 TINY = ControlPreset(
-    name="tiny", num_steps=200, eval_every=100, eval_episodes=2, episode_steps=100, batch_size=32,
-    tasks=("cartpole_swingup",), methods=("B", "BR"), epsilons=(0.25,), seeds=(0,),
-    policy="random", episodes=6)
+  name="tiny",
+  num_steps=200,
+  eval_every=100,
+  eval_episodes=2,
+  episode_steps=100,
+  batch_size=32,
+  tasks=("cartpole_swingup",),
+  methods=("B", "BR"),
+  epsilons=(0.25,),
+  seeds=(0,),
+  policy="random",
+  episodes=6,
+)
 # 2 cores: 8 agents x 2 tasks x 3 noise levels x 2 seeds = 96 runs of 5,000 updates, evaluated at
 # 2,500 and 5,000 (5 episodes of 1000 steps each), on the REDUCED behaviour data; estimated from
 # measured times at about 33 minutes, datasets included (docs/control.md).
 REDUCED = ControlPreset(
-    name="reduced", num_steps=5_000, eval_every=2_500, eval_episodes=5, seeds=(0, 1),
-    methods=("B", "BR", "BRr", "QR", "QRr", "DDQN", "CQL", "BC"))
+  name="reduced",
+  num_steps=5_000,
+  eval_every=2_500,
+  eval_episodes=5,
+  seeds=(0, 1),
+  methods=("B", "BR", "BRr", "QR", "QRr", "DDQN", "CQL", "BC"),
+)
 PAPER = ControlPreset(
-    name="paper", num_steps=500_000, eval_every=50_000, eval_episodes=10, score_window=0.1,
-    seeds=(0, 1, 2, 3, 4),
-    behaviour=control_behaviour.BehaviourSettings(training_episodes=200, checkpoints=5,
-                                                  episodes_per_checkpoint=100))
+  name="paper",
+  num_steps=500_000,
+  eval_every=50_000,
+  eval_episodes=10,
+  score_window=0.1,
+  seeds=(0, 1, 2, 3, 4),
+  behaviour=control_behaviour.BehaviourSettings(training_episodes=200, checkpoints=5, episodes_per_checkpoint=100),
+)
 PRESETS: dict[str, ControlPreset] = {"tiny": TINY, "reduced": REDUCED, "paper": PAPER}
 
 
@@ -120,9 +136,14 @@ def get_preset(name: str) -> ControlPreset:
   return PRESETS[name]
 
 
-def make_runs(preset: ControlPreset, *, tasks: Sequence[str] | None = None,
-              methods: Sequence[str] | None = None, epsilons: Sequence[float] | None = None,
-              seeds: Sequence[int] | None = None) -> list[RunSpec]:
+def make_runs(
+  preset: ControlPreset,
+  *,
+  tasks: Sequence[str] | None = None,
+  methods: Sequence[str] | None = None,
+  epsilons: Sequence[float] | None = None,
+  seeds: Sequence[int] | None = None,
+) -> list[RunSpec]:
   """methods x (lr x coefficient) x tasks x epsilons x seeds, in that nesting order. The study
   name holds the data source and episode length, so the run ids differ when they do."""
   tasks = tuple(tasks or preset.tasks)
@@ -133,17 +154,35 @@ def make_runs(preset: ControlPreset, *, tasks: Sequence[str] | None = None,
     control_envs.split_task(t)  # a ConfigError naming the suite's tasks
   for m in methods:
     if m not in METHODS:
-      raise errors.ConfigError(f"--methods: {m!r} has no float-action form in this study; expected "
-                               f"names from {METHODS}")
-  grid = sweeps.Preset(name=preset.name, num_steps=preset.num_steps,
-                       learning_rates=preset.learning_rates, coefficients=preset.coefficients)
+      raise errors.ConfigError(
+        f"--methods: {m!r} has no float-action form in this study; expected names from {METHODS}"
+      )
+  grid = sweeps.Preset(
+    name=preset.name, num_steps=preset.num_steps, learning_rates=preset.learning_rates, coefficients=preset.coefficients
+  )
   study = f"control:{preset.source}"
-  return [RunSpec(study=study, method=m, task=t, epsilon=float(e), seed=int(s), learning_rate=lr,
-                  coefficient=c, num_steps=preset.num_steps, batch_size=preset.batch_size,
-                  eval_every=preset.eval_every, eval_episodes=preset.eval_episodes,
-                  score_window=preset.score_window, dataset_fraction=preset.behaviour.fraction)
-          for m in methods for lr, c in sweeps.method_grid(m, grid)
-          for t in tasks for e in epsilons for s in seeds]
+  return [
+    RunSpec(
+      study=study,
+      method=m,
+      task=t,
+      epsilon=float(e),
+      seed=int(s),
+      learning_rate=lr,
+      coefficient=c,
+      num_steps=preset.num_steps,
+      batch_size=preset.batch_size,
+      eval_every=preset.eval_every,
+      eval_episodes=preset.eval_episodes,
+      score_window=preset.score_window,
+      dataset_fraction=preset.behaviour.fraction,
+    )
+    for m in methods
+    for lr, c in sweeps.method_grid(m, grid)
+    for t in tasks
+    for e in epsilons
+    for s in seeds
+  ]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -154,14 +193,14 @@ def data_base(preset: ControlPreset, data_root: str | None = None) -> Path:
   return (Path(data_root) if data_root else gen.cache_root()) / f"control-{preset.source}"
 
 
-def dataset_path(preset: ControlPreset, task: str, epsilon: float, seed: int,
-                 data_root: str | None = None) -> Path:
+def dataset_path(preset: ControlPreset, task: str, epsilon: float, seed: int, data_root: str | None = None) -> Path:
   d, t = control_envs.split_task(task)
   return data_base(preset, data_root) / control_behaviour.dataset_name(d, t, epsilon, seed)
 
 
-def ensure_datasets(preset: ControlPreset, task: str, seed: int, epsilons: Sequence[float],
-                    data_root: str | None = None) -> list[str]:
+def ensure_datasets(
+  preset: ControlPreset, task: str, seed: int, epsilons: Sequence[float], data_root: str | None = None
+) -> list[str]:
   """Generates (once) the datasets of (task, seed) at `epsilons`; returns their paths."""
   d, t = control_envs.split_task(task)
   paths = [dataset_path(preset, task, e, seed, data_root) for e in epsilons]
@@ -173,37 +212,50 @@ def ensure_datasets(preset: ControlPreset, task: str, seed: int, epsilons: Seque
   if preset.policy == "random":
     for e, p in missing:
       control_generation.generate_control_dataset(
-          d, t, preset.episodes, p, policy="random", epsilon=e, seed=seed,
-          episode_steps=preset.episode_steps, overwrite=p.exists())
+        d,
+        t,
+        preset.episodes,
+        p,
+        policy="random",
+        epsilon=e,
+        seed=seed,
+        episode_steps=preset.episode_steps,
+        overwrite=p.exists(),
+      )
   else:  # one behaviour training writes every missing noise level
     settings = dataclasses.replace(preset.behaviour, episode_steps=preset.episode_steps)
     control_behaviour.generate_behaviour_datasets(
-        d, t, None, seed=seed, epsilons=[e for e, _ in missing], settings=settings, overwrite=True,
-        outs=[p for _, p in missing])
+      d,
+      t,
+      None,
+      seed=seed,
+      epsilons=[e for e, _ in missing],
+      settings=settings,
+      overwrite=True,
+      outs=[p for _, p in missing],
+    )
   return [str(p) for p in paths]
 
 
-def prepare_datasets(preset: ControlPreset, specs: Sequence[RunSpec], *, launcher: str,
-                     data_root: str | None) -> None:
+def prepare_datasets(preset: ControlPreset, specs: Sequence[RunSpec], *, launcher: str, data_root: str | None) -> None:
   """Every dataset the runs need, before training (one task per (task, seed) under Ray)."""
   groups: dict[tuple[str, int], set[float]] = {}
   for s in specs:
     groups.setdefault((s.task, s.seed), set()).add(s.epsilon)
   items = [(task, seed, tuple(sorted(eps))) for (task, seed), eps in sorted(groups.items())]
-  items = [i for i in items
-           if not all(gen.is_complete(dataset_path(preset, i[0], e, i[1], data_root)) for e in i[2])]
+  items = [i for i in items if not all(gen.is_complete(dataset_path(preset, i[0], e, i[1], data_root)) for e in i[2])]
   fn = functools.partial(_ensure_item, preset, data_root=data_root)
   if items and launcher == "ray":
     ray_sweep.map_tasks(fn, items, desc="datasets")
   else:
     for item in items:
-      print(f"[datasets] generating {item[0]} seed={item[1]} eps={list(item[2])} ({preset.source})",
-            flush=True)
+      print(f"[datasets] generating {item[0]} seed={item[1]} eps={list(item[2])} ({preset.source})", flush=True)
       fn(item)
 
 
-def _ensure_item(preset: ControlPreset, item: tuple[str, int, tuple[float, ...]], *,
-                 data_root: str | None) -> list[str]:
+def _ensure_item(
+  preset: ControlPreset, item: tuple[str, int, tuple[float, ...]], *, data_root: str | None
+) -> list[str]:
   task, seed, epsilons = item
   return ensure_datasets(preset, task, seed, epsilons, data_root)
 
@@ -215,29 +267,43 @@ def _ensure_item(preset: ControlPreset, item: tuple[str, int, tuple[float, ...]]
 def experiment_config(spec: RunSpec, preset: ControlPreset, run_dir: Path, dataset: str) -> Any:
   d, t = control_envs.split_task(spec.task)
   return ExperimentConfig(
-      agent=spec.method, dataset=dataset, loader="rlu_control",
-      task=f"{control_envs.CONTROL_PREFIX}{d}/{t}", task_kwargs={"episode_steps": preset.episode_steps},
-      num_steps=spec.num_steps, agent_overrides=spec.agent_overrides(), eval_every=spec.eval_every,
-      eval_episodes=spec.eval_episodes, score_window=spec.score_window, seed=spec.seed,
-      workdir=str(run_dir), progress=False, tensorboard=False, keep_checkpoints=2)
+    agent=spec.method,
+    dataset=dataset,
+    loader="rlu_control",
+    task=f"{control_envs.CONTROL_PREFIX}{d}/{t}",
+    task_kwargs={"episode_steps": preset.episode_steps},
+    num_steps=spec.num_steps,
+    agent_overrides=spec.agent_overrides(),
+    eval_every=spec.eval_every,
+    eval_episodes=spec.eval_episodes,
+    score_window=spec.score_window,
+    seed=spec.seed,
+    workdir=str(run_dir),
+    progress=False,
+    tensorboard=False,
+    keep_checkpoints=2,
+  )
 
 
-def run_spec(spec: RunSpec, run_dir: Path, *, preset: ControlPreset,
-             data_root: str | None = None) -> dict[str, Any]:
+def run_spec(spec: RunSpec, run_dir: Path, *, preset: ControlPreset, data_root: str | None = None) -> dict[str, Any]:
   """Trains and evaluates one run; its metrics (score: the final-window mean return)."""
   dataset = ensure_datasets(preset, spec.task, spec.seed, (spec.epsilon,), data_root)[0]
   t0 = time.perf_counter()
   result = run_experiment(experiment_config(spec, preset, Path(run_dir), dataset))
-  evals = sorted(({k: float(v) for k, v in e.items() if _is_number(v)} for e in result.evaluations),
-                 key=lambda e: e["step"])
+  evals = sorted(
+    ({k: float(v) for k, v in e.items() if _is_number(v)} for e in result.evaluations), key=lambda e: e["step"]
+  )
   history = [(int(e["step"]), e["mean_return"]) for e in evals]
   return {
-      "score": sweeps.protocol_score(history, spec.num_steps, spec.score_window),
-      "final_return": evals[-1]["mean_return"], "num_evaluations": len(evals),
-      "value_error": run_lib.final_score(evals, spec.num_steps, spec.score_window, key="value_error")
-      if evals and "value_error" in evals[-1] else "",
-      "episode_steps": preset.episode_steps, "data_source": preset.source,
-      "train_wall_s": round(time.perf_counter() - t0, 3),
+    "score": sweeps.protocol_score(history, spec.num_steps, spec.score_window),
+    "final_return": evals[-1]["mean_return"],
+    "num_evaluations": len(evals),
+    "value_error": run_lib.final_score(evals, spec.num_steps, spec.score_window, key="value_error")
+    if evals and "value_error" in evals[-1]
+    else "",
+    "episode_steps": preset.episode_steps,
+    "data_source": preset.source,
+    "train_wall_s": round(time.perf_counter() - t0, 3),
   }
 
 
@@ -265,8 +331,7 @@ class StudyResult:
   wall_time_s: float
 
 
-def normalised_scores(rows: Sequence[dict[str, Any]], episode_steps: int
-                      ) -> dict[str, dict[str, np.ndarray]]:
+def normalised_scores(rows: Sequence[dict[str, Any]], episode_steps: int) -> dict[str, dict[str, np.ndarray]]:
   """{method: {'<task> eps=<epsilon>': return / episode_steps of its seeds}} at the table's best
   setting per cell (a control-suite return is in [0, T])."""
   chosen = tables.best_settings(tables.cell_stats(rows), "cell")
@@ -284,18 +349,29 @@ def write_outputs(out: Path, episode_steps: int) -> tuple[Path | None, list[Path
     return None, []
   table_path = out / "table.md"
   tables.write_table(csv_path, table_path, select="cell", method_order=METHODS)
-  figs = figures.score_vs_epsilon(rows, out / "figures", select="cell", method_order=METHODS,
-                                  prefix=FIGURE_PREFIX)
+  figs = figures.score_vs_epsilon(rows, out / "figures", select="cell", method_order=METHODS, prefix=FIGURE_PREFIX)
   report = statistics.write_report(
-      out, normalised_scores(rows, episode_steps), gamma=1.0,
-      score_label=f"return / {episode_steps}", figure_dir=out / "figures")
+    out,
+    normalised_scores(rows, episode_steps),
+    gamma=1.0,
+    score_label=f"return / {episode_steps}",
+    figure_dir=out / "figures",
+  )
   figs += [report["profile_png"]] if report else []
   return table_path, figs
 
 
-def run_study(preset: ControlPreset, specs: Sequence[RunSpec], out: str | Path, *,
-              launcher: str = "local", ray_address: str | None = None, num_cpus: int | None = None,
-              data_root: str | None = None, progress: bool = True) -> StudyResult:
+def run_study(
+  preset: ControlPreset,
+  specs: Sequence[RunSpec],
+  out: str | Path,
+  *,
+  launcher: str = "local",
+  ray_address: str | None = None,
+  num_cpus: int | None = None,
+  data_root: str | None = None,
+  progress: bool = True,
+) -> StudyResult:
   """Datasets, then every unfinished run on `launcher`, then the table, aggregates and figures."""
   if launcher not in LAUNCHERS:
     raise errors.ConfigError(f"--launcher {launcher!r}: expected one of {LAUNCHERS}")
@@ -312,14 +388,16 @@ def run_study(preset: ControlPreset, specs: Sequence[RunSpec], out: str | Path, 
     finally:
       if started:
         import ray  # optional dependency, only under --launcher ray
+
         ray.shutdown()
   else:
     if pending:
       prepare_datasets(preset, pending, launcher=launcher, data_root=data_root)
     res = local.run_sweep(specs, fn, out, progress=progress)
   table_path, figs = write_outputs(out, preset.episode_steps)
-  return StudyResult(out / "runs.csv", table_path, figs, len(specs), len(res.rows), res.skipped,
-                     res.failures, time.perf_counter() - t0)
+  return StudyResult(
+    out / "runs.csv", table_path, figs, len(specs), len(res.rows), res.skipped, res.failures, time.perf_counter() - t0
+  )
 
 
 # ------------------------------------------------------------------------------------------------
@@ -328,23 +406,28 @@ def run_study(preset: ControlPreset, specs: Sequence[RunSpec], out: str | Path, 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.description = (
-      "The paper's agents on generated control-suite data (docs/control.md). Presets: tiny (tests, "
-      "under a minute, random-policy data), reduced (2 tasks x 8 agents x 3 noise levels x 2 seeds, "
-      "5,000 updates; estimated about 33 minutes on 2 CPU cores, datasets included), paper (10 agents, 5 seeds, "
-      "500k updates).")
+    "The paper's agents on generated control-suite data (docs/control.md). Presets: tiny (tests, "
+    "under a minute, random-policy data), reduced (2 tasks x 8 agents x 3 noise levels x 2 seeds, "
+    "5,000 updates; estimated about 33 minutes on 2 CPU cores, datasets included), paper (10 agents, 5 seeds, "
+    "500k updates)."
+  )
   parser.add_argument("--preset", choices=sorted(PRESETS), default="reduced")
   parser.add_argument("--out", default=None, help="output directory (runs.csv, table.md, figures/)")
-  parser.add_argument("--launcher", choices=LAUNCHERS, default="local",
-                      help="local: one process; ray: Ray tasks (local Ray, or --ray-address)")
+  parser.add_argument(
+    "--launcher",
+    choices=LAUNCHERS,
+    default="local",
+    help="local: one process; ray: Ray tasks (local Ray, or --ray-address)",
+  )
   ray_sweep.add_ray_arguments(parser)
-  parser.add_argument("--tasks", nargs="+", default=None,
-                      help=f"control tasks (config names), default: the preset's ({' '.join(TASKS)})")
+  parser.add_argument(
+    "--tasks", nargs="+", default=None, help=f"control tasks (config names), default: the preset's ({' '.join(TASKS)})"
+  )
   parser.add_argument("--methods", nargs="+", default=None, help=f"from {' '.join(METHODS)}")
   parser.add_argument("--epsilons", nargs="+", type=float, default=None)
   parser.add_argument("--seeds", nargs="+", type=int, default=None)
   parser.add_argument("--num-steps", type=int, default=None, help="override the preset's updates")
-  parser.add_argument("--data-root", default=None,
-                      help="dataset cache root (default $RBVE_CACHE/datasets)")
+  parser.add_argument("--data-root", default=None, help="dataset cache root (default $RBVE_CACHE/datasets)")
   parser.add_argument("--list", action="store_true", help="print the run list and exit")
   parser.add_argument("--no-progress", action="store_true")
 
@@ -353,8 +436,7 @@ def run(args: argparse.Namespace) -> int:
   preset = get_preset(args.preset)
   if args.num_steps is not None:
     preset = preset.replace(num_steps=int(args.num_steps))
-  specs = make_runs(preset, tasks=args.tasks, methods=args.methods, epsilons=args.epsilons,
-                    seeds=args.seeds)
+  specs = make_runs(preset, tasks=args.tasks, methods=args.methods, epsilons=args.epsilons, seeds=args.seeds)
   if args.list:
     for s in specs:
       print(s.run_id)
@@ -364,19 +446,33 @@ def run(args: argparse.Namespace) -> int:
     raise errors.ConfigError("--out: required unless --list (the study's output directory)")
   out = Path(args.out)
   out.mkdir(parents=True, exist_ok=True)
-  (out / "sweep.json").write_text(json.dumps(
-      {"preset": dataclasses.asdict(preset), "args": vars(args), "num_runs": len(specs),
-       "cpu_count": os.cpu_count()}, indent=1, default=str))
+  (out / "sweep.json").write_text(
+    json.dumps(
+      {"preset": dataclasses.asdict(preset), "args": vars(args), "num_runs": len(specs), "cpu_count": os.cpu_count()},
+      indent=1,
+      default=str,
+    )
+  )
   print(f"control study, preset {preset.name}: {len(specs)} runs -> {out}", flush=True)
-  res = run_study(preset, specs, out, launcher=args.launcher, ray_address=args.ray_address,
-                  num_cpus=args.num_cpus, data_root=args.data_root, progress=not args.no_progress)
+  res = run_study(
+    preset,
+    specs,
+    out,
+    launcher=args.launcher,
+    ray_address=args.ray_address,
+    num_cpus=args.num_cpus,
+    data_root=args.data_root,
+    progress=not args.no_progress,
+  )
   if res.table_path is not None:
     print(res.table_path.read_text())
     if (out / "aggregates.md").exists():
       print((out / "aggregates.md").read_text())
-  print(f"{res.ran} runs ran, {res.skipped} already finished, {len(res.failures)} failed; "
-        f"{res.wall_time_s:.0f} s. CSV {res.csv_path}, table {res.table_path}, "
-        f"figures {', '.join(str(p) for p in res.figures)}")
+  print(
+    f"{res.ran} runs ran, {res.skipped} already finished, {len(res.failures)} failed; "
+    f"{res.wall_time_s:.0f} s. CSV {res.csv_path}, table {res.table_path}, "
+    f"figures {', '.join(str(p) for p in res.figures)}"
+  )
   for rid, err in res.failures:
     print(f"  FAILED {rid}: {err}")
   return 1 if res.failures else 0

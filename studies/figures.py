@@ -19,9 +19,18 @@ from rbve.studies import tables  # noqa: E402
 Series = Mapping[str, tuple[Sequence[float], Sequence[float], Sequence[float] | None]]
 
 
-def line_figure(path: str | Path, series: Series, *, xlabel: str, ylabel: str, title: str = "",
-                logx: bool = False, symlogx: float | None = None, logy: bool = False,
-                symlogy: bool = False) -> Path:
+def line_figure(
+  path: str | Path,
+  series: Series,
+  *,
+  xlabel: str,
+  ylabel: str,
+  title: str = "",
+  logx: bool = False,
+  symlogx: float | None = None,
+  logy: bool = False,
+  symlogy: bool = False,
+) -> Path:
   """One axis, a line with +- error bars per label: series[label] = (xs, ys, errs or None).
 
   symlogx: a symmetric-log x axis with this linear threshold (for grids that include 0).
@@ -57,8 +66,12 @@ def _style(i: int, markers: bool) -> dict[str, Any]:
   """Distinct colour and marker per line for up to 20 lines (tab20, dark shades first)."""
   cmap = plt.get_cmap("tab20")
   color = cmap((2 * i) % 20 + (2 * i) // 20 % 2)
-  return {"color": color, "marker": _MARKERS[i % len(_MARKERS)] if markers else None,
-          "markersize": 3.5, "linestyle": "-" if i < 10 else "--"}
+  return {
+    "color": color,
+    "marker": _MARKERS[i % len(_MARKERS)] if markers else None,
+    "markersize": 3.5,
+    "linestyle": "-" if i < 10 else "--",
+  }
 
 
 def _draw(ax: Any, series: Series, markers: bool = True) -> None:
@@ -71,9 +84,17 @@ def _draw(ax: Any, series: Series, markers: bool = True) -> None:
       ax.plot(xs, ys, label=label, **style)
 
 
-def panels_figure(path: str | Path, panels: Sequence[tuple[str, Series]], *, xlabel: str,
-                  title: str = "", logx: bool = False, symlogx: float | None = None,
-                  symlogy: bool = False, markers: bool = True) -> Path:
+def panels_figure(
+  path: str | Path,
+  panels: Sequence[tuple[str, Series]],
+  *,
+  xlabel: str,
+  title: str = "",
+  logx: bool = False,
+  symlogx: float | None = None,
+  symlogy: bool = False,
+  markers: bool = True,
+) -> Path:
   """Side-by-side axes sharing x; panels = [(ylabel, series), ...], series as for line_figure."""
   path = Path(path)
   path.parent.mkdir(parents=True, exist_ok=True)
@@ -98,9 +119,14 @@ def panels_figure(path: str | Path, panels: Sequence[tuple[str, Series]], *, xla
   return path
 
 
-def score_vs_epsilon_series(rows: Iterable[dict[str, Any]], task: str, *, select: str = "cell",
-                            score_key: str = "score",
-                            method_order: Sequence[str] = ()) -> dict[str, tuple[list, list, list]]:
+def score_vs_epsilon_series(
+  rows: Iterable[dict[str, Any]],
+  task: str,
+  *,
+  select: str = "cell",
+  score_key: str = "score",
+  method_order: Sequence[str] = (),
+) -> dict[str, tuple[list, list, list]]:
   """method -> (epsilons, means, standard errors) of the best setting, for one task."""
   stats = [s for s in tables.cell_stats(rows, score_key) if s.task == task]
   chosen = tables.best_settings(stats, select) if stats else {}
@@ -111,18 +137,24 @@ def score_vs_epsilon_series(rows: Iterable[dict[str, Any]], task: str, *, select
   return out
 
 
-def score_vs_epsilon(rows: Sequence[dict[str, Any]], out_dir: str | Path, *, select: str = "cell",
-                     score_key: str = "score", method_order: Sequence[str] = (),
-                     prefix: str = "score_vs_epsilon",
-                     ylabel: str = "score (episode return)") -> list[Path]:
+def score_vs_epsilon(
+  rows: Sequence[dict[str, Any]],
+  out_dir: str | Path,
+  *,
+  select: str = "cell",
+  score_key: str = "score",
+  method_order: Sequence[str] = (),
+  prefix: str = "score_vs_epsilon",
+  ylabel: str = "score (episode return)",
+) -> list[Path]:
   """One figure per task: score against epsilon, one line per method (best setting, +- s.e.)."""
   rows = list(rows)
   paths = []
   for task in sorted({str(r["task"]) for r in rows}):
-    series = score_vs_epsilon_series(rows, task, select=select, score_key=score_key,
-                                     method_order=method_order)
+    series = score_vs_epsilon_series(rows, task, select=select, score_key=score_key, method_order=method_order)
     if not series:
       continue
-    paths.append(line_figure(Path(out_dir) / f"{prefix}_{task}.png", series,
-                             xlabel="ε (dataset noise)", ylabel=ylabel, title=task))
+    paths.append(
+      line_figure(Path(out_dir) / f"{prefix}_{task}.png", series, xlabel="ε (dataset noise)", ylabel=ylabel, title=task)
+    )
   return paths

@@ -55,27 +55,37 @@ def run_estimate(run_dir: Path, *, num_steps: int, seed: int = 0) -> Optional[fl
   return float(values["estimate"])
 
 
-def fqe_selection(out: str | Path, *, num_steps: int = fqe.DEFAULT_STEPS, seed: int = 0,
-                  progress: bool = False) -> dict[str, Any]:
+def fqe_selection(
+  out: str | Path, *, num_steps: int = fqe.DEFAULT_STEPS, seed: int = 0, progress: bool = False
+) -> dict[str, Any]:
   """FQE estimates for every finished run of a study and the cell-wise comparison (module doc)."""
   out = Path(out)
   rows = tables.read_rows(out / "runs.csv")
-  settings: dict[tuple, dict[str, list[float]]] = collections.defaultdict(
-      lambda: {"score": [], "fqe": []})
+  settings: dict[tuple, dict[str, list[float]]] = collections.defaultdict(lambda: {"score": [], "fqe": []})
   for i, row in enumerate(rows):
     estimate = run_estimate(out / "runs" / row["run_id"], num_steps=num_steps, seed=seed)
     if progress:
-      print(f"  FQE {i + 1}/{len(rows)} {row['run_id']}: "
-            f"{'no checkpoint' if estimate is None else f'{estimate:.4f}'}", flush=True)
+      print(
+        f"  FQE {i + 1}/{len(rows)} {row['run_id']}: {'no checkpoint' if estimate is None else f'{estimate:.4f}'}",
+        flush=True,
+      )
     if estimate is None:
       continue
     key = (row["method"], float(row["epsilon"]), row["task"], row["setting"])
     settings[key]["score"].append(float(row["score"]))
     settings[key]["fqe"].append(estimate)
-  per_setting = [{"method": m, "task": t, "epsilon": e, "setting": s,
-                  "score": float(np.mean(v["score"])), "fqe": float(np.mean(v["fqe"])),
-                  "seeds": len(v["score"])}
-                 for (m, e, t, s), v in sorted(settings.items())]
+  per_setting = [
+    {
+      "method": m,
+      "task": t,
+      "epsilon": e,
+      "setting": s,
+      "score": float(np.mean(v["score"])),
+      "fqe": float(np.mean(v["fqe"])),
+      "seeds": len(v["score"]),
+    }
+    for (m, e, t, s), v in sorted(settings.items())
+  ]
   cells: dict[tuple, list[dict]] = collections.defaultdict(list)
   for r in per_setting:
     cells[(r["method"], r["task"], r["epsilon"])].append(r)
@@ -83,16 +93,29 @@ def fqe_selection(out: str | Path, *, num_steps: int = fqe.DEFAULT_STEPS, seed: 
   for (method, task, epsilon), group in cells.items():
     online = max(group, key=lambda r: r["score"])
     picked = max(group, key=lambda r: r["fqe"])
-    per_cell.append({
-        "method": method, "task": task, "epsilon": epsilon, "settings": len(group),
+    per_cell.append(
+      {
+        "method": method,
+        "task": task,
+        "epsilon": epsilon,
+        "settings": len(group),
         "rho": ope.rank_correlation([r["fqe"] for r in group], [r["score"] for r in group]),
-        "online_setting": online["setting"], "online_score": online["score"],
-        "fqe_setting": picked["setting"], "fqe_pick_score": picked["score"],
-        "fqe_pick_estimate": picked["fqe"]})
+        "online_setting": online["setting"],
+        "online_score": online["score"],
+        "fqe_setting": picked["setting"],
+        "fqe_pick_score": picked["score"],
+        "fqe_pick_estimate": picked["fqe"],
+      }
+    )
   pooled = ope.rank_correlation([r["fqe"] for r in per_setting], [r["score"] for r in per_setting])
   _write(out, per_setting, per_cell, pooled, num_steps)
-  return {"per_setting": per_setting, "per_cell": per_cell, "rho_all": pooled,
-          "csv": out / SELECTION_CSV, "md": out / SELECTION_MD}
+  return {
+    "per_setting": per_setting,
+    "per_cell": per_cell,
+    "rho_all": pooled,
+    "csv": out / SELECTION_CSV,
+    "md": out / SELECTION_MD,
+  }
 
 
 def _fmt(v: float) -> str:
@@ -105,13 +128,17 @@ def _write(out: Path, per_setting: list, per_cell: list, pooled: float, num_step
     writer = csv.DictWriter(f, fieldnames=fields)
     writer.writeheader()
     writer.writerows(per_setting)
-  lines = [f"FQE selection ({num_steps} FQE updates per run, on each run's own dataset): "
-           f"Spearman rho over all settings = {_fmt(pooled)}", "",
-           "| method | task | epsilon | settings | rho | online choice | online score | "
-           "FQE choice | its online score |",
-           "|---|---|---|---|---|---|---|---|---|"]
+  lines = [
+    f"FQE selection ({num_steps} FQE updates per run, on each run's own dataset): "
+    f"Spearman rho over all settings = {_fmt(pooled)}",
+    "",
+    "| method | task | epsilon | settings | rho | online choice | online score | FQE choice | its online score |",
+    "|---|---|---|---|---|---|---|---|---|",
+  ]
   for c in per_cell:
-    lines.append(f"| {c['method']} | {c['task']} | {c['epsilon']:g} | {c['settings']} | "
-                 f"{_fmt(c['rho'])} | {c['online_setting']} | {_fmt(c['online_score'])} | "
-                 f"{c['fqe_setting']} | {_fmt(c['fqe_pick_score'])} |")
+    lines.append(
+      f"| {c['method']} | {c['task']} | {c['epsilon']:g} | {c['settings']} | "
+      f"{_fmt(c['rho'])} | {c['online_setting']} | {_fmt(c['online_score'])} | "
+      f"{c['fqe_setting']} | {_fmt(c['fqe_pick_score'])} |"
+    )
   (out / SELECTION_MD).write_text("\n".join(lines) + "\n")

@@ -30,13 +30,24 @@ from rbve.agents import recurrent_networks as rn
 from rbve.datasets import memory_generation, sequences
 from rbve.environments import memory_envs
 from rbve.errors import ConfigError
-from rbve.studies.figures import line_figure
 from rbve.experiments import loop
 from rbve.experiments.logging import CsvLogger
+from rbve.studies.figures import line_figure
 
-DEFAULTS = dict(agents=("BC", "R2D2", "CQL", "B", "BR"), epsilons=(0.0, 0.01, 0.1, 0.25), seeds=(0, 1, 2),
-                memory_length=10, episodes=1000, updates=2000, eval_every=500, eval_episodes=100,
-                learning_rate=1e-3, batch_size=8, hidden=64, discount=0.99)
+DEFAULTS = dict(
+  agents=("BC", "R2D2", "CQL", "B", "BR"),
+  epsilons=(0.0, 0.01, 0.1, 0.25),
+  seeds=(0, 1, 2),
+  memory_length=10,
+  episodes=1000,
+  updates=2000,
+  eval_every=500,
+  eval_episodes=100,
+  learning_rate=1e-3,
+  batch_size=8,
+  hidden=64,
+  discount=0.99,
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -63,33 +74,67 @@ def run(args: argparse.Namespace) -> int:
   return 0
 
 
-_KEYS = ("out", "agents", "epsilons", "seeds", "memory_length", "episodes", "updates", "eval_every",
-         "eval_episodes", "learning_rate", "batch_size", "hidden", "discount", "data_root")
+_KEYS = (
+  "out",
+  "agents",
+  "epsilons",
+  "seeds",
+  "memory_length",
+  "episodes",
+  "updates",
+  "eval_every",
+  "eval_episodes",
+  "learning_rate",
+  "batch_size",
+  "hidden",
+  "discount",
+  "data_root",
+)
 
 
-def run_study(out: str | Path, *, agents: Sequence[str] = DEFAULTS["agents"],
-              epsilons: Sequence[float] = DEFAULTS["epsilons"], seeds: Sequence[int] = DEFAULTS["seeds"],
-              memory_length: int = DEFAULTS["memory_length"], episodes: int = DEFAULTS["episodes"],
-              updates: int = DEFAULTS["updates"], eval_every: int = DEFAULTS["eval_every"],
-              eval_episodes: int = DEFAULTS["eval_episodes"], learning_rate: float = DEFAULTS["learning_rate"],
-              batch_size: int = DEFAULTS["batch_size"], hidden: int = DEFAULTS["hidden"],
-              discount: float = DEFAULTS["discount"], data_root: str | None = None) -> dict[str, Path]:
+def run_study(
+  out: str | Path,
+  *,
+  agents: Sequence[str] = DEFAULTS["agents"],
+  epsilons: Sequence[float] = DEFAULTS["epsilons"],
+  seeds: Sequence[int] = DEFAULTS["seeds"],
+  memory_length: int = DEFAULTS["memory_length"],
+  episodes: int = DEFAULTS["episodes"],
+  updates: int = DEFAULTS["updates"],
+  eval_every: int = DEFAULTS["eval_every"],
+  eval_episodes: int = DEFAULTS["eval_episodes"],
+  learning_rate: float = DEFAULTS["learning_rate"],
+  batch_size: int = DEFAULTS["batch_size"],
+  hidden: int = DEFAULTS["hidden"],
+  discount: float = DEFAULTS["discount"],
+  data_root: str | None = None,
+) -> dict[str, Path]:
   """Runs the study (see the module docstring); returns the paths it wrote."""
   import jax
 
-
   for name in agents:
     if name not in ra.RECURRENT_AGENTS:
-      raise ConfigError(f"--agents: unknown recurrent agent {name!r}; expected some of "
-                        f"{', '.join(ra.RECURRENT_AGENTS)}")
+      raise ConfigError(
+        f"--agents: unknown recurrent agent {name!r}; expected some of {', '.join(ra.RECURRENT_AGENTS)}"
+      )
   if updates < 1 or eval_every < 1 or eval_episodes < 1:
     raise ConfigError("--updates, --eval-every and --eval-episodes must be >= 1")
   out = Path(out)
   out.mkdir(parents=True, exist_ok=True)
-  settings = dict(agents=list(agents), epsilons=[float(e) for e in epsilons], seeds=[int(s) for s in seeds],
-                  memory_length=memory_length, episodes=episodes, updates=updates, eval_every=eval_every,
-                  eval_episodes=eval_episodes, learning_rate=learning_rate, batch_size=batch_size,
-                  hidden=hidden, discount=discount)
+  settings = dict(
+    agents=list(agents),
+    epsilons=[float(e) for e in epsilons],
+    seeds=[int(s) for s in seeds],
+    memory_length=memory_length,
+    episodes=episodes,
+    updates=updates,
+    eval_every=eval_every,
+    eval_episodes=eval_episodes,
+    learning_rate=learning_rate,
+    batch_size=batch_size,
+    hidden=hidden,
+    discount=discount,
+  )
   (out / "study.json").write_text(json.dumps(settings, indent=2))
   runs = CsvLogger(out / "runs.csv")
   curves = CsvLogger(out / "curves.csv")
@@ -99,15 +144,19 @@ def run_study(out: str | Path, *, agents: Sequence[str] = DEFAULTS["agents"],
 
   def store_for(epsilon: float, seed: int):
     if (epsilon, seed) not in stores:
-      path = memory_generation.ensure_dataset(epsilon, seed, episodes=episodes, memory_length=memory_length,
-                                        root=data_root)
+      path = memory_generation.ensure_dataset(
+        epsilon, seed, episodes=episodes, memory_length=memory_length, root=data_root
+      )
       stores[(epsilon, seed)] = sequences.device_sequence_store(
-          sequences.load_sequences(str(path), n_step=5, discount=discount))
+        sequences.load_sequences(str(path), n_step=5, discount=discount)
+      )
     return stores[(epsilon, seed)]
 
   networks = rn.make_recurrent_networks(
-      rn.network_factory("mlp_lstm", memory_envs.NUM_ACTIONS, hidden_sizes=(hidden,), lstm_size=hidden),
-      memory_envs.NUM_ACTIONS, (memory_envs.DEFAULT_NUM_BITS + 2,))
+    rn.network_factory("mlp_lstm", memory_envs.NUM_ACTIONS, hidden_sizes=(hidden,), lstm_size=hidden),
+    memory_envs.NUM_ACTIONS,
+    (memory_envs.DEFAULT_NUM_BITS + 2,),
+  )
   per_call = math.gcd(int(updates), int(eval_every))
   for name in agents:
     config = ra.recurrent_config(name, learning_rate=learning_rate, batch_size=batch_size, discount=discount)
@@ -119,28 +168,51 @@ def run_study(out: str | Path, *, agents: Sequence[str] = DEFAULTS["agents"],
         start = time.time()
         store = store_for(float(epsilon), int(seed))
         evaluator = ra.RecurrentEvaluator(
-            networks, memory_envs.make_environment(memory_length, seed=10_000 + int(seed)), discount=discount,
-            value_rescaling=True, seed=int(seed))
+          networks,
+          memory_envs.make_environment(memory_length, seed=10_000 + int(seed)),
+          discount=discount,
+          value_rescaling=True,
+          seed=int(seed),
+        )
         last: dict[str, Any] = {"score": float("nan"), "metrics": {}}
 
-        def evaluate(step: int, state: Any, name=name, epsilon=epsilon, seed=seed,
-                     evaluator=evaluator, last=last) -> None:
+        def evaluate(
+          step: int, state: Any, name=name, epsilon=epsilon, seed=seed, evaluator=evaluator, last=last
+        ) -> None:
           last["score"] = evaluator.run_episodes(learner.policy_params(state), eval_episodes).mean_return
-          curves.write({"step": step, "agent": name, "epsilon": float(epsilon), "seed": int(seed),
-                        "mean_return": last["score"]})
+          curves.write(
+            {"step": step, "agent": name, "epsilon": float(epsilon), "seed": int(seed), "mean_return": last["score"]}
+          )
 
         def log(step: int, metrics: dict[str, Any], last=last) -> None:
           last["metrics"] = metrics
 
         # The one training loop (rbve.experiments.loop): K = per_call updates per call from the store.
-        loop.train(learner, loop.StoreSource(store), learner.init(jax.random.PRNGKey(int(seed))), step=0,
-                   cadence=loop.Cadence(num_steps=int(updates), updates_per_call=per_call,
-                                        log_every=int(updates), eval_every=int(eval_every),
-                                        checkpoint_every=int(updates)),
-                   hooks=loop.Hooks(log=log, evaluate=evaluate))
-        runs.write({"step": int(updates), "agent": name, "epsilon": float(epsilon), "seed": int(seed),
-                    "score": last["score"], "loss": last["metrics"].get("loss"),
-                    "wall_s": round(time.time() - start, 2)})
+        loop.train(
+          learner,
+          loop.StoreSource(store),
+          learner.init(jax.random.PRNGKey(int(seed))),
+          step=0,
+          cadence=loop.Cadence(
+            num_steps=int(updates),
+            updates_per_call=per_call,
+            log_every=int(updates),
+            eval_every=int(eval_every),
+            checkpoint_every=int(updates),
+          ),
+          hooks=loop.Hooks(log=log, evaluate=evaluate),
+        )
+        runs.write(
+          {
+            "step": int(updates),
+            "agent": name,
+            "epsilon": float(epsilon),
+            "seed": int(seed),
+            "score": last["score"],
+            "loss": last["metrics"].get("loss"),
+            "wall_s": round(time.time() - start, 2),
+          }
+        )
 
   rows = runs.read()
   series: dict[str, Any] = {}
@@ -153,9 +225,14 @@ def run_study(out: str | Path, *, agents: Sequence[str] = DEFAULTS["agents"],
         ys.append(sum(scores) / len(scores))
         es.append(_standard_error(scores))
     series[name] = (xs, ys, es)
-  figure = line_figure(out / "coverage.png", series, xlabel="epsilon of the behaviour policy",
-                       ylabel="mean evaluation return", symlogx=0.01,
-                       title=f"memory chain (L={memory_length}): coverage vs score")
+  figure = line_figure(
+    out / "coverage.png",
+    series,
+    xlabel="epsilon of the behaviour policy",
+    ylabel="mean evaluation return",
+    symlogx=0.01,
+    title=f"memory chain (L={memory_length}): coverage vs score",
+  )
   return {"runs": runs.path, "curves": curves.path, "figure": figure, "study": out / "study.json"}
 
 

@@ -83,8 +83,7 @@ def cell_stats(rows: Iterable[dict[str, Any]], score_key: str = "score") -> list
   return stats
 
 
-def best_settings(stats: Sequence[CellStat],
-                  select: str = "cell") -> dict[tuple[str, str, float], CellStat]:
+def best_settings(stats: Sequence[CellStat], select: str = "cell") -> dict[tuple[str, str, float], CellStat]:
   """(method, task, epsilon) -> the CellStat of the chosen setting; ties go to the first."""
   if select not in SELECT_MODES:
     raise errors.ConfigError(f"select={select!r}: expected one of {SELECT_MODES}")
@@ -125,9 +124,15 @@ def ordered(names: Iterable[str], preferred: Sequence[str]) -> list[str]:
   return [m for m in preferred if m in names] + sorted(names - set(preferred))
 
 
-def markdown_table(rows: Iterable[dict[str, Any]], *, select: str = "cell",
-                   score_key: str = "score", digits: int = 2, method_order: Sequence[str] = (),
-                   with_settings: bool = True) -> str:
+def markdown_table(
+  rows: Iterable[dict[str, Any]],
+  *,
+  select: str = "cell",
+  score_key: str = "score",
+  digits: int = 2,
+  method_order: Sequence[str] = (),
+  with_settings: bool = True,
+) -> str:
   """Markdown: one row per method, one column per (task, epsilon), 'mean ± se' of the best setting.
 
   A second table lists the chosen setting of each entry when with_settings is True and some method
@@ -150,8 +155,10 @@ def markdown_table(rows: Iterable[dict[str, Any]], *, select: str = "cell",
       cells.append(_fmt(s.mean, s.stderr, digits) if s else "-")
     lines.append(f"| {m} | " + " | ".join(cells) + " |")
   text = "\n".join(lines)
-  note = (f"\n\nMean ± standard error over seeds (n = {', '.join(map(str, seeds))}) of the best "
-          f"setting per method (chosen per {select}).")
+  note = (
+    f"\n\nMean ± standard error over seeds (n = {', '.join(map(str, seeds))}) of the best "
+    f"setting per method (chosen per {select})."
+  )
   text += note
   several = any(len({s.setting for s in stats if s.method == m}) > 1 for m in methods)
   if with_settings and several:
@@ -171,8 +178,7 @@ def write_table(csv_path: str | Path, out_path: str | Path, **kwargs: Any) -> st
   return text
 
 
-def aggregate(rows: Iterable[dict[str, Any]], by: Sequence[str],
-              metrics: Sequence[str]) -> list[dict[str, Any]]:
+def aggregate(rows: Iterable[dict[str, Any]], by: Sequence[str], metrics: Sequence[str]) -> list[dict[str, Any]]:
   """Mean and standard error of each metric over the rows sharing the `by` columns (seeds, usually).
 
   Returns one dict per group: the `by` values, n, and <metric>_mean / <metric>_se; sorted by group.

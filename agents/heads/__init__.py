@@ -29,19 +29,19 @@ from rbve.agents.heads.rem import Rem
 from rbve.agents.heads.tanh import TanhQ
 
 HEADS: dict[str, type[Head]] = {
-    'q': PlainQ,
-    'tanh': TanhQ,
-    'rem': Rem,
-    'iqn': Iqn,
-    'bcq': Bcq,
-    'bc': BehaviourCloningHead,
-    'decoupled': DecoupledQ,
-    'decoupled_bc': DecoupledBC,
+  "q": PlainQ,
+  "tanh": TanhQ,
+  "rem": Rem,
+  "iqn": Iqn,
+  "bcq": Bcq,
+  "bc": BehaviourCloningHead,
+  "decoupled": DecoupledQ,
+  "decoupled_bc": DecoupledBC,
 }
 
 # The head a float-action (continuous) dataset uses in place of a discrete one (rbve.agents.config
 # .for_float_actions); heads not listed have no float-action form.
-FLOAT_ACTION_HEADS: dict[str, str] = {'q': 'decoupled', 'bc': 'decoupled_bc'}
+FLOAT_ACTION_HEADS: dict[str, str] = {"q": "decoupled", "bc": "decoupled_bc"}
 
 # Feed-forward torsos and recurrent cores: the values of AgentConfig.network.
 NETWORKS: tuple[str, ...] = modules.TORSOS + CORES
@@ -55,7 +55,7 @@ def names() -> tuple[str, ...]:
 def register(name: str, cls: type[Head]) -> type[Head]:
   """Adds head class `cls` under `name` (AgentConfig.head = name then selects it)."""
   if name in HEADS and HEADS[name] is not cls:
-    raise ValueError(f'a head {name!r} is registered already ({HEADS[name].__name__})')
+    raise ValueError(f"a head {name!r} is registered already ({HEADS[name].__name__})")
   HEADS[name] = cls
   return cls
 
@@ -79,7 +79,25 @@ def from_config(config) -> Head:
 
 modules._head_resolver = make
 
-__all__ = ['CORES', 'FLOAT_ACTION_HEADS', 'HEADS', 'DecoupledBC', 'DecoupledQ', 'NETWORKS',
-           'Head', 'HeadInputs', 'RecurrentCore', 'from_config',
-           'is_recurrent', 'make', 'names', 'register', 'BehaviourCloningHead', 'Bcq', 'Iqn', 'PlainQ',
-           'Rem', 'TanhQ']
+__all__ = [
+  "CORES",
+  "FLOAT_ACTION_HEADS",
+  "HEADS",
+  "DecoupledBC",
+  "DecoupledQ",
+  "NETWORKS",
+  "Head",
+  "HeadInputs",
+  "RecurrentCore",
+  "from_config",
+  "is_recurrent",
+  "make",
+  "names",
+  "register",
+  "BehaviourCloningHead",
+  "Bcq",
+  "Iqn",
+  "PlainQ",
+  "Rem",
+  "TanhQ",
+]

@@ -10,8 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rbve.agents import actors
-from rbve.agents import losses
+from rbve.agents import actors, losses
 from rbve.agents.loss_fns import TransitionLoss
 from rbve.agents.modules import AgentNetworks, NetworkOutput, make_torso
 
@@ -41,26 +40,25 @@ class Head:
   make_loss(config) -> the loss object the Learner is given
   """
 
-  name = ''
+  name = ""
   has_values = True  # False: the outputs are not action values (BC's logits)
   config_selectable = True  # AgentConfig.head may name it
   reparametrizable = False  # AgentConfig.reparametrized=True may use it
   action_dims = 0  # trailing dimensions of a dataset action (1: float action vectors [D])
 
   @classmethod
-  def from_config(cls, config) -> 'Head':
+  def from_config(cls, config) -> "Head":
     """The head with the options of an AgentConfig (fields the head reads)."""
     del config
     return cls()
 
   # -- network -------------------------------------------------------------------------------------
 
-  def network_fn(self, num_actions: int, network: str, hidden_sizes: Sequence[int]
-                 ) -> Callable[..., NetworkOutput]:
+  def network_fn(self, num_actions: int, network: str, hidden_sizes: Sequence[int]) -> Callable[..., NetworkOutput]:
     def fn(observation, taus=None, head_weights=None):
       del taus, head_weights
       h = make_torso(network, hidden_sizes)(observation)
-      return NetworkOutput(values=hk.Linear(num_actions, name='q')(h))
+      return NetworkOutput(values=hk.Linear(num_actions, name="q")(h))
 
     return fn
 
@@ -76,10 +74,13 @@ class Head:
     """AgentNetworks of this head on config.network's torso for `spec` (an EnvironmentSpec)."""
     fn = self.network_fn(int(spec.num_actions), config.network, config.hidden_sizes)
     return AgentNetworks(
-        transformed=hk.without_apply_rng(hk.transform(fn)), head=self,
-        num_actions=int(spec.num_actions),
-        observation_shape=tuple(int(d) for d in spec.observation_shape),
-        observation_dtype=np.dtype(spec.observation_dtype), num_heads=self.num_heads)
+      transformed=hk.without_apply_rng(hk.transform(fn)),
+      head=self,
+      num_actions=int(spec.num_actions),
+      observation_shape=tuple(int(d) for d in spec.observation_shape),
+      observation_dtype=np.dtype(spec.observation_dtype),
+      num_heads=self.num_heads,
+    )
 
   # -- inputs --------------------------------------------------------------------------------------
 
@@ -99,8 +100,7 @@ class Head:
 
   # -- values --------------------------------------------------------------------------------------
 
-  def action_values(self, out: NetworkOutput, alpha: Any = None,
-                    inputs: Optional[HeadInputs] = None) -> jax.Array:
+  def action_values(self, out: NetworkOutput, alpha: Any = None, inputs: Optional[HeadInputs] = None) -> jax.Array:
     del alpha, inputs
     return out.values
 
@@ -122,22 +122,22 @@ class Head:
     """values[b, a[b]] [B] (Q(s, a) from a head's values)."""
     return losses.select(values, a)
 
-  def td_error(self, backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha,
-               alpha_target, inputs: HeadInputs) -> jax.Array:
+  def td_error(
+    self, backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha, alpha_target, inputs: HeadInputs
+  ) -> jax.Array:
     """td [B] from the backup's losses.py function on action values."""
     q_tm1 = self.action_values(out, alpha, inputs)
     if not backup.bootstraps:
       return backup.td_error(q_tm1, a_tm1, r_t, d_t, None, None, a_t, g)
     q_t = self.action_values(out_t, alpha_target, inputs)
-    q_t_online = (self.action_values(out_t_online, alpha, inputs) if backup.online_next
-                  else None)
+    q_t_online = self.action_values(out_t_online, alpha, inputs) if backup.online_next else None
     return backup.td_error(q_tm1, a_tm1, r_t, d_t, q_t, q_t_online, a_t, g)
 
-  def td_loss(self, backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha,
-              alpha_target, inputs: HeadInputs, config) -> jax.Array:
+  def td_loss(
+    self, backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha, alpha_target, inputs: HeadInputs, config
+  ) -> jax.Array:
     """td_loss(td) [B] with td = self.td_error(...)."""
-    td = self.td_error(backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha,
-                       alpha_target, inputs)
+    td = self.td_error(backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha, alpha_target, inputs)
     return losses.td_loss(td, config.td_loss, config.huber_delta)
 
   # -- the loss ------------------------------------------------------------------------------------
@@ -175,7 +175,7 @@ class Head:
     return actors.EvaluatorActor(policy, environment, discount=discount, seed=seed)
 
   def __repr__(self) -> str:
-    return f'{type(self).__name__}()'
+    return f"{type(self).__name__}()"
 
 
 def uniform_head_weights(num_heads: int) -> jax.Array:

@@ -10,14 +10,14 @@ from rbve.agents.modules import NetworkOutput, make_torso
 
 
 class BehaviourCloningHead(Head):
-  name = 'bc'
+  name = "bc"
   has_values = False
 
   def network_fn(self, num_actions, network, hidden_sizes):
     def fn(observation, taus=None, head_weights=None):
       del taus, head_weights
       h = make_torso(network, hidden_sizes)(observation)
-      return NetworkOutput(logits=hk.Linear(num_actions, name='logits')(h))
+      return NetworkOutput(logits=hk.Linear(num_actions, name="logits")(h))
 
     return fn
 

@@ -11,7 +11,7 @@ from rbve.agents.modules import NetworkOutput, make_torso
 
 
 class Bcq(Head):
-  name = 'bcq'
+  name = "bcq"
 
   def __init__(self, threshold: float = 0.3):
     self.threshold = float(threshold)
@@ -24,26 +24,25 @@ class Bcq(Head):
     def fn(observation, taus=None, head_weights=None):
       del taus, head_weights
       h = make_torso(network, hidden_sizes)(observation)
-      return NetworkOutput(values=hk.Linear(num_actions, name='q')(h),
-                           logits=hk.Linear(num_actions, name='bc_logits')(h))
+      return NetworkOutput(
+        values=hk.Linear(num_actions, name="q")(h), logits=hk.Linear(num_actions, name="bc_logits")(h)
+      )
 
     return fn
 
   def greedy_actions(self, out):
     return losses.bcq_greedy_actions(out.values, out.logits, self.threshold)
 
-  def td_loss(self, backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha,
-              alpha_target, inputs, config):
+  def td_loss(self, backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha, alpha_target, inputs, config):
     """SARSA's error on a' = a_t, or on the filtered argmax of the backup's selector at s'."""
     q_tm1 = self.action_values(out, alpha, inputs)
     if not backup.bootstraps:
       td = backup.td_error(q_tm1, a_tm1, r_t, d_t, None, None, a_t, g)
     else:
       q_t = self.action_values(out_t, alpha_target, inputs)
-      a_star = a_t if backup.on_dataset else self.greedy_actions(
-          backup.selector(out_t, out_t_online))
+      a_star = a_t if backup.on_dataset else self.greedy_actions(backup.selector(out_t, out_t_online))
       td = losses.sarsa_td_error(q_tm1, a_tm1, r_t, d_t, q_t, a_star)
     return losses.td_loss(td, config.td_loss, config.huber_delta)
 
   def __repr__(self):
-    return f'Bcq(threshold={self.threshold})'
+    return f"Bcq(threshold={self.threshold})"

@@ -55,13 +55,13 @@ def _view_out(out: NetworkOutput) -> NetworkOutput:
 class DecoupledQ(Head):
   """Q(s, a) = mean_d Q_d(s, a_d) over K bins per dimension (see the module docstring)."""
 
-  name = 'decoupled'
+  name = "decoupled"
   action_dims = 1  # a dataset action is a float vector [D]
   reparametrizable = True
 
   def __init__(self, bins: int = 3, inner: Head | None = None):
     if int(bins) != bins or bins < 2:
-      raise ConfigError(f'AgentConfig.action_bins: expected an integer >= 2, found {bins!r}')
+      raise ConfigError(f"AgentConfig.action_bins: expected an integer >= 2, found {bins!r}")
     self.bins = int(bins)
     self.inner = inner if inner is not None else PlainQ()
 
@@ -82,27 +82,33 @@ class DecoupledQ(Head):
       if isinstance(inner, TanhQ):
         flat = TanhHead(dims * bins, inner.refine_gates)(h)
       else:
-        flat = hk.Linear(dims * bins, name='logits' if not inner.has_values else 'q')(h)
+        flat = hk.Linear(dims * bins, name="logits" if not inner.has_values else "q")(h)
       flat = flat.reshape(flat.shape[:-1] + (dims, bins))
       return NetworkOutput(values=flat) if inner.has_values else NetworkOutput(logits=flat)
 
     return fn
 
   def make_networks(self, config, spec) -> AgentNetworks:
-    minimum = tuple(getattr(spec, 'action_minimum', ()) or ())
-    maximum = tuple(getattr(spec, 'action_maximum', ()) or ())
+    minimum = tuple(getattr(spec, "action_minimum", ()) or ())
+    maximum = tuple(getattr(spec, "action_maximum", ()) or ())
     if not minimum or len(minimum) != len(maximum):
-      raise ConfigError(f'agent {config.name}: head {self.name!r} needs float actions with bounds '
-                        f'(EnvironmentSpec.action_minimum / action_maximum), found '
-                        f'{minimum!r} / {maximum!r}; build the spec from a control task or an '
-                        f'rlu_control dataset')
+      raise ConfigError(
+        f"agent {config.name}: head {self.name!r} needs float actions with bounds "
+        f"(EnvironmentSpec.action_minimum / action_maximum), found "
+        f"{minimum!r} / {maximum!r}; build the spec from a control task or an "
+        f"rlu_control dataset"
+      )
     grid = np.asarray(action_bins.bin_values(minimum, maximum, self.bins), np.float32)  # [D, K]
     fn = self.network_fn(len(minimum), config.network, config.hidden_sizes)
     return AgentNetworks(
-        transformed=hk.without_apply_rng(hk.transform(fn)), head=self,
-        num_actions=int(spec.num_actions),
-        observation_shape=tuple(int(d) for d in spec.observation_shape),
-        observation_dtype=np.dtype(spec.observation_dtype), num_heads=1, action_grid=grid)
+      transformed=hk.without_apply_rng(hk.transform(fn)),
+      head=self,
+      num_actions=int(spec.num_actions),
+      observation_shape=tuple(int(d) for d in spec.observation_shape),
+      observation_dtype=np.dtype(spec.observation_dtype),
+      num_heads=1,
+      action_grid=grid,
+    )
 
   # -- data and views ------------------------------------------------------------------------------
 
@@ -115,8 +121,16 @@ class DecoupledQ(Head):
     repeated per dimension, out viewed; the context before the view is ctx.unviewed."""
     d = ctx.a_tm1.shape[-1]
     return dataclasses.replace(
-        ctx, q=_rows(ctx.q), a_tm1=_rows(ctx.a_tm1), a_t=_rows(ctx.a_t), r_t=_repeat(ctx.r_t, d),
-        d_t=_repeat(ctx.d_t, d), g=_repeat(ctx.g, d), out=_view_out(ctx.out), unviewed=ctx)
+      ctx,
+      q=_rows(ctx.q),
+      a_tm1=_rows(ctx.a_tm1),
+      a_t=_rows(ctx.a_t),
+      r_t=_repeat(ctx.r_t, d),
+      d_t=_repeat(ctx.d_t, d),
+      g=_repeat(ctx.g, d),
+      out=_view_out(ctx.out),
+      unviewed=ctx,
+    )
 
   # -- values --------------------------------------------------------------------------------------
 
@@ -132,17 +146,30 @@ class DecoupledQ(Head):
   def bootstrap_action(self, backup, out_t, out_t_online, a_t):
     """The inner tanh head's a' on the per-dimension rows (or None: the max over bins)."""
     return self.inner.bootstrap_action(
-        backup, _view_out(out_t), None if out_t_online is None else _view_out(out_t_online),
-        None if a_t is None else _rows(a_t))
+      backup,
+      _view_out(out_t),
+      None if out_t_online is None else _view_out(out_t_online),
+      None if a_t is None else _rows(a_t),
+    )
 
-  def td_error(self, backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha,
-               alpha_target, inputs):
+  def td_error(self, backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha, alpha_target, inputs):
     """td = mean_d td_d: the inner head's error on each dimension's row, [B]."""
     d = a_tm1.shape[-1]
     view = lambda o: None if o is None else _view_out(o)  # noqa: E731
-    td = self.inner.td_error(backup, view(out), view(out_t), view(out_t_online), _rows(a_tm1),
-                             _repeat(r_t, d), _repeat(d_t, d), _rows(a_t), _repeat(g, d), alpha,
-                             alpha_target, inputs)
+    td = self.inner.td_error(
+      backup,
+      view(out),
+      view(out_t),
+      view(out_t_online),
+      _rows(a_tm1),
+      _repeat(r_t, d),
+      _repeat(d_t, d),
+      _rows(a_t),
+      _repeat(g, d),
+      alpha,
+      alpha_target,
+      inputs,
+    )
     return jnp.mean(td.reshape((-1, d)), axis=-1)
 
   # -- acting --------------------------------------------------------------------------------------
@@ -170,14 +197,14 @@ class DecoupledQ(Head):
     return policy
 
   def __repr__(self):
-    return f'{type(self).__name__}(bins={self.bins}, inner={self.inner!r})'
+    return f"{type(self).__name__}(bins={self.bins}, inner={self.inner!r})"
 
 
 class DecoupledBC(DecoupledQ):
   """Behaviour cloning per dimension: logits [B, D, K], the mean over dimensions of each
   dimension's cross-entropy on the binned dataset action; the policy plays the argmax bins."""
 
-  name = 'decoupled_bc'
+  name = "decoupled_bc"
   has_values = False
   reparametrizable = False
 

@@ -13,17 +13,24 @@ from rbve.agents.modules import IQN_NUM_COSINES, NetworkOutput, cosine_embedding
 
 
 class Iqn(Head):
-  name = 'iqn'
+  name = "iqn"
 
-  def __init__(self, num_online: int = 64, num_target: int = 64, num_policy: int = 32,
-               num_cosines: int = IQN_NUM_COSINES, kappa: float = 1.0):
+  def __init__(
+    self,
+    num_online: int = 64,
+    num_target: int = 64,
+    num_policy: int = 32,
+    num_cosines: int = IQN_NUM_COSINES,
+    kappa: float = 1.0,
+  ):
     self.num_online, self.num_target, self.num_policy = num_online, num_target, num_policy
     self.num_cosines, self.kappa = num_cosines, kappa
 
   @classmethod
   def from_config(cls, config):
-    return cls(config.iqn_num_online, config.iqn_num_target, config.iqn_num_policy,
-               config.iqn_num_cosines, config.iqn_kappa)
+    return cls(
+      config.iqn_num_online, config.iqn_num_target, config.iqn_num_policy, config.iqn_num_cosines, config.iqn_kappa
+    )
 
   def network_fn(self, num_actions, network, hidden_sizes):
     num_cosines = self.num_cosines
@@ -34,10 +41,9 @@ class Iqn(Head):
         raise ValueError("the 'iqn' network needs taus [B, N]")
       torso = make_torso(network, hidden_sizes)
       x = torso.trunk(observation)  # [B, d]
-      phi = jax.nn.relu(hk.Linear(x.shape[-1], name='tau_embedding')(
-          cosine_embedding(taus, num_cosines)))  # [B, N, d]
+      phi = jax.nn.relu(hk.Linear(x.shape[-1], name="tau_embedding")(cosine_embedding(taus, num_cosines)))  # [B, N, d]
       h = torso.last(x[:, None, :] * phi)  # [B, N, hidden]
-      return NetworkOutput(values=hk.Linear(num_actions, name='quantiles')(h), taus=taus)
+      return NetworkOutput(values=hk.Linear(num_actions, name="quantiles")(h), taus=taus)
 
     return fn
 
@@ -45,9 +51,11 @@ class Iqn(Head):
     return jnp.full((1, 1), 0.5, jnp.float32)
 
   def _inputs(self, keys, rows):
-    return HeadInputs(taus=jax.random.uniform(keys[1], (rows, self.num_online)),
-                      taus_t=jax.random.uniform(keys[2], (rows, self.num_target)),
-                      taus_sel=jax.random.uniform(keys[3], (rows, self.num_policy)))
+    return HeadInputs(
+      taus=jax.random.uniform(keys[1], (rows, self.num_online)),
+      taus_t=jax.random.uniform(keys[2], (rows, self.num_target)),
+      taus_sel=jax.random.uniform(keys[3], (rows, self.num_policy)),
+    )
 
   def policy_inputs(self, key):
     return HeadInputs(taus=jax.random.uniform(key, (1, self.num_policy)))
@@ -57,8 +65,7 @@ class Iqn(Head):
     del alpha, inputs
     return jnp.mean(out.values, axis=1)
 
-  def td_loss(self, backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha,
-              alpha_target, inputs, config):
+  def td_loss(self, backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha, alpha_target, inputs, config):
     """The quantile Huber loss against r + d Z'(s', a'), a' = a_t (SARSA) or the argmax of the
     backup's selector's mean quantiles."""
     dist_tm1 = jnp.take_along_axis(out.values, a_tm1[:, None, None], axis=-1)[..., 0]  # [B, N]
@@ -72,5 +79,7 @@ class Iqn(Head):
     return losses.quantile_huber_loss(dist_tm1, inputs.taus, target, self.kappa)
 
   def __repr__(self):
-    return (f'Iqn(num_online={self.num_online}, num_target={self.num_target}, '
-            f'num_policy={self.num_policy}, num_cosines={self.num_cosines}, kappa={self.kappa})')
+    return (
+      f"Iqn(num_online={self.num_online}, num_target={self.num_target}, "
+      f"num_policy={self.num_policy}, num_cosines={self.num_cosines}, kappa={self.kappa})"
+    )

@@ -6,5 +6,5 @@ from rbve.agents.heads.base import Head
 
 
 class PlainQ(Head):
-  name = 'q'
+  name = "q"
   reparametrizable = True  # as the tanh head (AgentConfig.network_head)

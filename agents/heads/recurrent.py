@@ -16,20 +16,20 @@ from rbve.agents.heads.base import Head
 from rbve.agents.loss_fns import SequenceLoss
 
 # network name -> (recurrent_networks.network_factory kind, its keyword arguments from a config)
-CORES = ('r2d2', 'r2d2_impala', 'mlp_lstm')
+CORES = ("r2d2", "r2d2_impala", "mlp_lstm")
 
 
 def _core_kwargs(config) -> tuple[str, dict]:
-  lstm = {} if config.lstm_size is None else {'lstm_size': int(config.lstm_size)}
-  if config.network == 'r2d2':
-    return 'r2d2', dict(torso='nature', **lstm)
-  if config.network == 'r2d2_impala':
-    return 'r2d2', dict(torso='impala', **lstm)
-  return 'mlp_lstm', dict(hidden_sizes=tuple(config.hidden_sizes), **lstm)
+  lstm = {} if config.lstm_size is None else {"lstm_size": int(config.lstm_size)}
+  if config.network == "r2d2":
+    return "r2d2", dict(torso="nature", **lstm)
+  if config.network == "r2d2_impala":
+    return "r2d2", dict(torso="impala", **lstm)
+  return "mlp_lstm", dict(hidden_sizes=tuple(config.hidden_sizes), **lstm)
 
 
 class RecurrentCore(Head):
-  name = 'recurrent'
+  name = "recurrent"
 
   def __init__(self, has_values: bool = True, value_rescaling: bool = True):
     self.has_values = bool(has_values)
@@ -43,9 +43,12 @@ class RecurrentCore(Head):
 
   def make_networks(self, config, spec) -> rn.RecurrentNetworks:
     kind, kwargs = _core_kwargs(config)
-    nets = rn.make_recurrent_networks(rn.network_factory(kind, int(spec.num_actions), **kwargs),
-                                      int(spec.num_actions), spec.observation_shape,
-                                      spec.observation_dtype)
+    nets = rn.make_recurrent_networks(
+      rn.network_factory(kind, int(spec.num_actions), **kwargs),
+      int(spec.num_actions),
+      spec.observation_shape,
+      spec.observation_dtype,
+    )
     return nets._replace(head=self)
 
   def make_loss(self, config):
@@ -54,11 +57,10 @@ class RecurrentCore(Head):
   def make_policy(self, networks, config, epsilon: float):
     """policy(params, key, observation, prev_action, prev_reward, is_first, state)
     -> (action, Q of the action in return units, next state); `policy.initial_state(batch)`."""
-    return actors.make_recurrent_policy(networks, epsilon,
-                                        self.value_rescaling and self.has_values)
+    return actors.make_recurrent_policy(networks, epsilon, self.value_rescaling and self.has_values)
 
   def make_actor(self, policy, environment, *, discount: float, seed: int):
     return actors.RecurrentEvaluator.from_policy(policy, environment, discount=discount, seed=seed)
 
   def __repr__(self):
-    return f'RecurrentCore(has_values={self.has_values}, value_rescaling={self.value_rescaling})'
+    return f"RecurrentCore(has_values={self.has_values}, value_rescaling={self.value_rescaling})"

@@ -10,7 +10,7 @@ from rbve.agents.modules import MultiHeadLinear, NetworkOutput, make_torso
 
 
 class Rem(Head):
-  name = 'rem'
+  name = "rem"
 
   def __init__(self, num_heads: int = 1):
     self._num_heads = int(num_heads)
@@ -49,4 +49,4 @@ class Rem(Head):
     return losses.rem_mixture(out.values, inputs.head_weights)
 
   def __repr__(self):
-    return f'Rem(num_heads={self._num_heads})'
+    return f"Rem(num_heads={self._num_heads})"

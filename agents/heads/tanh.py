@@ -12,7 +12,7 @@ from rbve.agents.modules import NetworkOutput, TanhHead, make_torso
 
 
 class TanhQ(Head):
-  name = 'tanh'
+  name = "tanh"
   config_selectable = False  # chosen by AgentConfig.reparametrized=True with head 'q'
 
   def __init__(self, refine_gates: bool = True):
@@ -47,17 +47,21 @@ class TanhQ(Head):
       return None
     return jnp.argmax(selector.values, axis=-1).astype(jnp.int32)
 
-  def td_error(self, backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha,
-               alpha_target, inputs):
+  def td_error(self, backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha, alpha_target, inputs):
     """Eq. 6's td on Qhat (MC: G - alpha Qhat(s, a))."""
     qhat_tm1 = out.values
     if not backup.bootstraps:
       return backup.td_error(alpha * qhat_tm1, a_tm1, r_t, d_t, None, None, a_t, g)
     return losses.reparametrized_td_error(
-        qhat_tm1, a_tm1, r_t, d_t, out_t.values, alpha, alpha_target,
-        self.bootstrap_action(backup, out_t, out_t_online, a_t))
+      qhat_tm1,
+      a_tm1,
+      r_t,
+      d_t,
+      out_t.values,
+      alpha,
+      alpha_target,
+      self.bootstrap_action(backup, out_t, out_t_online, a_t),
+    )
 
   def __repr__(self):
-    return f'TanhQ(refine_gates={self.refine_gates})'
-
-
+    return f"TanhQ(refine_gates={self.refine_gates})"

@@ -14,18 +14,18 @@ from rbve.agents.terms.cql import Cql
 from rbve.agents.terms.ranking import Ranking
 
 TERMS: dict[str, type[Term]] = {
-    'ranking': Ranking,
-    'cql': Cql,
-    'bc': BehaviourCloning,
-    'alpha_td': AlphaTd,
-    'alpha_reg': AlphaRegularizer,
+  "ranking": Ranking,
+  "cql": Cql,
+  "bc": BehaviourCloning,
+  "alpha_td": AlphaTd,
+  "alpha_reg": AlphaRegularizer,
 }
 
 
 def register(key: str, cls: type[Term]) -> type[Term]:
   """Adds term class `cls` under `key` (added to the loss after the registered ones)."""
   if key in TERMS and TERMS[key] is not cls:
-    raise ValueError(f'a loss term {key!r} is registered already ({TERMS[key].__name__})')
+    raise ValueError(f"a loss term {key!r} is registered already ({TERMS[key].__name__})")
   TERMS[key] = cls
   return cls
 
@@ -36,4 +36,4 @@ def from_config(config) -> tuple[Term, ...]:
   return tuple(t for t in terms if t is not None)
 
 
-__all__ = ['TERMS', 'LossContext', 'Term', 'extra_coef', 'from_config', 'register']
+__all__ = ["TERMS", "LossContext", "Term", "extra_coef", "from_config", "register"]

@@ -24,32 +24,41 @@ def weighted_mean(x, weights):
 
 def alpha_terms(ctx):
   """(alpha_loss, alpha_reg_loss), computed once per update and shared through ctx.cache."""
-  if 'alpha_terms' in ctx.cache:
-    return ctx.cache['alpha_terms']
+  if "alpha_terms" in ctx.cache:
+    return ctx.cache["alpha_terms"]
   ctx = ctx.unviewed if ctx.unviewed is not None else ctx  # the rows before the head's view
   cfg, batch, backup, head = ctx.config, ctx.batch, ctx.backup, ctx.head
   sg = jax.lax.stop_gradient
   b1 = cfg.batch_size
   rest = lambda x: x[b1:]  # noqa: E731
-  qhat_rest = ctx.networks.apply(sg(ctx.online.params),
-                                 jax.tree.map(rest, batch.observation)).values
+  qhat_rest = ctx.networks.apply(sg(ctx.online.params), jax.tree.map(rest, batch.observation)).values
   qhat = jnp.concatenate([sg(ctx.out.values), qhat_rest], axis=0)  # [B2, A]
   alpha = jnp.exp(ctx.online.log_alpha)
   a_tm1 = head.dataset_actions(ctx.networks, batch.action)
   g = batch.return_to_go.astype(jnp.float32)
   out_t = None if ctx.out_t is None else ctx.out_t._replace(values=sg(ctx.out_t.values))
-  td = head.td_error(backup, ctx.out._replace(values=qhat), out_t, ctx.out_t_online, a_tm1,
-                     batch.reward.astype(jnp.float32), batch.discount.astype(jnp.float32),
-                     head.dataset_actions(ctx.networks, batch.next_action), g, alpha,
-                     jnp.exp(ctx.target.log_alpha), ctx.inputs)
+  td = head.td_error(
+    backup,
+    ctx.out._replace(values=qhat),
+    out_t,
+    ctx.out_t_online,
+    a_tm1,
+    batch.reward.astype(jnp.float32),
+    batch.discount.astype(jnp.float32),
+    head.dataset_actions(ctx.networks, batch.next_action),
+    g,
+    alpha,
+    jnp.exp(ctx.target.log_alpha),
+    ctx.inputs,
+  )
   alpha_td = weighted_mean(losses.td_loss(td, cfg.td_loss, cfg.huber_delta), ctx.has_target)
   alpha_reg = jnp.mean(losses.alpha_regularizer(alpha * head.q_of_action(qhat, a_tm1), g))
-  ctx.cache['alpha_terms'] = (alpha_td, alpha_reg)
+  ctx.cache["alpha_terms"] = (alpha_td, alpha_reg)
   return alpha_td, alpha_reg
 
 
 class AlphaTd(Term):
-  name = 'alpha_loss'
+  name = "alpha_loss"
 
   @classmethod
   def from_config(cls, config):
@@ -60,7 +69,7 @@ class AlphaTd(Term):
 
 
 class AlphaRegularizer(Term):
-  name = 'alpha_reg_loss'
+  name = "alpha_reg_loss"
 
   @classmethod
   def from_config(cls, config):

@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Any, Optional
-
 import dataclasses
+from typing import Any, Optional
 
 import jax
 
@@ -41,7 +40,7 @@ class LossContext:
   out_t_online: Any = None
   has_target: Optional[jax.Array] = None
   cache: dict = dataclasses.field(default_factory=dict)
-  unviewed: Optional['LossContext'] = None
+  unviewed: Optional["LossContext"] = None
 
 
 class Term:
@@ -55,23 +54,23 @@ class Term:
   in one vmapped program; docs/decisions/0110).
   """
 
-  name = ''
-  coef = ''
+  name = ""
+  coef = ""
 
   def __init__(self, weight: Optional[float] = None):
     self.weight = weight
 
   @classmethod
-  def from_config(cls, config) -> Optional['Term']:
+  def from_config(cls, config) -> Optional["Term"]:
     raise NotImplementedError
 
   def __call__(self, ctx: LossContext) -> jax.Array:
     raise NotImplementedError
 
   def __repr__(self) -> str:
-    return f'{type(self).__name__}(weight={self.weight})'
+    return f"{type(self).__name__}(weight={self.weight})"
 
 
 def extra_coef(config, key: str) -> float:
   """The coefficient config.extra_terms gives `key` (0.0 where it is absent)."""
-  return float(dict(getattr(config, 'extra_terms', ()) or ()).get(key, 0.0))
+  return float(dict(getattr(config, "extra_terms", ()) or ()).get(key, 0.0))

@@ -9,8 +9,8 @@ from rbve.agents.terms.base import Term
 
 
 class BehaviourCloning(Term):
-  name = 'bc_loss'
-  coef = 'bc_coef'
+  name = "bc_loss"
+  coef = "bc_coef"
 
   @classmethod
   def from_config(cls, config):

@@ -9,8 +9,8 @@ from rbve.agents.terms.base import Term
 
 
 class Cql(Term):
-  name = 'cql_loss'
-  coef = 'cql_coef'
+  name = "cql_loss"
+  coef = "cql_coef"
 
   @classmethod
   def from_config(cls, config):

@@ -9,8 +9,8 @@ from rbve.agents.terms.base import Term
 
 
 class Ranking(Term):
-  name = 'ranking_loss'
-  coef = 'ranking_coef'
+  name = "ranking_loss"
+  coef = "ranking_coef"
 
   def __init__(self, weight, margin, beta):
     super().__init__(weight)

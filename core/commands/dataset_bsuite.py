@@ -5,24 +5,20 @@ from __future__ import annotations
 import argparse
 import json
 
-from rbve.environments import bsuite_envs
 from rbve.datasets import bsuite_generation
 from rbve.datasets.rlds_writer import read_metadata
+from rbve.environments import bsuite_envs
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-  parser.add_argument(
-    "--task", required=True, choices=bsuite_envs.TASKS, help="bsuite task ('/0' settings)"
-  )
+  parser.add_argument("--task", required=True, choices=bsuite_envs.TASKS, help="bsuite task ('/0' settings)")
   parser.add_argument(
     "--epsilon",
     type=float,
     default=0.0,
     help="probability that the environment executes a uniform random action (default 0)",
   )
-  parser.add_argument(
-    "--seed", type=int, default=0, help="seed of the environment, noise, agent and subsampling"
-  )
+  parser.add_argument("--seed", type=int, default=0, help="seed of the environment, noise, agent and subsampling")
   parser.add_argument("--out", required=True, help="dataset directory to create (TFDS/RLDS files)")
   parser.add_argument(
     "--episodes",
@@ -36,9 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     default=0.1,
     help="fraction of the training episodes kept, uniformly at random (default 0.1)",
   )
-  parser.add_argument(
-    "--overwrite", action="store_true", help="replace an existing dataset at --out"
-  )
+  parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
   parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

@@ -13,25 +13,19 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from rbve.environments import bsuite_envs
 from rbve.datasets import bsuite_generation as gen
+from rbve.environments import bsuite_envs
 
 DEFAULT_EPSILONS = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)
 DEFAULT_SEEDS = (0, 1, 2, 3, 4)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-  parser.add_argument(
-    "--out", required=True, help="grid root; datasets at ROOT/<task>/eps<E>/seed<S>"
-  )
-  parser.add_argument(
-    "--tasks", nargs="+", default=list(bsuite_envs.TASKS), choices=bsuite_envs.TASKS
-  )
+  parser.add_argument("--out", required=True, help="grid root; datasets at ROOT/<task>/eps<E>/seed<S>")
+  parser.add_argument("--tasks", nargs="+", default=list(bsuite_envs.TASKS), choices=bsuite_envs.TASKS)
   parser.add_argument("--epsilons", nargs="+", type=float, default=list(DEFAULT_EPSILONS))
   parser.add_argument("--seeds", nargs="+", type=int, default=list(DEFAULT_SEEDS))
-  parser.add_argument(
-    "--fraction", type=float, default=0.1, help="fraction of episodes kept (default 0.1)"
-  )
+  parser.add_argument("--fraction", type=float, default=0.1, help="fraction of episodes kept (default 0.1)")
   parser.add_argument(
     "--episodes",
     type=int,

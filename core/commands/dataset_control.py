@@ -23,25 +23,55 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   reduced = control_behaviour.REDUCED
   parser.add_argument("--domain", required=True, help="dm_control.suite domain (e.g. cartpole)")
   parser.add_argument("--task", required=True, help="the domain's task (e.g. swingup)")
-  parser.add_argument("--episodes", type=int, required=True,
-                      help="episodes to play (random: all written; dqn: split evenly over the checkpoints)")
-  parser.add_argument("--policy", default="random", choices=("random", "dqn"),
-                      help="behaviour policy: uniform random actions (default), or an online DQN's checkpoints")
-  parser.add_argument("--epsilon", type=float, default=0.0,
-                      help="probability that a step executes a uniform random action instead (default 0)")
-  parser.add_argument("--gaussian-std", type=float, default=0.0,
-                      help="std of the Gaussian noise added to the policy's action, then clipped (default 0)")
+  parser.add_argument(
+    "--episodes",
+    type=int,
+    required=True,
+    help="episodes to play (random: all written; dqn: split evenly over the checkpoints)",
+  )
+  parser.add_argument(
+    "--policy",
+    default="random",
+    choices=("random", "dqn"),
+    help="behaviour policy: uniform random actions (default), or an online DQN's checkpoints",
+  )
+  parser.add_argument(
+    "--epsilon",
+    type=float,
+    default=0.0,
+    help="probability that a step executes a uniform random action instead (default 0)",
+  )
+  parser.add_argument(
+    "--gaussian-std",
+    type=float,
+    default=0.0,
+    help="std of the Gaussian noise added to the policy's action, then clipped (default 0)",
+  )
   parser.add_argument("--seed", type=int, default=0, help="seed of the environment, policy and noise")
-  parser.add_argument("--episode-steps", type=int, default=control_envs.EPISODE_STEPS,
-                      help=f"steps per episode (default {control_envs.EPISODE_STEPS}, the suite's protocol)")
-  parser.add_argument("--fraction", type=float, default=None,
-                      help="dqn: fraction of the played episodes written (default 0.1)")
-  parser.add_argument("--training-episodes", type=int, default=reduced.training_episodes,
-                      help=f"dqn: online training episodes (default {reduced.training_episodes})")
-  parser.add_argument("--checkpoints", type=int, default=reduced.checkpoints,
-                      help=f"dqn: checkpoints kept over training and played (default {reduced.checkpoints})")
-  parser.add_argument("--bins", type=int, default=reduced.bins,
-                      help=f"dqn: bins per action dimension (default {reduced.bins})")
+  parser.add_argument(
+    "--episode-steps",
+    type=int,
+    default=control_envs.EPISODE_STEPS,
+    help=f"steps per episode (default {control_envs.EPISODE_STEPS}, the suite's protocol)",
+  )
+  parser.add_argument(
+    "--fraction", type=float, default=None, help="dqn: fraction of the played episodes written (default 0.1)"
+  )
+  parser.add_argument(
+    "--training-episodes",
+    type=int,
+    default=reduced.training_episodes,
+    help=f"dqn: online training episodes (default {reduced.training_episodes})",
+  )
+  parser.add_argument(
+    "--checkpoints",
+    type=int,
+    default=reduced.checkpoints,
+    help=f"dqn: checkpoints kept over training and played (default {reduced.checkpoints})",
+  )
+  parser.add_argument(
+    "--bins", type=int, default=reduced.bins, help=f"dqn: bins per action dimension (default {reduced.bins})"
+  )
   parser.add_argument("--out", required=True, help="dataset directory to create (TFDS/RLDS files)")
   parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
   parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -52,25 +82,57 @@ def run(args: argparse.Namespace) -> int:
     if args.fraction is not None:
       raise ConfigError("--fraction applies to --policy dqn; --policy random writes every episode")
     path = control_generation.generate_control_dataset(
-        args.domain, args.task, args.episodes, args.out, policy="random", epsilon=args.epsilon,
-        gaussian_std=args.gaussian_std, seed=args.seed, episode_steps=args.episode_steps,
-        overwrite=args.overwrite, progress=not args.no_progress)
+      args.domain,
+      args.task,
+      args.episodes,
+      args.out,
+      policy="random",
+      epsilon=args.epsilon,
+      gaussian_std=args.gaussian_std,
+      seed=args.seed,
+      episode_steps=args.episode_steps,
+      overwrite=args.overwrite,
+      progress=not args.no_progress,
+    )
   else:
     if args.gaussian_std:
       raise ConfigError("--gaussian-std: --policy dqn plays with --epsilon only (docs/decisions/0096)")
     if args.checkpoints < 1 or args.episodes % args.checkpoints:
       raise ConfigError(f"--episodes {args.episodes}: expected a multiple of --checkpoints {args.checkpoints}")
     settings = dataclasses.replace(
-        control_behaviour.REDUCED, bins=args.bins, training_episodes=args.training_episodes,
-        checkpoints=args.checkpoints, episodes_per_checkpoint=args.episodes // args.checkpoints,
-        fraction=control_behaviour.DEFAULT_FRACTION if args.fraction is None else args.fraction,
-        episode_steps=args.episode_steps)
-    path, = control_behaviour.generate_behaviour_datasets(
-        args.domain, args.task, None, seed=args.seed, epsilons=(args.epsilon,), settings=settings,
-        overwrite=args.overwrite, outs=[args.out])
+      control_behaviour.REDUCED,
+      bins=args.bins,
+      training_episodes=args.training_episodes,
+      checkpoints=args.checkpoints,
+      episodes_per_checkpoint=args.episodes // args.checkpoints,
+      fraction=control_behaviour.DEFAULT_FRACTION if args.fraction is None else args.fraction,
+      episode_steps=args.episode_steps,
+    )
+    (path,) = control_behaviour.generate_behaviour_datasets(
+      args.domain,
+      args.task,
+      None,
+      seed=args.seed,
+      epsilons=(args.epsilon,),
+      settings=settings,
+      overwrite=args.overwrite,
+      outs=[args.out],
+    )
   meta = read_metadata(path)
-  summary = {k: meta.get(k) for k in ("task", "policy", "epsilon", "gaussian_std", "seed", "episodes",
-                                      "episodes_played", "mean_return", "wall_seconds")}
+  summary = {
+    k: meta.get(k)
+    for k in (
+      "task",
+      "policy",
+      "epsilon",
+      "gaussian_std",
+      "seed",
+      "episodes",
+      "episodes_played",
+      "mean_return",
+      "wall_seconds",
+    )
+  }
   print(f"wrote {path}")
   print(json.dumps(summary))
   return 0

@@ -20,10 +20,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
   report = verify_dataset(args.path, data_dir=args.data_dir)
   if args.json:
-    shards = [dict(path=s.path, split=s.split, first_episode=s.first_episode, expected=s.expected,
-                   records=s.records, ok=s.ok, problem=s.problem) for s in report.shards]
-    print(json.dumps(dict(source=report.source, ok=report.ok, episodes=report.episodes, shards=shards,
-                          problems=list(report.problems)), indent=2))
+    shards = [
+      dict(
+        path=s.path,
+        split=s.split,
+        first_episode=s.first_episode,
+        expected=s.expected,
+        records=s.records,
+        ok=s.ok,
+        problem=s.problem,
+      )
+      for s in report.shards
+    ]
+    print(
+      json.dumps(
+        dict(
+          source=report.source, ok=report.ok, episodes=report.episodes, shards=shards, problems=list(report.problems)
+        ),
+        indent=2,
+      )
+    )
   else:
     print(report.format())
   return 0 if report.ok else 1

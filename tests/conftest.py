@@ -1,0 +1,27 @@
+"""Shared test set-up. Tests mirror the packages (tests/agents/ tests rbve.agents, ...); small hand-made RLDS
+datasets come from `rbve.datasets.testing`.
+
+The session gets its own dataset cache (RBVE_CACHE) unless one is set, so the tests neither read a user's
+~/.cache/rbve nor write into it, and subprocesses the tests start inherit it. TensorFlow's and MuJoCo's
+start-up noise is turned off for the same processes.
+"""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _hermetic_environment(tmp_path_factory):
+  defaults = {
+    "RBVE_CACHE": str(tmp_path_factory.mktemp("rbve-cache")),
+    "TF_CPP_MIN_LOG_LEVEL": "2",
+    "MUJOCO_GL": "disable",
+  }
+  added = {k: v for k, v in defaults.items() if k not in os.environ}
+  os.environ.update(added)
+  yield
+  for k in added:
+    os.environ.pop(k, None)

@@ -1,0 +1,186 @@
+"""Whole grids in one program (rbve.launch.grid): traced hyperparameters in the Learner, a grid of
+seeds x learning rates x ranking coefficients equal to the same runs one by one, exact resume."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+from rbve.agents import builders
+from rbve.agents.config import agent_config
+from rbve.agents.learning import Learner
+from rbve.datasets import write_rlds
+from rbve.datasets.rlds_writer import episode_from_steps
+from rbve.environments import bsuite_envs
+from rbve.errors import ConfigError
+from rbve.experiments.config import ExperimentConfig
+from rbve.experiments.run import run_experiment
+from rbve.launch import grid
+from rbve.types import Transitions
+
+# Grid against one by one: the batched (vmapped) matrix products round differently from single
+# ones, so parameters agree to float32 rounding accumulated over the updates.
+PARAM_ATOL = 1e-5  # measured at most 9e-8 after 300 updates (CPU)
+
+
+def write_catch_dataset(path, episodes: int, seed: int):
+  """Real bsuite catch played with uniform random actions, written as RLDS."""
+  env = bsuite_envs.make_environment("catch", seed=seed)
+  rng = np.random.default_rng(seed)
+  out = []
+  for e in range(episodes):
+    ts = env.reset()
+    obs, actions, rewards, discounts = [ts.observation], [], [], []
+    while not ts.last():
+      a = int(rng.integers(3))
+      ts = env.step(a)
+      obs.append(ts.observation)
+      actions.append(a)
+      rewards.append(float(ts.reward))
+      discounts.append(float(ts.discount))
+    out.append(episode_from_steps(obs, actions, rewards, discounts, episode_id=np.int64(e)))
+  return write_rlds(
+    path,
+    out,
+    observation=((50,), np.float32),
+    action=np.int64,
+    reward=np.float32,
+    discount=np.float32,
+    episode_metadata={"episode_id": np.int64, "episode_return": np.float32},
+    metadata={"task": "catch", "num_actions": 3, "behaviour": "uniform"},
+    name="test_catch",
+  )
+
+
+@pytest.fixture(scope="module")
+def datasets(tmp_path_factory):
+  root = tmp_path_factory.mktemp("grid_data")
+  # different sizes: the grid pads them to one shape
+  return {0: str(write_catch_dataset(root / "s0", 40, 0)), 1: str(write_catch_dataset(root / "s1", 50, 1))}
+
+
+def config(datasets, seed, lr, coef, workdir=None, **changes):
+  base = dict(
+    agent="BR",
+    dataset=datasets[seed],
+    task="catch",
+    num_steps=300,
+    eval_every=300,
+    eval_episodes=6,
+    eval_envs=2,
+    log_every=100,
+    checkpoint_every=100,
+    seed=seed,
+    progress=False,
+    print_evaluations=False,
+    tensorboard=False,
+    eval_backend="jax",
+    workdir=None if workdir is None else str(workdir),
+    agent_overrides={
+      "updates_per_call": 100,
+      "target_update_period": 150,
+      "batch_size": 32,
+      "learning_rate": lr,
+      "ranking_coef": coef,
+    },
+  )
+  base.update(changes)
+  return ExperimentConfig(**base)
+
+
+def grid_configs(datasets, root=None):
+  return [
+    config(datasets, s, lr, c, None if root is None else root / f"s{s}_lr{lr}_c{c}")
+    for s in (0, 1)
+    for lr in (3e-4, 1e-3)
+    for c in (0.1, 1.0)
+  ]
+
+
+def test_traced_hyperparameters_of_a_single_point_change_no_number():
+  cfg = agent_config("BR", batch_size=16, updates_per_call=5, target_update_period=3)
+  spec = builders.EnvironmentSpec((4,), np.dtype(np.float32), 3)
+  builder = builders.AgentBuilder(cfg)
+  nets = builder.make_networks(spec)
+  plain = builder.make_learner(nets, spec)
+  traced = Learner(nets, cfg, loss=builder.head.make_loss(cfg), traced=("learning_rate", "ranking_coef"))
+  rng = np.random.default_rng(0)
+  k, b = 5, cfg.sample_batch_size
+  batches = Transitions(
+    observation=rng.normal(size=(k, b, 4)).astype(np.float32),
+    action=rng.integers(3, size=(k, b)),
+    reward=rng.normal(size=(k, b)).astype(np.float32),
+    discount=np.full((k, b), 0.99, np.float32),
+    next_observation=rng.normal(size=(k, b, 4)).astype(np.float32),
+    next_action=rng.integers(3, size=(k, b)),
+    return_to_go=rng.normal(size=(k, b)).astype(np.float32),
+    episode_return=rng.normal(size=(k, b)).astype(np.float32),
+  )
+  key = jax.random.PRNGKey(3)
+  s_plain, m_plain = plain.update_batches(plain.init(key), batches)
+  s0 = traced.with_hyperparams(traced.init(key), {"learning_rate": cfg.learning_rate, "ranking_coef": cfg.ranking_coef})
+  s_traced, m_traced = traced.update_batches(s0, batches)
+  assert m_plain == m_traced
+  for a, b_ in zip(jax.tree.leaves(s_plain.params), jax.tree.leaves(s_traced.params)):
+    np.testing.assert_array_equal(a, b_)
+  # another coefficient in the state is another loss
+  s1 = traced.with_hyperparams(s0, {"ranking_coef": 2.0 * cfg.ranking_coef})
+  _, m1 = traced.update_batches(s1, batches)
+  assert m1["loss"] != m_traced["loss"]
+  assert float(traced.hyperparams(s1)["ranking_coef"]) == np.float32(2.0 * cfg.ranking_coef)
+  with pytest.raises(ConfigError, match="cql_coef"):
+    Learner(nets, cfg, loss=builder.head.make_loss(cfg), traced=("cql_coef",))
+
+
+def test_a_grid_equals_its_runs_one_by_one_and_resumes_exactly(datasets, tmp_path):
+  configs = grid_configs(datasets, tmp_path / "runs")
+  assert grid.grid_groups(configs) == [list(range(8))]
+  whole = grid.run_grid(configs)
+  assert whole.traced == ("learning_rate", "ranking_coef") and whole.step == 300
+  # the hyperparameters live in the stacked state, one per run
+  np.testing.assert_allclose(
+    np.asarray(whole.states.opt_state.hyperparams["learning_rate"]), [3e-4, 3e-4, 1e-3, 1e-3] * 2, rtol=1e-6
+  )
+  for i in (0, 7):  # two corners of the grid one by one (each its own compile)
+    alone = run_experiment(configs[i].replace(workdir=None))
+    for a, b in zip(
+      jax.tree.leaves(alone.state.params), jax.tree.leaves(jax.tree.map(lambda x, i=i: x[i], whole.states.params))
+    ):
+      np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=PARAM_ATOL)
+    got, want = whole.runs[i].evaluations[-1], alone.evaluations[-1]
+    assert got["step"] == want["step"] == 300
+    assert got["mean_return"] == want["mean_return"]  # catch: the same episodes
+    np.testing.assert_allclose(got["value_error"], want["value_error"], atol=1e-3)
+  # different hyperparameters trained differently
+  p = np.asarray(jax.tree.leaves(whole.states.params)[0])
+  assert not np.allclose(p[0], p[1]) and not np.allclose(p[0], p[2])
+
+  # checkpointed and resumed: the same stacked state and rows as uninterrupted, bit for bit
+  gdir = tmp_path / "grid"
+  paused = grid.run_grid(configs, workdir=gdir, stop_after=200)
+  assert paused.paused and paused.step == 200
+  resumed = grid.run_grid(configs, workdir=gdir)
+  assert resumed.step == 300 and not resumed.paused
+  for a, b in zip(jax.tree.leaves(whole.states), jax.tree.leaves(resumed.states)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  assert [r.evaluations for r in resumed.runs] == [r.evaluations for r in whole.runs]
+  rows = (tmp_path / "runs/s1_lr0.001_c1.0/logs/train.csv").read_text().splitlines()
+  assert [r.split(",")[0] for r in rows[1:]] == ["100", "200", "300"]
+  with pytest.raises(ConfigError, match="another grid"):
+    grid.run_grid(configs[:4], workdir=gdir)
+  with pytest.raises(ConfigError, match="grid_groups"):
+    grid.run_grid([configs[0], configs[1].replace(eval_episodes=3)])
+
+
+def test_a_zero_coefficient_cannot_be_traced(datasets):
+  with pytest.raises(ConfigError, match="ranking_coef = 0"):
+    grid.run_grid([config(datasets, 0, 1e-3, 0.5), config(datasets, 0, 1e-3, 0.0)])
+
+
+def test_a_grid_evaluating_in_python_gives_the_in_graph_rows_on_catch(datasets):
+  configs = [config(datasets, s, 1e-3, 0.5, num_steps=200, eval_every=100) for s in (0, 1)]
+  jax_rows = [r.evaluations for r in grid.run_grid(configs).runs]
+  py_rows = [r.evaluations for r in grid.run_grid([c.replace(eval_backend="python") for c in configs]).runs]
+  assert [[e["step"] for e in r] for r in py_rows] == [[100, 200]] * 2
+  assert py_rows == jax_rows

@@ -1,0 +1,72 @@
+"""`--select fqe`: the bsuite study's post-pass ranks a tiny study's settings by FQE estimates."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+
+import pytest
+
+import rbve.agents  # noqa: F401  # rlax (via distrax/tfp) must load before TensorFlow
+from rbve.experiments import sweeps
+from rbve.studies import bsuite_study, fqe_selection, tables
+
+_TINY = sweeps.REDUCED.replace(
+  num_steps=100,
+  eval_every=50,
+  eval_episodes=2,
+  score_window=0.5,
+  epsilons=(0.0,),
+  seeds=(0,),
+  learning_rates=(1e-4, 3e-3),
+  dataset_episodes={"catch": 20},
+)
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+  specs = sweeps.make_runs(_TINY, tasks=["catch"], methods=["B"])
+  assert len(specs) == 2  # two settings (learning rates) of one cell
+  out = tmp_path_factory.mktemp("study")
+  res = bsuite_study.run_study(
+    specs, out, launcher="local", data_root=str(tmp_path_factory.mktemp("data")), progress=False, outputs=False
+  )
+  assert res.ran == 2 and not res.failures
+  return out
+
+
+def test_fqe_selection_compares_fqe_and_online_choices(study):
+  result = fqe_selection.fqe_selection(study, num_steps=200)
+  rows = tables.read_rows(study / "runs.csv")
+  scores = {r["setting"]: float(r["score"]) for r in rows}
+  assert len(result["per_setting"]) == 2
+  (cell,) = result["per_cell"]
+  assert cell["method"] == "B" and cell["settings"] == 2
+  fqe = {r["setting"]: r["fqe"] for r in result["per_setting"]}
+  assert all(math.isfinite(v) for v in fqe.values())
+  picked = max(fqe, key=fqe.get)
+  assert cell["fqe_setting"] == picked and cell["fqe_pick_score"] == scores[picked]
+  assert cell["online_score"] == max(scores.values())
+  if len(set(scores.values())) == 2:  # two distinct scores: rho is +1 or -1
+    assert abs(cell["rho"]) == pytest.approx(1.0)
+  else:  # tied online scores: no ranking to correlate with
+    assert math.isnan(cell["rho"])
+  text = result["md"].read_text()
+  assert "Spearman rho" in text and "FQE choice" in text
+  # Each run's estimate is cached in its directory; a second pass reads it back.
+  run_dir = study / "runs" / rows[0]["run_id"]
+  cached = json.loads((run_dir / fqe_selection.RUN_CACHE).read_text())
+  assert cached["num_steps"] == 200 and cached["estimate"] == fqe[rows[0]["setting"]]
+  mtime = (run_dir / fqe_selection.RUN_CACHE).stat().st_mtime_ns
+  again = fqe_selection.fqe_selection(study, num_steps=200)
+  assert (run_dir / fqe_selection.RUN_CACHE).stat().st_mtime_ns == mtime
+  drop_rho = lambda cells: [{k: v for k, v in c.items() if k != "rho"} for c in cells]  # noqa: E731
+  assert drop_rho(again["per_cell"]) == drop_rho(result["per_cell"])
+
+
+def test_the_study_command_accepts_select_fqe():
+  parser = argparse.ArgumentParser()
+  bsuite_study.add_arguments(parser)
+  args = parser.parse_args(["--out", "x", "--select", "fqe", "--fqe-steps", "500"])
+  assert args.select == "fqe" and args.fqe_steps == 500
