@@ -5,6 +5,7 @@ from __future__ import annotations
 import shutil
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -59,3 +60,16 @@ def test_no_function_level_rbve_imports_outside_the_allowed():
           if "# lazy:" not in line:
             offenders.append(f"{path.relative_to(REPO)}:{number}: {stripped}")
   assert not offenders, "\n".join(offenders)
+
+
+def test_every_package_folder_is_installed():
+  """A folder with an __init__.py that pyproject's package list lacks is left out of a (non-editable) install."""
+  config = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
+  folders = {name: REPO / path for name, path in config["package-dir"].items()}
+  found = set()
+  for name, folder in folders.items():
+    for init in folder.rglob("__init__.py"):
+      relative = init.parent.relative_to(folder)
+      found.add(".".join((name, *relative.parts)))
+  listed = set(config["packages"])
+  assert found - listed == set(), f"add to [tool.setuptools] packages: {sorted(found - listed)}"
