@@ -13,7 +13,7 @@
 3. Evaluation: one episode of the first trained agent in the RLU evaluation environment, capped in frames.
 
 A JSON summary goes to --out/gpu_check.json (default $OUT when set). Packages beyond jax/optax/chex/numpy/
-opencv: dm-haiku (+ jmp), dm-env (+ dm-tree), rlax (+ distrax, tensorflow-probability), ale-py.
+opencv: dm-haiku (+ jmp), dm-env (+ dm-tree), ale-py; tensorflow-datasets for the RLDS round trip only.
 """
 
 from __future__ import annotations
