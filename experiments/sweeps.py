@@ -90,10 +90,30 @@ REDUCED = Preset(
   dataset_episodes={"cartpole": 60, "catch": 200, "mountain_car": 20},
 )
 
+# About two hours on 2 CPU cores with the compiled path (`--fuse --eval-backend jax --launcher ray`):
+# the main methods plus B and BR, all three tasks on the paper's datasets (appendix C.1: the paper's
+# episode counts, 10% kept), epsilon 0, 0.2, 0.4, 3 seeds, the paper's chosen settings (lr 1e-4,
+# ranking 0.05, CQL 0.01, BCQ threshold 0.3), 100,000 updates per run (a twentieth of the paper's),
+# evaluated every 5,000 with 10 episodes, scored on the final 10% as the paper does
+# (docs/decisions/0111-medium-preset.md).
+MEDIUM = Preset(
+  name="medium",
+  num_steps=100_000,
+  batch_size=128,
+  eval_every=5_000,
+  eval_episodes=10,
+  score_window=0.1,
+  epsilons=(0.0, 0.2, 0.4),
+  seeds=(0, 1, 2),
+  methods=MAIN_METHODS + ("B", "BR"),
+  learning_rates=(1e-4,),
+  coefficients=(0.05,),
+)
+
 # Coefficient per method where a preset fixes a single one (the paper's tuned values, appendix D).
 SINGLE_COEFFICIENT: dict[str, float] = {"CQL": 0.01, "BCQ": 0.3}
 
-PRESETS: dict[str, Preset] = {"paper": PAPER, "reduced": REDUCED}
+PRESETS: dict[str, Preset] = {"paper": PAPER, "medium": MEDIUM, "reduced": REDUCED}
 
 
 def get_preset(name: str) -> Preset:

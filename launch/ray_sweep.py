@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from rbve import errors
-from rbve.experiments.sweeps import RunSpec
+from rbve.experiments.sweeps import RunSpec, group_by_seeds
 from rbve.launch import local
 
 # Eigen's multi-threading off in each task keeps concurrent tasks from oversubscribing the cores.
@@ -55,8 +55,11 @@ def init_ray(
   return True
 
 
-def _ray_execute(spec: RunSpec, run_fn: local.RunFn, out_dir: str) -> dict[str, Any]:
-  return local.execute_run(spec, run_fn, out_dir, launcher="ray")
+def _ray_execute(unit: list[RunSpec], run_fn: Any, out_dir: str, grouped: bool) -> list[dict[str, Any]]:
+  """One Ray task: a single run (run_fn), or a group of runs as one program (run_fn a GroupRunFn)."""
+  if grouped and len(unit) > 1:
+    return local.execute_group(unit, run_fn, out_dir, launcher="ray-group")
+  return [local.execute_run(unit[0], run_fn, out_dir, launcher="ray")]
 
 
 def _apply(fn: Callable[[Any], Any], item: Any) -> Any:
@@ -121,9 +124,13 @@ def run_sweep(
   shutdown: bool = True,
   worker_env: dict[str, str] | None = None,
   worker_retries: int = 1,
+  group_fn: local.GroupRunFn | None = None,
+  group_by: Callable[[Sequence[RunSpec]], list[list[RunSpec]]] | None = None,
 ) -> local.SweepResult:
   """Runs every unfinished spec as a Ray task; rows go to <out_dir>/runs.csv as tasks finish.
 
+  With group_fn, each group that `group_by` forms (default sweeps.group_by_seeds) is one task
+  running group_fn (a whole grid as one program, `--fuse`); a group of one runs run_fn.
   Each task reserves `cpus_per_run` CPUs and `gpus_per_run` GPUs (1 on a GPU cluster, so runs never
   share an accelerator). A task whose worker process dies is run again up to `worker_retries` times
   (an exception raised by the run itself is not retried: it is reported in `failures`).
@@ -145,15 +152,20 @@ def run_sweep(
     remote = ray.remote(
       num_cpus=cpus_per_run, num_gpus=gpus_per_run, max_retries=worker_retries, retry_exceptions=False
     )(_ray_execute)
-    fn_ref = ray.put(run_fn)
-    refs = {remote.remote(spec, fn_ref, str(Path(out_dir).resolve())): spec for spec in pending}
+    run_ref, group_ref = ray.put(run_fn), ray.put(group_fn)
+    units = (group_by or group_by_seeds)(pending) if group_fn else [[s] for s in pending]
+    out = str(Path(out_dir).resolve())
+    refs = {}
+    for unit in units:
+      grouped = group_fn is not None and len(unit) > 1
+      refs[remote.remote(unit, group_ref if grouped else run_ref, out, grouped)] = unit
     bar = local.progress_bar(len(specs), skipped, "sweep (ray)", progress)
     while refs:
       ready, _ = ray.wait(list(refs), num_returns=1)
       for ref in ready:
-        spec = refs.pop(ref)
+        unit = refs.pop(ref)
         try:
-          row = ray.get(ref)
+          new = ray.get(ref)
         except Exception as e:  # noqa: BLE001 - RayTaskError wraps the run's exception
           text = f"{type(e).__name__}: {e}"
           if _worker_died(e):
@@ -162,15 +174,17 @@ def run_sweep(
               f"out of memory or its node lost; the finished runs are kept and rerunning the sweep "
               f"resumes this one from its newest checkpoint"
             )
-          failures.append((spec.run_id, text))
-          print(f"[ray] FAILED {spec.run_id}: {text}", file=sys.stderr, flush=True)
+          for spec in unit:
+            failures.append((spec.run_id, text))
+            print(f"[ray] FAILED {spec.run_id}: {text}", file=sys.stderr, flush=True)
         else:
-          store.append(row)
-          rows.append(row)
-          msg = f"[ray] {spec.run_id} score={float(row['score']):.3f} wall={row['wall_time_s']:.1f}s"
-          (bar.write(msg, file=sys.stderr) if bar else print(msg, flush=True))
+          for row in new:
+            store.append(row)
+            rows.append(row)
+            msg = f"[ray] {row['run_id']} score={float(row['score']):.3f} wall={row['wall_time_s']:.1f}s"
+            (bar.write(msg, file=sys.stderr) if bar else print(msg, flush=True))
         if bar:
-          bar.update(1)
+          bar.update(len(unit))
     if bar:
       bar.close()
   finally:

@@ -347,12 +347,27 @@ def run_study(
   out.mkdir(parents=True, exist_ok=True)
   t0 = time.perf_counter()
   pending = local.ResultsStore(out).pending(specs)
+  if fuse and (launcher == "processes" or vmap_seeds):
+    raise errors.ConfigError(
+      "--fuse runs a whole grid in one process: use --launcher local or ray without --vmap-seeds"
+    )
+  if launcher == "ray" and vmap_seeds:
+    raise errors.ConfigError("--vmap-seeds is for --launcher local; on Ray use --fuse (a grid per task)")
   if launcher == "ray" and pending:
     started = ray_sweep.init_ray(ray_address, num_cpus)
     try:
       prepare_datasets(pending, launcher=launcher, data_root=data_root, progress=progress)
       fn = functools.partial(run_spec, data_root=data_root, progress=run_progress, eval_backend=eval_backend)
-      res = ray_sweep.run_sweep(specs, fn, out, progress=progress, shutdown=False)
+      fused = functools.partial(run_fused, data_root=data_root, progress=run_progress, eval_backend=eval_backend)
+      res = ray_sweep.run_sweep(
+        specs,
+        fn,
+        out,
+        progress=progress,
+        shutdown=False,
+        group_fn=fused if fuse else None,
+        group_by=group_by_grid if fuse else None,
+      )
     finally:
       if started:
         import ray
@@ -370,8 +385,6 @@ def run_study(
     )
     group_fn = group_by = None
     if fuse:
-      if launcher == "processes" or vmap_seeds:
-        raise errors.ConfigError("--fuse runs a whole grid in one process: use --launcher local without --vmap-seeds")
       group_fn = functools.partial(run_fused, data_root=data_root, progress=run_progress, eval_backend=eval_backend)
       group_by = group_by_grid
     elif vmap_seeds:

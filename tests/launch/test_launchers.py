@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from rbve import errors
 from rbve.commands import evaluator as evaluator_command
 from rbve.experiments import sweeps
 from rbve.launch import evaluator as evaluator_lib
@@ -354,6 +355,27 @@ def test_fused_grids_reproduce_the_sequential_runs(tmp_path, data_root, local_st
       assert float(r["overestimation_error"]) == pytest.approx(want, rel=1e-3)
   assert compared == 2
   assert list((tmp_path / "grids").iterdir())  # the grid's checkpoints
+
+
+def test_fused_grids_on_ray_are_one_task_each_and_match_the_sequential_runs(
+  tmp_path, data_root, local_study, local_ray
+):
+  from rbve.studies import bsuite_study
+
+  out, _ = local_study
+  specs = _tiny_specs(("DDQN", "BR"))
+  res = bsuite_study.run_study(
+    specs, tmp_path, launcher="ray", data_root=data_root, progress=False, fuse=True, eval_backend="jax", outputs=False
+  )
+  assert res.ran == 4 and not res.failures
+  seq = {r["run_id"]: r for r in tables.read_rows(out / "runs.csv")}
+  rows = tables.read_rows(tmp_path / "runs.csv")
+  assert sorted(r["run_id"] for r in rows) == sorted(seq)
+  for r in rows:  # one Ray task per grid (a method's two seeds), the sequential runs' scores
+    assert r["launcher"] == "ray-group" and r["grid_size"] == "2"
+    assert float(r["score"]) == float(seq[r["run_id"]]["score"])
+  with pytest.raises(errors.ConfigError, match="--vmap-seeds is for --launcher local"):
+    bsuite_study.run_study(specs, tmp_path / "x", launcher="ray", data_root=data_root, progress=False, vmap_seeds=True)
 
 
 def test_learner_and_evaluator_processes_match_the_in_process_evaluation(tmp_path, data_root, local_study):
