@@ -238,6 +238,7 @@ class InGraphEvaluator:
         max_steps=max_steps,
       )
 
+    self.evaluate_pure = run  # traceable: (policy_params, key_seed, initial_states) -> InGraphEvaluation
     self._run = jax.jit(run)
 
   @property
@@ -252,17 +253,57 @@ class InGraphEvaluator:
     self, policy_params: Any, num_episodes: int, *, seed: Optional[int] = None, num_envs: int = 1
   ) -> InGraphEvaluation:
     """The in-graph evaluation of `run_episodes` (arrays on the device; no host transfer)."""
+    return self._run(policy_params, *self.episode_inputs(num_episodes, seed=seed, num_envs=num_envs))
+
+  def episode_inputs(
+    self, num_episodes: int, *, seed: Optional[int] = None, num_envs: int = 1
+  ) -> tuple[np.int32, np.ndarray]:
+    """(key_seed, initial_states) of run_episodes(params, num_episodes, seed=seed, num_envs=num_envs),
+    evaluate_pure's last two arguments (seed None: the evaluator's next seed)."""
     if num_episodes < 1:
       raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
     if seed is None:
       seed = self._seed + self._calls
     self._calls += 1
     key_seed = np.int32(actors.episode_seed(seed, 0))  # 31 bits: PRNGKey(key_seed) as the actor's
-    initial = evaluator_initial_states(self._env.name, seed, num_episodes, num_envs)
-    return self._run(policy_params, key_seed, initial)
+    return key_seed, evaluator_initial_states(self._env.name, seed, num_episodes, num_envs)
 
   def run_episodes(
     self, policy_params: Any, num_episodes: int, *, seed: Optional[int] = None, num_envs: int = 1
   ) -> actors.EvalResult:
     """As `EvaluatorActor.run_episodes(policy_params, num_episodes, seed=seed, num_envs=num_envs)`."""
     return to_eval_result(self.evaluate(policy_params, num_episodes, seed=seed, num_envs=num_envs), self._discount)
+
+
+class UpdateAndEvaluate:
+  """K learner updates and the in-graph evaluation after them in one compiled call:
+
+    state', metrics, result = fused(state, store, num_episodes, seed=s, num_envs=N)
+
+  equal to `learner.update(state, store)` followed by `evaluator.run_episodes(
+  learner.policy_params(state'), num_episodes, seed=s, num_envs=N)` (tests/agents/test_ingraph_eval.py),
+  without the host round trip between them: one dispatch per evaluation period instead of two.
+  """
+
+  def __init__(self, learner: Any, evaluator: InGraphEvaluator):
+    self._learner = learner
+    self._evaluator = evaluator
+
+    def run(state, store, key_seed, initial_states):
+      new_state, means, first_bad = learner.update_pure(state, store)
+      evaluation = evaluator.evaluate_pure(learner.policy_params(new_state), key_seed, initial_states)
+      return new_state, means, first_bad, evaluation
+
+    self._run = jax.jit(run)
+
+  @property
+  def evaluator(self) -> InGraphEvaluator:
+    return self._evaluator
+
+  def __call__(
+    self, state: Any, store: Any, num_episodes: int, *, seed: Optional[int] = None, num_envs: int = 1
+  ) -> tuple[Any, dict[str, float], actors.EvalResult]:
+    inputs = self._evaluator.episode_inputs(num_episodes, seed=seed, num_envs=num_envs)
+    new_state, means, first_bad, evaluation = self._run(state, store, *inputs)
+    metrics = self._learner.host_metrics(state, means, first_bad)
+    return new_state, metrics, to_eval_result(evaluation, self._evaluator.discount)

@@ -347,6 +347,17 @@ class Learner:
     state, per_step = self._scan(self._given_step, state, batches, length)
     return (state,) + self._summarise(per_step)
 
+  def update_pure(self, state: LearnerState, store) -> tuple[LearnerState, dict, dict]:
+    """update()'s traceable body, to compile into a larger program (in-graph evaluation after the K
+    updates, rbve.agents.ingraph_eval.UpdateAndEvaluate): (state, K-means, first non-finite index per
+    term); host_metrics(old_state, means, first_bad) turns the last two into update()'s metrics."""
+    return self._update_many(state, store)
+
+  def host_metrics(self, old_state: LearnerState, means, first_bad, *, seeds: bool = False) -> dict[str, Any]:
+    """update()'s metrics from update_pure's outputs (raises on a non-finite loss term, as update());
+    seeds=True: of update_pure vmapped over stacked states, as update_seeds()."""
+    return self._host_metrics(old_state, means, first_bad, seeds=seeds)
+
   # -- host API -----------------------------------------------------------------------------------
 
   def update(self, state: LearnerState, store) -> tuple[LearnerState, dict[str, float]]:

@@ -13,8 +13,10 @@ from rbve.errors import ConfigError
 
 # Keyword arguments `rbve.datasets.load_store` (the 'rlds' loader) accepts besides the source.
 LOAD_KWARGS: tuple[str, ...] = loaders.COMMON_KWARGS
-# ExperimentConfig.eval_backend: bsuite's Python environments, or the JAX ones in one compiled call.
-EVAL_BACKENDS: tuple[str, ...] = ("python", "jax")
+# ExperimentConfig.eval_backend: bsuite's Python environments, or the JAX ones in one compiled call
+# (jax-fused: that call also runs the K updates before the evaluation).
+EVAL_BACKENDS: tuple[str, ...] = ("python", "jax", "jax-fused")
+IN_GRAPH_BACKENDS: tuple[str, ...] = ("jax", "jax-fused")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,7 +64,9 @@ class ExperimentConfig:
     eval_backend: how evaluations play their episodes: 'python' (bsuite's own environments through
       EvaluatorActor, the reference) or 'jax' (the JAX bsuite environments, all episodes in one
       compiled call: rbve.agents.ingraph_eval.InGraphEvaluator; bsuite tasks without task_kwargs
-      only; the same numbers, see docs/decisions/0090 and 0110). Recorded in run.json.
+      only; the same numbers, see docs/decisions/0090 and 0110) or 'jax-fused' (as 'jax', compiled
+      together with the K updates before each evaluation: ingraph_eval.UpdateAndEvaluate; in-memory
+      stores only). Recorded in run.json.
   """
 
   agent: str
@@ -139,15 +143,21 @@ class ExperimentConfig:
       raise ConfigError(f"keep_checkpoints must be >= 1, got {self.keep_checkpoints}")
     if self.eval_backend not in EVAL_BACKENDS:
       raise ConfigError(
-        f"eval_backend must be one of {', '.join(EVAL_BACKENDS)}, got {self.eval_backend!r} (--eval-backend python|jax)"
+        f"eval_backend must be one of {', '.join(EVAL_BACKENDS)}, got {self.eval_backend!r} "
+        f"(--eval-backend {'|'.join(EVAL_BACKENDS)})"
       )
-    if self.eval_backend == "jax" and (
+    if self.eval_backend in IN_GRAPH_BACKENDS and (
       self.environment_factory is not None or self.task_kwargs or self.task not in jax_bsuite.ENVIRONMENTS
     ):
       raise ConfigError(
-        f"eval_backend='jax' evaluates the JAX bsuite tasks "
+        f"eval_backend={self.eval_backend!r} evaluates the JAX bsuite tasks "
         f"({', '.join(jax_bsuite.ENVIRONMENTS)}) without task_kwargs or an "
         f"environment_factory; task {self.task!r} needs --eval-backend python"
+      )
+    if self.eval_backend == "jax-fused" and self.streaming:
+      raise ConfigError(
+        "eval_backend='jax-fused' compiles the updates from the in-memory store with the evaluation: "
+        "drop --streaming, or use --eval-backend jax"
       )
     accepted = loaders.kwargs_of(self.loader)
     unknown = sorted(set(self.load_kwargs) - set(accepted))

@@ -4,7 +4,8 @@
     state, metrics = source.next_update(learner, state)   # K = updates_per_call updates, one call
     step += K
     every log_every / at the end:         hooks.log(step, metrics)
-    every eval_every / at the end:        hooks.evaluate(step, state)
+    every eval_every / at the end:        hooks.evaluate(step, state)  (or, with
+                                          hooks.update_and_evaluate, the K updates and it in one call)
     every checkpoint_every / end / pause: hooks.checkpoint(step, state)
     hooks.after_call(step, state)
 
@@ -149,6 +150,9 @@ class Hooks:
   evaluate: StepHook | None = None
   checkpoint: StepHook | None = None
   after_call: Sequence[StepHook] = ()
+  # update_and_evaluate(step, state) -> (state, metrics): a call that ends on an evaluation step runs
+  # its K updates and the evaluation at `step` as one (compiled) call instead of next_update + evaluate.
+  update_and_evaluate: Callable[[int, Any], tuple[Any, dict[str, Any]]] | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -174,11 +178,16 @@ def train(
   while step < cadence.num_steps:
     if stop_after is not None and step >= stop_after:
       return LoopEnd(state, step, True)
-    state, metrics = source.next_update(learner, state)
+    evaluating = hooks.evaluate is not None and cadence.evaluate_at(step + k)
+    fused = evaluating and hooks.update_and_evaluate is not None
+    if fused:
+      state, metrics = hooks.update_and_evaluate(step + k, state)
+    else:
+      state, metrics = source.next_update(learner, state)
     step += k
     if hooks.log is not None and cadence.log_at(step):
       hooks.log(step, metrics)
-    if hooks.evaluate is not None and cadence.evaluate_at(step):
+    if evaluating and not fused:
       hooks.evaluate(step, state)
     if hooks.checkpoint is not None and (
       cadence.checkpoint_at(step) or (stop_after is not None and step >= stop_after)

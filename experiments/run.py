@@ -55,7 +55,7 @@ from rbve.environments import jax_bsuite
 from rbve.errors import ConfigError
 from rbve.experiments import checkpointing, loop, recurrent
 from rbve.experiments import restore as restore_lib
-from rbve.experiments.config import ExperimentConfig
+from rbve.experiments.config import IN_GRAPH_BACKENDS, ExperimentConfig
 from rbve.experiments.logging import ExperimentLogger, ProgressBar
 
 EVAL_STREAM = 1  # np.random.SeedSequence([seed, step, EVAL_STREAM]) seeds evaluation `step`
@@ -212,7 +212,7 @@ def evaluation_actor(
   if key in _ACTORS and _ACTORS[key][0] is policy:
     _ACTORS.move_to_end(key)
     return _ACTORS[key][1]
-  if backend == "jax":
+  if backend in IN_GRAPH_BACKENDS:
     if recurrent.is_recurrent(builder) or task not in jax_bsuite.ENVIRONMENTS:
       raise ConfigError(
         f"eval_backend 'jax' plays feed-forward agents in the JAX bsuite tasks "
@@ -230,6 +230,21 @@ def evaluation_actor(
   return actor
 
 
+_FUSED: "collections.OrderedDict[tuple, Any]" = collections.OrderedDict()
+
+
+def fused_program(learner: Any, actor: Any) -> Any:
+  """The UpdateAndEvaluate of a learner and its in-graph evaluator, reused in-process as the actors are."""
+  key = (id(learner), id(actor))
+  held = _FUSED.get(key)
+  if held is None or held[0][0] is not learner or held[0][1] is not actor:
+    _FUSED[key] = ((learner, actor), ingraph_eval.UpdateAndEvaluate(learner, actor))
+  _FUSED.move_to_end(key)
+  while len(_FUSED) > _MAX_ACTORS:
+    _FUSED.popitem(last=False)
+  return _FUSED[key][1]
+
+
 def task_key(task: str, task_kwargs: Mapping[str, Any]) -> tuple:
   return (task, json.dumps(dict(task_kwargs), sort_keys=True, default=repr))
 
@@ -241,6 +256,11 @@ def evaluation_row(
   step), `envs` in lockstep. In-process evaluation and the separate evaluator both call this."""
   lockstep = {} if int(envs) == 1 else {"num_envs": int(envs)}  # actors without lockstep play 1
   result = actor.run_episodes(policy_params, episodes, seed=evaluation_seed(seed, step), **lockstep)
+  return result_row(result, step, has_values=has_values)
+
+
+def result_row(result: Any, step: int, *, has_values: bool = True) -> dict[str, Any]:
+  """The eval.csv row of an EvalResult at `step` (value errors NaN for a policy without values)."""
   row = {"step": int(step), **result.summary()}
   if not has_values:  # BC's policy reports logits, not action values: no value errors
     row.update(overestimation_error=float("nan"), value_error=float("nan"), squared_value_error=float("nan"))
@@ -442,15 +462,20 @@ def run_experiment(
   timer = {"t": time.perf_counter(), "step": step}  # the last timing row: its time and step
 
   def evaluate(at: int, state: Any) -> None:
-    row = evaluation_row(
-      actor,
-      learner.policy_params(state),
-      at,
-      seed=config.seed,
-      episodes=config.eval_episodes,
-      envs=config.eval_envs,
-      has_values=has_values,
+    record(
+      evaluation_row(
+        actor,
+        learner.policy_params(state),
+        at,
+        seed=config.seed,
+        episodes=config.eval_episodes,
+        envs=config.eval_envs,
+        has_values=has_values,
+      )
     )
+
+  def record(row: dict[str, Any]) -> None:
+    at = row["step"]
     evaluations.append(row)
     if logger is not None:
       logger.write("eval", row)
@@ -515,8 +540,23 @@ def run_experiment(
     eval_every=config.eval_every,
     checkpoint_every=config.checkpoint_interval,
   )
+  update_and_evaluate = None
+  if actor is not None and config.eval_backend == "jax-fused":
+    fused = fused_program(learner, actor)
+    lockstep = {} if config.eval_envs == 1 else {"num_envs": config.eval_envs}
+
+    def update_and_evaluate(at: int, state: Any) -> tuple[Any, dict[str, Any]]:
+      seed = evaluation_seed(config.seed, at)
+      state, metrics, result = fused(state, store, config.eval_episodes, seed=seed, **lockstep)
+      record(result_row(result, at, has_values=has_values))
+      return state, metrics
+
   hooks = loop.Hooks(
-    log=log, evaluate=evaluate if actor is not None else None, checkpoint=save, after_call=(count, *callbacks)
+    log=log,
+    evaluate=evaluate if actor is not None else None,
+    checkpoint=save,
+    after_call=(count, *callbacks),
+    update_and_evaluate=update_and_evaluate,
   )
   timer["t"] = time.perf_counter()
   try:

@@ -43,6 +43,7 @@ from rbve.agents.learning import Learner, default_updates_per_call
 from rbve.environments import jax_bsuite
 from rbve.experiments import checkpointing, loop, restore
 from rbve.experiments import run as run_lib
+from rbve.experiments.config import IN_GRAPH_BACKENDS
 from rbve.experiments.logging import CsvLogger
 from rbve.launch import local
 
@@ -108,11 +109,10 @@ def grid_learner(made: Any, agent: Any, k: int, traced: tuple) -> Learner:
   )
 
 
-def grid_evaluate_fn(
-  policy: Any, task: str, discount: float, episodes: int, envs: int
-) -> Callable[[Any, Sequence[int]], list[actors.EvalResult]]:
-  """evaluate(stacked policy params [R], evaluation seeds [R]) -> R EvalResults, one compiled call:
-  run r plays InGraphEvaluator.run_episodes(params_r, episodes, seed=seeds[r], num_envs=envs)."""
+def _grid_episodes(policy: Any, task: str, discount: float, episodes: int, envs: int):
+  """(play, inputs): play(stacked params [R], key_seeds [R], initial [R, ...]) vmaps one in-graph
+  evaluation over the runs (traceable); inputs(evaluation seeds) gives its key seeds and initial states
+  (run r as InGraphEvaluator.run_episodes(params_r, episodes, seed=seeds[r], num_envs=envs))."""
   env = jax_bsuite.make_environment(task)
 
   def one(params, key_seed, initial):
@@ -120,15 +120,53 @@ def grid_evaluate_fn(
       policy, params, jax.random.PRNGKey(key_seed), env=env, discount=discount, initial_states=initial
     )
 
-  run = jax.jit(jax.vmap(one))
-
-  def evaluate(params: Any, seeds: Sequence[int]) -> list[actors.EvalResult]:
+  def inputs(seeds: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
     key_seeds = np.asarray([actors.episode_seed(s, 0) for s in seeds], np.int32)
     initial = np.stack([ingraph_eval.evaluator_initial_states(task, s, episodes, envs) for s in seeds])
-    out = jax.device_get(run(params, key_seeds, initial))
-    return [ingraph_eval.to_eval_result(jax.tree.map(lambda x, r=r: x[r], out), discount) for r in range(len(seeds))]
+    return key_seeds, initial
+
+  return jax.vmap(one), inputs
+
+
+def _results(out: Any, discount: float) -> list[actors.EvalResult]:
+  out = jax.device_get(out)
+  count = int(np.shape(out.episode_returns)[0])
+  return [ingraph_eval.to_eval_result(jax.tree.map(lambda x, r=r: x[r], out), discount) for r in range(count)]
+
+
+def grid_evaluate_fn(
+  policy: Any, task: str, discount: float, episodes: int, envs: int
+) -> Callable[[Any, Sequence[int]], list[actors.EvalResult]]:
+  """evaluate(stacked policy params [R], evaluation seeds [R]) -> R EvalResults, one compiled call:
+  run r plays InGraphEvaluator.run_episodes(params_r, episodes, seed=seeds[r], num_envs=envs)."""
+  play, inputs = _grid_episodes(policy, task, discount, episodes, envs)
+  run = jax.jit(play)
+
+  def evaluate(params: Any, seeds: Sequence[int]) -> list[actors.EvalResult]:
+    return _results(run(params, *inputs(seeds)), discount)
 
   return evaluate
+
+
+def grid_update_and_evaluate_fn(
+  learner: Learner, policy: Any, task: str, discount: float, episodes: int, envs: int
+) -> Callable[[Any, Any, Sequence[int]], tuple[Any, dict[str, np.ndarray], list[actors.EvalResult]]]:
+  """fused(states [R], stacked store, evaluation seeds [R]) -> (states', metrics, R EvalResults): the K
+  updates of every run (learner.update_seeds with stacked_store=True) and grid_evaluate_fn's evaluation
+  of the updated policies, in one compiled call (eval_backend 'jax-fused')."""
+  play, inputs = _grid_episodes(policy, task, discount, episodes, envs)
+
+  def run(states, store, key_seeds, initial):
+    new_states, means, first_bad = jax.vmap(learner.update_pure)(states, store)
+    return new_states, means, first_bad, play(learner.policy_params(new_states), key_seeds, initial)
+
+  run = jax.jit(run)
+
+  def fused(states: Any, store: Any, seeds: Sequence[int]):
+    new_states, means, first_bad, out = run(states, store, *inputs(seeds))
+    return new_states, learner.host_metrics(states, means, first_bad, seeds=True), _results(out, discount)
+
+  return fused
 
 
 class GridResult(NamedTuple):
@@ -237,7 +275,7 @@ def run_grid(configs: Sequence[Any], *, workdir: str | Path | None = None, stop_
       lg.truncate(step if step else -1)
     loggers.append(pair)
 
-  if c0.eval_backend == "jax":
+  if c0.eval_backend in IN_GRAPH_BACKENDS:
     play = _cached(
       ("eval", id(made.policy), c0.task, base.discount, c0.eval_episodes, c0.eval_envs),
       lambda: grid_evaluate_fn(made.policy, c0.task, base.discount, c0.eval_episodes, c0.eval_envs),
@@ -258,15 +296,30 @@ def run_grid(configs: Sequence[Any], *, workdir: str | Path | None = None, stop_
       if lg is not None:
         lg[0].write({"step": at, **{m: float(np.asarray(v)[i]) for m, v in sorted(metrics.items())}})
 
-  def evaluate(at: int, states: Any) -> None:
-    seeds = [run_lib.evaluation_seed(c.seed, at) for c in configs]
-    for i, result in enumerate(play(learner.policy_params(states), seeds)):
+  def record(at: int, results: Sequence[actors.EvalResult]) -> None:
+    for i, result in enumerate(results):
       row = {"step": int(at), **result.summary()}
       if not has_values:
         row.update(overestimation_error=float("nan"), value_error=float("nan"), squared_value_error=float("nan"))
       evaluations[i].append(row)
       if loggers[i] is not None:
         loggers[i][1].write(row)
+
+  def evaluate(at: int, states: Any) -> None:
+    record(at, play(learner.policy_params(states), [run_lib.evaluation_seed(c.seed, at) for c in configs]))
+
+  store = local.stack_stores(stores)
+  update_and_evaluate = None
+  if c0.eval_backend == "jax-fused":  # the K updates before an evaluation and it in one compiled call
+    fused = _cached(
+      ("fused", id(learner), id(made.policy), c0.task, base.discount, c0.eval_episodes, c0.eval_envs),
+      lambda: grid_update_and_evaluate_fn(learner, made.policy, c0.task, base.discount, c0.eval_episodes, c0.eval_envs),
+    )
+
+    def update_and_evaluate(at: int, states: Any) -> tuple[Any, dict[str, Any]]:
+      states, metrics, results = fused(states, store, [run_lib.evaluation_seed(c.seed, at) for c in configs])
+      record(at, results)
+      return states, metrics
 
   def save(at: int, states: Any) -> None:
     if ckpt_root is not None:
@@ -286,11 +339,11 @@ def run_grid(configs: Sequence[Any], *, workdir: str | Path | None = None, stop_
   )
   end = loop.train(
     learner,
-    loop.SeedStoresSource(local.stack_stores(stores)),
+    loop.SeedStoresSource(store),
     states,
     step=step,
     cadence=cadence,
-    hooks=loop.Hooks(log=log, evaluate=evaluate, checkpoint=save),
+    hooks=loop.Hooks(log=log, evaluate=evaluate, checkpoint=save, update_and_evaluate=update_and_evaluate),
     stop_after=stop_after,
   )
   wall = time.perf_counter() - t0

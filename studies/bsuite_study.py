@@ -446,8 +446,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     "--eval-backend",
     choices=EVAL_BACKENDS,
     default="python",
-    help="evaluate in bsuite's Python environments (default) or the JAX ones, "
-    "all episodes in one compiled call (the same numbers; docs/decisions/0110)",
+    help="python: bsuite's own environments (default); jax: the JAX ones, all episodes in one "
+    "compiled call; jax-fused: that call also runs the K updates before each evaluation "
+    "(the same numbers; docs/decisions/0110)",
   )
   parser.add_argument("--list", action="store_true", help="print the run list and exit")
   parser.add_argument("--run-progress", action="store_true", help="show each run's progress bar")

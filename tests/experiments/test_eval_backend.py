@@ -127,3 +127,46 @@ def test_jax_backend_refuses_tasks_it_cannot_play(catch_dataset):
     small_config(catch_dataset, eval_backend="jaxx").validate()
   with pytest.raises(ConfigError, match="--eval-backend python"):
     small_config(catch_dataset, eval_backend="jax", task_kwargs={"noise": 0.1}).validate()
+
+
+def test_fused_backend_gives_the_jax_backends_runs_in_one_call_per_evaluation(catch_dataset, tmp_path, monkeypatch):
+  """jax-fused: the K updates before each evaluation and the evaluation in one compiled call, with the
+  jax backend's evaluations and training rows; a paused run resumes to the uninterrupted one's rows."""
+  kwargs = dict(agent="BR", num_steps=600, eval_episodes=6, eval_envs=2, eval_at_start=True)
+  plain = run_experiment(small_config(catch_dataset, tmp_path / "jax", eval_backend="jax", **kwargs))
+  calls = []
+  real = ingraph_eval.UpdateAndEvaluate.__call__
+  monkeypatch.setattr(
+    ingraph_eval.UpdateAndEvaluate,
+    "__call__",
+    lambda self, state, *a, **k: calls.append(int(np.asarray(state.step))) or real(self, state, *a, **k),
+  )
+  fused = run_experiment(small_config(catch_dataset, tmp_path / "fused", eval_backend="jax-fused", **kwargs))
+  assert calls == [100, 300, 500]  # the call that ends at each evaluation step (200, 400, 600); K = 100
+  assert [e["step"] for e in fused.evaluations] == [0, 200, 400, 600]
+  for a, b in zip(plain.evaluations, fused.evaluations):
+    assert a.keys() == b.keys()
+    assert a["mean_return"] == b["mean_return"]
+    for k in a:
+      np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-6, err_msg=k)
+  train = lambda d: [r.split(",") for r in (d / "logs/train.csv").read_text().splitlines()]
+  assert len(train(tmp_path / "fused")) == len(train(tmp_path / "jax")) == 7  # header + steps 100 ... 600
+  np.testing.assert_allclose(
+    np.asarray([r[1:] for r in train(tmp_path / "fused")[1:]], float),
+    np.asarray([r[1:] for r in train(tmp_path / "jax")[1:]], float),
+    rtol=1e-5,
+  )
+  assert json.loads((tmp_path / "fused/run.json").read_text())["evaluation"]["backend"] == "jax-fused"
+  # pause at 300 and resume: the uninterrupted fused run's evaluations
+  paused = small_config(catch_dataset, tmp_path / "resumed", eval_backend="jax-fused", **kwargs)
+  assert not run_experiment(paused, stop_after=300).completed
+  assert run_experiment(paused).evaluations == fused.evaluations
+  # the separate evaluator plays a fused run's checkpoints in-graph, with the in-process numbers
+  evaluate = evaluator_lib.checkpoint_evaluate_fn(tmp_path / "fused")
+  row = evaluate(checkpointing.checkpoint_path(tmp_path / "fused/checkpoints", 600), 600)
+  assert row["mean_return"] == fused.evaluations[-1]["mean_return"]
+
+
+def test_fused_backend_refuses_a_stream(catch_dataset):
+  with pytest.raises(ConfigError, match="drop --streaming, or use --eval-backend jax"):
+    small_config(catch_dataset, eval_backend="jax-fused", streaming=True).validate()

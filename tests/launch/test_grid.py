@@ -184,3 +184,23 @@ def test_a_grid_evaluating_in_python_gives_the_in_graph_rows_on_catch(datasets):
   py_rows = [r.evaluations for r in grid.run_grid([c.replace(eval_backend="python") for c in configs]).runs]
   assert [[e["step"] for e in r] for r in py_rows] == [[100, 200]] * 2
   assert py_rows == jax_rows
+
+
+def test_a_fused_grid_gives_the_jax_grids_rows(datasets, tmp_path):
+  """eval_backend 'jax-fused': every run's K updates before an evaluation and the vmapped evaluation in
+  one compiled call; the rows of the grid that dispatches them separately, and an exact resume."""
+  configs = [config(datasets, s, 1e-3, 0.5, num_steps=300, eval_every=100) for s in (0, 1)]
+  jax_runs = grid.run_grid(configs).runs
+  fused = [c.replace(eval_backend="jax-fused") for c in configs]
+  fused_runs = grid.run_grid(fused).runs
+  assert any(key[0] == "fused" for key in grid._CACHE)  # the fused program ran
+  for a, b in zip(jax_runs, fused_runs):
+    assert [e["step"] for e in b.evaluations] == [100, 200, 300]
+    assert [e["mean_return"] for e in a.evaluations] == [e["mean_return"] for e in b.evaluations]
+    for ea, eb in zip(a.evaluations, b.evaluations):
+      for k in ea:
+        np.testing.assert_allclose(ea[k], eb[k], rtol=1e-5, atol=1e-6, err_msg=k)
+  gdir = tmp_path / "grid"
+  assert grid.run_grid(fused, workdir=gdir, stop_after=200).paused
+  resumed = grid.run_grid(fused, workdir=gdir).runs
+  assert [r.evaluations for r in resumed] == [r.evaluations for r in fused_runs]
