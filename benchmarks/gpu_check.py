@@ -11,6 +11,9 @@
    2500, lr 1e-4, discount 0.99, 4-frame stacks), K updates per compiled call sampling on the device;
    prints compile time and updates/s, and (first agent) updates/s with K=1 (a host round trip per update).
 3. Evaluation: one episode of the first trained agent in the RLU evaluation environment, capped in frames.
+4. The whole-grid program (benchmarks/grid_check.py): one method's paper grid on bsuite cartpole (BRr: 3
+   learning rates x 5 ranking coefficients x 5 seeds = 75 runs) as one vmapped program: seed-updates/s,
+   the fused in-graph evaluation's cost, and the projected hours of the paper preset's 9,450 runs.
 
 A JSON summary goes to --out/gpu_check.json (default $OUT when set). Packages beyond jax/optax/chex/numpy/
 opencv: dm-haiku (+ jmp), dm-env (+ dm-tree), ale-py; tensorflow-datasets for the RLDS round trip only.
@@ -28,7 +31,13 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
-_SUBPACKAGES = {"agents": "agents", "datasets": "datasets", "experiments": "experiments", "launch": "launch"}
+_SUBPACKAGES = {
+  "environments": "environments",
+  "datasets": "datasets",
+  "agents": "agents",
+  "experiments": "experiments",
+  "launch": "launch",
+}
 
 
 def _bootstrap_package() -> None:
@@ -148,15 +157,15 @@ def main(argv: list[str] | None = None) -> int:
   parser.add_argument("--no-k1", action="store_true", help="skip the K=1 (host loop) comparison")
   parser.add_argument("--no-tfds", action="store_true", help="build the store in-process even with tfds")
   parser.add_argument("--seed", type=int, default=0)
+  parser.add_argument("--grid-methods", nargs="+", default=["BRr"], help="methods of the whole-grid check")
+  parser.add_argument("--grid-seconds", type=float, default=20.0, help="timed seconds per grid method")
+  parser.add_argument("--no-grid", action="store_true", help="skip the whole-grid check")
+  parser.add_argument("--no-atari", action="store_true", help="skip the Atari data, learner and evaluation")
   parser.add_argument("--out", default=os.environ.get("OUT"), help="directory for gpu_check.json")
   args = parser.parse_args(argv)
 
   _bootstrap_package()
   import jax
-
-  from rbve.agents import builders
-  from rbve.datasets import device_store
-  from rbve.environments import atari_envs
 
   summary: dict[str, Any] = {
     "jax": jax.__version__,
@@ -176,6 +185,32 @@ def main(argv: list[str] | None = None) -> int:
   agents = args.agents[:1] if args.tiny else args.agents
 
   t_start = time.perf_counter()
+  if not args.no_atari:
+    atari_check(args, summary, overrides, k, agents, max_frames, episodes, seconds, eval_frames)
+  if not args.no_grid:
+    from grid_check import grid_check  # benchmarks/grid_check.py, beside this script
+
+    summary["grid"] = grid_check(
+      args.grid_methods, seconds=1.0 if args.tiny else args.grid_seconds, tiny=args.tiny, log=_log
+    )
+  summary["total_s"] = time.perf_counter() - t_start
+  _log(f"total {summary['total_s']:.0f}s")
+  if args.out:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "gpu_check.json").write_text(json.dumps(summary, indent=2))
+    _log(f"wrote {out / 'gpu_check.json'}")
+  return 0
+
+
+def atari_check(args, summary, overrides, k, agents, max_frames, episodes, seconds, eval_frames) -> None:
+  """Steps 1-3 of the module doc; facts go into `summary`."""
+  import jax
+
+  from rbve.agents import builders
+  from rbve.datasets import device_store
+  from rbve.environments import atari_envs
+
   with tempfile.TemporaryDirectory() as tmp:
     store, data = make_store(args.game, episodes, max_frames, args.seed, _has_tfds() and not args.no_tfds, Path(tmp))
   summary["data"] = data
@@ -231,14 +266,6 @@ def main(argv: list[str] | None = None) -> int:
     f"evaluation ({name}): return {result.episode_returns[0]:g} in {steps} steps "
     f"(cap {eval_frames} frames), {steps / eval_s:.0f} steps/s including the policy's compile"
   )
-  summary["total_s"] = time.perf_counter() - t_start
-  _log(f"total {summary['total_s']:.0f}s")
-  if args.out:
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "gpu_check.json").write_text(json.dumps(summary, indent=2))
-    _log(f"wrote {out / 'gpu_check.json'}")
-  return 0
 
 
 if __name__ == "__main__":
