@@ -9,6 +9,8 @@ action values into a TD error (sign: target - prediction):
   'double_q'  a' = argmax_a' Q_online(s', a') (van Hasselt et al.)  losses.double_q_learning_td_error
   'mc'        no bootstrap: td = G^B(s) - Q(s, a)                   losses.monte_carlo_error
   'none'      no TD term (BC)
+  'policy'    a' from the actor at s' (actor-critic heads: TD3+BC's smoothed target action, CRR's
+              samples); the head's loss computes the target (rbve.agents.actor_critic_losses)
 
 A head whose TD error has another form (the tanh head's eq. 6, IQN's quantile loss, BCQ's filtered
 argmax) asks the backup only for a' (`on_dataset`, `selector`).
@@ -105,8 +107,14 @@ class NoBackup(Backup):
   bootstraps = False
 
 
+class FromPolicy(Backup):
+  """a' from the actor at s': only actor-critic heads take it (their loss computes the target)."""
+
+  name = "policy"
+
+
 # The registry: name -> backup (one line per backup).
-BACKUPS: dict[str, Backup] = {b.name: b for b in (Sarsa(), Max(), DoubleQ(), MonteCarlo(), NoBackup())}
+BACKUPS: dict[str, Backup] = {b.name: b for b in (Sarsa(), Max(), DoubleQ(), MonteCarlo(), NoBackup(), FromPolicy())}
 BACKUP_NAMES: tuple[str, ...] = tuple(BACKUPS)
 
 

@@ -10,6 +10,11 @@ Baselines: DDQN (double-Q), MC (regression to G^B), CQL (double-Q + CQL(H)), REM
 random convex mix of heads, as Agarwal et al. 2020), BCQ (double-Q restricted to actions the BC head
 allows, Fujimoto et al. 2019), BC (cross-entropy only), IQN (quantile Huber loss, max backup with
 the target network's mean quantiles selecting a', as Dabney et al. 2018).
+
+Actor-critic baselines for float actions (heads rbve.agents.heads.actor_critic, backup 'policy'):
+TD3BC (Fujimoto & Gu 2021: twin critics, a deterministic tanh actor with a BC term, Polyak targets,
+the actor every 2nd update) and CRR (Wang et al. 2020: a critic and a Gaussian policy trained by
+advantage-weighted regression, 'exp' or 'binary' weights).
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ HEADS = config_heads()
 TD_LOSSES = ("squared", "huber")
 NETWORKS = heads_lib.NETWORKS  # feed-forward torsos, then recurrent cores
 ALPHA_FACTOR_MODES = ("step_size", "gradient")
+CRR_WEIGHTS = ("exp", "binary")
 FAMILY_PATTERN = re.compile(r"^[BQ]R?r?$")
 
 PAPER_RANKING_COEF = 0.05  # Appendix D: best ranking coefficient of the Atari grid.
@@ -52,8 +58,10 @@ class AgentConfig:
 
   Attributes:
     name: the agent's acronym (one name for one thing in code, configs, logs).
-    backup: 'sarsa' (eq. 3), 'max' (eq. 2), 'double_q', 'mc' (regress to G^B), 'none' (no TD term).
-    head: 'q' (plain; tanh when reparametrized), 'rem', 'iqn', 'bcq', 'bc'.
+    backup: 'sarsa' (eq. 3), 'max' (eq. 2), 'double_q', 'mc' (regress to G^B), 'none' (no TD term),
+      'policy' (actor-critic heads: a' from the actor at s').
+    head: 'q' (plain; tanh when reparametrized), 'rem', 'iqn', 'bcq', 'bc', 'decoupled',
+      'decoupled_bc'; actor-critic heads for float actions 'td3bc', 'crr'.
     reparametrized: Q = alpha * Qhat, Qhat = tanh(.) in [-1, 1] (section 2.3).
     refine_gates: the refine-gated tanh of appendix E (see networks.py).
     ranking_coef, ranking_margin, ranking_beta: eq. 5's weight, nu and beta.
@@ -84,6 +92,15 @@ class AgentConfig:
       fields (rbve.agents.terms.register; see docs/extending.md).
     action_bins: K, the bins per action dimension of float actions (head 'decoupled'; see
       docs/decisions/0100-decoupled-discretised-q.md).
+    target_tau: the target update theta' <- tau theta + (1 - tau) theta' on every
+      target_update_period-th update; 1.0 is the plain copy (TD3BC: 0.005 every 2nd update).
+    policy_update_period: actor-critic heads update the actor every this many updates (TD3's
+      policy_freq, 2; 1 for CRR).
+    td3_alpha, td3_policy_noise, td3_noise_clip: TD3+BC's alpha (2.5; lambda = alpha / mean |Q|)
+      and target policy smoothing (noise std 0.2 clipped to 0.5, in units of the action half-range).
+    crr_weight, crr_beta, crr_max_weight, crr_samples: CRR's weight f(A) ('exp': min(exp(A / beta),
+      max_weight); 'binary': 1[A > 0]), beta (1), the bound (20) and m, the policy samples of the
+      advantage baseline and of the critic's expected target (4).
   """
 
   name: str = "B"
@@ -126,6 +143,15 @@ class AgentConfig:
   burn_in: int = 0
   extra_terms: tuple[tuple[str, float], ...] = ()
   action_bins: int = 3
+  target_tau: float = 1.0
+  policy_update_period: int = 1
+  td3_alpha: float = 2.5
+  td3_policy_noise: float = 0.2
+  td3_noise_clip: float = 0.5
+  crr_weight: str = "exp"
+  crr_beta: float = 1.0
+  crr_max_weight: float = 20.0
+  crr_samples: int = 4
 
   def __post_init__(self):
     self.validate()
@@ -205,6 +231,7 @@ class AgentConfig:
     choice("td_loss", TD_LOSSES)
     choice("network", NETWORKS)
     choice("alpha_factor_mode", ALPHA_FACTOR_MODES)
+    choice("crr_weight", CRR_WEIGHTS)
 
     def positive_int(field):
       value = getattr(self, field)
@@ -223,6 +250,8 @@ class AgentConfig:
       "n_step",
       "frame_stack",
       "action_bins",
+      "policy_update_period",
+      "crr_samples",
     ):
       positive_int(field)
     if self.action_bins < 2:
@@ -237,7 +266,18 @@ class AgentConfig:
       if not isinstance(value, (int, float)) or isinstance(value, bool) or not value >= 0:
         raise ConfigError(f"AgentConfig {self.name}: {field} must be a number >= 0, found {value!r}")
 
-    for field in ("ranking_coef", "ranking_margin", "alpha_reg_coef", "cql_coef", "bc_coef", "iqn_kappa", "adam_eps"):
+    for field in (
+      "ranking_coef",
+      "ranking_margin",
+      "alpha_reg_coef",
+      "cql_coef",
+      "bc_coef",
+      "iqn_kappa",
+      "adam_eps",
+      "td3_alpha",
+      "td3_policy_noise",
+      "td3_noise_clip",
+    ):
       non_negative(field)
     if self.lstm_size is not None:
       positive_int("lstm_size")
@@ -255,7 +295,9 @@ class AgentConfig:
           f"AgentConfig {self.name}: extra_terms must be (key, coefficient) pairs "
           f"with a registered key ({', '.join(terms_lib.TERMS)}), found {entry!r}"
         )
-    for field in ("learning_rate", "ranking_beta", "alpha_lr_factor", "huber_delta"):
+    if not (isinstance(self.target_tau, (int, float)) and 0.0 < self.target_tau <= 1.0):
+      raise ConfigError(f"AgentConfig {self.name}: target_tau must lie in (0, 1], found {self.target_tau!r}")
+    for field in ("learning_rate", "ranking_beta", "alpha_lr_factor", "huber_delta", "crr_beta", "crr_max_weight"):
       non_negative(field)
       if getattr(self, field) == 0:
         raise ConfigError(f"AgentConfig {self.name}: {field} must be > 0, found 0")
@@ -296,10 +338,37 @@ class AgentConfig:
       )
     if self.backup == "none" and head_cls.has_values:
       raise ConfigError(f"AgentConfig {self.name}: backup='none' (no TD term) is only for head='bc'")
+    if self.backup not in head_cls.backups:
+      raise ConfigError(
+        f"AgentConfig {self.name}: head {self.head!r} takes the backups {head_cls.backups}, found {self.backup!r}"
+      )
+    if head_cls.actor_critic:
+      if self.network != "mlp":
+        raise ConfigError(
+          f"AgentConfig {self.name}: head {self.head!r} (an actor and a critic on float actions) "
+          f"takes network='mlp', found {self.network!r}"
+        )
+      if terms_lib.from_config(self):
+        raise ConfigError(
+          f"AgentConfig {self.name}: head {self.head!r} composes no loss terms (ranking, CQL, BC, "
+          f"extra_terms): set their coefficients to 0"
+        )
 
 
 # Fields added after records were first written: a record without one gets this value.
-_LATER_FIELDS: dict[str, Any] = {"action_bins": 3}
+LATER_FIELDS: dict[str, Any] = {
+  "action_bins": 3,
+  "target_tau": 1.0,
+  "policy_update_period": 1,
+  "td3_alpha": 2.5,
+  "td3_policy_noise": 0.2,
+  "td3_noise_clip": 0.5,
+  "crr_weight": "exp",
+  "crr_beta": 1.0,
+  "crr_max_weight": 20.0,
+  "crr_samples": 4,
+}
+_LATER_FIELDS = LATER_FIELDS
 
 
 def for_float_actions(config: AgentConfig) -> AgentConfig:
@@ -343,7 +412,36 @@ _BASELINES: dict[str, dict[str, Any]] = {
   "IQN": dict(backup="max", head="iqn"),
 }
 
+# Actor-critic baselines, for float actions only (rbve.agents.heads.actor_critic).
+_CONTINUOUS_BASELINES: dict[str, dict[str, Any]] = {
+  # Fujimoto & Gu (2021): lr 3e-4 (actor and critics), batch 256, 256-256 MLPs, tau 0.005, the actor
+  # and the targets every 2nd update (docs/decisions/0112).
+  "TD3BC": dict(
+    backup="policy",
+    head="td3bc",
+    learning_rate=3e-4,
+    batch_size=256,
+    hidden_sizes=(256, 256),
+    target_update_period=2,
+    target_tau=0.005,
+    policy_update_period=2,
+  ),
+  # Wang et al. (2020), Acme's CRR: lr 1e-4, batch 256, 256-256 MLPs, targets copied every 100
+  # updates, m = 4, 'exp' weights with beta 1 bounded by 20 (docs/decisions/0113).
+  "CRR": dict(
+    backup="policy",
+    head="crr",
+    learning_rate=1e-4,
+    batch_size=256,
+    hidden_sizes=(256, 256),
+    target_update_period=100,
+  ),
+}
+
+# The agents for discrete actions (float actions: through the decoupled head, for_float_actions).
 AGENTS: tuple[str, ...] = ("B", "BR", "BRr", "Q", "QR", "QRr") + tuple(_BASELINES)
+# The agents for float actions only.
+CONTINUOUS_AGENTS: tuple[str, ...] = tuple(_CONTINUOUS_BASELINES)
 
 
 def _family_fields(name: str) -> dict[str, Any]:
@@ -357,18 +455,21 @@ def _family_fields(name: str) -> dict[str, Any]:
 def agent_config(name: str, **overrides: Any) -> AgentConfig:
   """The config of agent `name` (case-sensitive paper acronym) with `overrides` applied.
 
-  Any ^[BQ]R?r?$ combination parses (B, Br, BR, BRr, Q, Qr, QR, QRr); the baselines are in AGENTS.
+  Any ^[BQ]R?r?$ combination parses (B, Br, BR, BRr, Q, Qr, QR, QRr); the baselines are in AGENTS,
+  the float-action actor-critics (TD3BC, CRR) in CONTINUOUS_AGENTS.
   Raises ConfigError for an unknown name or field.
   """
   if not isinstance(name, str):
-    raise ConfigError(f"agent name must be a string, found {name!r}; valid: {', '.join(AGENTS)}")
+    raise ConfigError(f"agent name must be a string, found {name!r}; valid: {', '.join(AGENTS + CONTINUOUS_AGENTS)}")
   if FAMILY_PATTERN.match(name):
     fields = _family_fields(name)
   elif name in _BASELINES:
     fields = dict(_BASELINES[name])
+  elif name in _CONTINUOUS_BASELINES:
+    fields = dict(_CONTINUOUS_BASELINES[name])
   else:
     raise ConfigError(
-      f"unknown agent {name!r}: valid names are {', '.join(AGENTS)} (and any "
+      f"unknown agent {name!r}: valid names are {', '.join(AGENTS + CONTINUOUS_AGENTS)} (and any "
       f"^[BQ]R?r?$ combination, e.g. Br, Qr); names are case-sensitive"
     )
   base = AgentConfig(name=name, **fields)

@@ -14,7 +14,15 @@ One update (algorithm 1 of appendix E, which reduces to plain SGD for non-repara
     L_alpha = mean td_loss(td(alpha)) (eq. 6)
               + alpha_reg_coef mean relu(alpha Qhat(s, a) - G^B)^2 (eq. 7)
     eta2 = eta1 * alpha_lr_factor * sqrt(B1 / B2)            (alpha_factor_mode='step_size')
-  step += 1; every target_update_period steps: theta' <- theta, rho' <- rho.
+  step += 1; every target_update_period steps: theta' <- theta, rho' <- rho (target_tau = 1), or
+    the Polyak average theta' <- tau theta + (1 - tau) theta' (target_tau = tau < 1), rho' alike.
+
+Parameter groups (actor-critic losses, `loss.param_groups`: rbve.agents.loss_fns.ParamGroup): the
+params are a dict {group: params}; each group has its own Adam and is stepped in order on the
+gradient of loss(..., group=name) in its own parameters, at the parameters as updated so far, on
+the updates whose number is a multiple of the group's period (TD3's delayed actor: the critic every
+update, the actor every 2nd; on the other updates the group's params and Adam state stay as they
+are). The targets then follow the rule above (TD3+BC: tau = 0.005 every 2nd update).
 
 Both gradients are taken at the same (theta, rho), as algorithm 1 computes one loss and then takes
 the two steps. K = updates_per_call such updates run in one jit-compiled call (lax.scan, sampling
@@ -141,6 +149,12 @@ class Learner:
         f"positive one)"
       )
     self._traced_coefs = tuple(n for n in self._traced if n != "learning_rate")
+    self._groups = tuple(getattr(loss, "param_groups", ()) or ())
+    if self._groups and self._traced:
+      raise ConfigError(
+        f"agent {config.name}: traced hyperparameters are not available for a loss with parameter "
+        f"groups ({', '.join(g.name for g in self._groups)}); train each setting as its own run"
+      )
     b1, b2 = config.batch_size, config.alpha_batch_size
     self._alpha_grad_scale = 1.0
     self._alpha_lr_scale = config.alpha_lr_factor
@@ -157,6 +171,7 @@ class Learner:
     else:
       self._optimizer = self._make_optimizer(config.learning_rate)
       self._alpha_optimizer = optax.adam(self._alpha_lr(config.learning_rate), eps=config.adam_eps)
+    self._group_optimizers = {g.name: self._make_optimizer(g.learning_rate) for g in self._groups}
 
     self._update_jit = jax.jit(self._update_many)
     self._update_batches_jit = jax.jit(self._update_batches_many)
@@ -235,6 +250,11 @@ class Learner:
     return {n: state.opt_state.hyperparams[n] for n in self._traced}
 
   @property
+  def param_groups(self) -> tuple:
+    """The loss's parameter groups (() for one optimiser over all params)."""
+    return self._groups
+
+  @property
   def updates_per_call(self) -> int:
     return self._k
 
@@ -253,10 +273,14 @@ class Learner:
     k_params, k_rng = jax.random.split(key)
     params = self._networks.init(k_params)
     log_alpha = jnp.zeros((), jnp.float32)
+    if self._groups:
+      opt_state = {g.name: self._group_optimizers[g.name].init(params[g.name]) for g in self._groups}
+    else:
+      opt_state = self._optimizer.init(params)
     return LearnerState(
       params=params,
       target_params=params,
-      opt_state=self._optimizer.init(params),
+      opt_state=opt_state,
       log_alpha=log_alpha,
       target_log_alpha=log_alpha,
       alpha_opt_state=self._alpha_optimizer.init(log_alpha),
@@ -286,9 +310,57 @@ class Learner:
 
   # -- one update and K of them -------------------------------------------------------------------
 
+  def _targets(self, step, params, target_params, log_alpha, target_log_alpha):
+    """(theta', rho') after update `step`: on every target_update_period-th update the copy
+    (target_tau = 1) or tau theta + (1 - tau) theta'; unchanged otherwise."""
+    cfg = self._config
+    refresh = (step % cfg.target_update_period) == 0
+    tau = float(cfg.target_tau)
+    if tau == 1.0:
+      mix = lambda new, old: new  # noqa: E731
+    else:
+      mix = lambda new, old: tau * new + (1.0 - tau) * old  # noqa: E731
+    target_params = jax.tree.map(lambda new, old: jnp.where(refresh, mix(new, old), old), params, target_params)
+    target_log_alpha = jnp.where(refresh, mix(log_alpha, target_log_alpha), target_log_alpha)
+    return target_params, target_log_alpha
+
+  def _grouped_step(self, state: LearnerState, batch: Any, key: jax.Array):
+    """One update of a loss with parameter groups (the module docstring) -> (state, metrics)."""
+    step = state.step + 1
+    params, opt_states = dict(state.params), dict(state.opt_state)
+    target = LossParams(state.target_params, state.target_log_alpha)
+    metrics, total = {}, jnp.zeros((), jnp.float32)
+    for group in self._groups:
+      name = group.name
+
+      def group_loss(p, params=params, name=name):
+        online = LossParams({**params, name: p}, state.log_alpha)
+        return self._loss_fn(self._networks, online, target, batch, key, group=name)
+
+      (value, group_metrics), grads = jax.value_and_grad(group_loss, has_aux=True)(params[name])
+      updates, opt_state = self._group_optimizers[name].update(grads, opt_states[name], params[name])
+      new_params = optax.apply_updates(params[name], updates)
+      if group.period > 1:
+        active = (step % group.period) == 0
+        keep = lambda new, old: jnp.where(active, new, old)  # noqa: E731
+        new_params = jax.tree.map(keep, new_params, params[name])
+        opt_state = jax.tree.map(keep, opt_state, opt_states[name])
+      params[name], opt_states[name] = new_params, opt_state
+      metrics.update(group_metrics)
+      total = total + value
+    metrics["loss"] = total
+    target_params, target_log_alpha = self._targets(
+      step, params, state.target_params, state.log_alpha, state.target_log_alpha
+    )
+    new_state = LearnerState(
+      params, target_params, opt_states, state.log_alpha, target_log_alpha, state.alpha_opt_state, step, state.rng
+    )
+    return new_state, metrics
+
   def _step(self, state: LearnerState, batch: Any, key: jax.Array):
     """One update of algorithm 1 on `batch` (sample_batch_size rows) -> (state, metrics)."""
-    cfg = self._config
+    if self._groups:
+      return self._grouped_step(state, batch, key)
     grad_fn = jax.grad(self._loss, argnums=(0, 1), has_aux=True)
     weights = {n: state.opt_state.hyperparams[n] for n in self._traced_coefs} if self._traced_coefs else None
     (g_params, g_rho), metrics = grad_fn(
@@ -303,9 +375,9 @@ class Learner:
       )
       log_alpha = optax.apply_updates(state.log_alpha, a_updates)
     step = state.step + 1
-    refresh = (step % cfg.target_update_period) == 0
-    target_params = jax.tree.map(lambda new, old: jnp.where(refresh, new, old), params, state.target_params)
-    target_log_alpha = jnp.where(refresh, log_alpha, state.target_log_alpha)
+    target_params, target_log_alpha = self._targets(
+      step, params, state.target_params, log_alpha, state.target_log_alpha
+    )
     new_state = LearnerState(
       params, target_params, opt_state, log_alpha, target_log_alpha, alpha_opt_state, step, state.rng
     )

@@ -18,6 +18,12 @@ algorithm 1's two gradients (theta on the first B1 rows, rho = log alpha on all 
 SequenceLoss (rbve.datasets.sequences.Sequences [B, T, ...]): unrolls the recurrent network over the
 batch (online and, where the backup bootstraps, target params) and calls
 rbve.agents.sequence_losses.sequence_loss.
+
+Actor-critic losses (Td3BcLoss, CrrLoss; float actions, rbve.agents.actor_critic_losses) name
+parameter groups (`param_groups`: the critic, then the actor every policy_update_period updates):
+the Learner steps each group in order with its own optimiser on the gradient of
+`loss(..., group=name)` in that group's parameters, at the parameters as updated so far (the actor's
+gradient sees the critic after this update's step, as TD3 and CRR do); group=None gives the sum.
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rbve.agents import actor_critic_losses as ac_losses
 from rbve.agents import backups as backups_lib
 from rbve.agents import losses, sequence_losses
 from rbve.agents import terms as terms_lib
@@ -71,20 +78,7 @@ class TransitionLoss:
       )
 
   def check_batches(self, batches, seeds: bool, rows: int) -> None:
-    shape = np.shape(batches.action)
-    extra = int(self.head.action_dims)  # float action vectors: one more trailing dimension
-    rank = (3 if seeds else 2) + extra
-    if len(shape) != rank or shape[rank - 1 - extra] != rows:
-      lead = "[S, K, B]" if seeds else "[K, B]"
-      raise ConfigError(
-        f"agent {self.config.name}: batches.action must have shape {lead} with "
-        f"B = sample_batch_size = {rows}, found {tuple(shape)}"
-        + (
-          " (reparametrised agents need alpha_batch_multiplier x batch_size rows; theta uses the first batch_size)"
-          if self.config.reparametrized
-          else ""
-        )
-      )
+    _check_transition_batches(self.config, self.head, batches, seeds, rows)
 
   @property
   def coefficients(self) -> tuple[str, ...]:
@@ -183,6 +177,24 @@ class TransitionLoss:
     return total, metrics
 
 
+def _check_transition_batches(config, head, batches, seeds: bool, rows: int) -> None:
+  """ConfigError unless batches.action is [K, rows] ([S, K, rows] with seeds), [..., D] for float actions."""
+  shape = np.shape(batches.action)
+  extra = int(head.action_dims)  # float action vectors: one more trailing dimension
+  rank = (3 if seeds else 2) + extra
+  if len(shape) != rank or shape[rank - 1 - extra] != rows:
+    lead = "[S, K, B]" if seeds else "[K, B]"
+    raise ConfigError(
+      f"agent {config.name}: batches.action must have shape {lead} with "
+      f"B = sample_batch_size = {rows}, found {tuple(shape)}"
+      + (
+        " (reparametrised agents need alpha_batch_multiplier x batch_size rows; theta uses the first batch_size)"
+        if config.reparametrized
+        else ""
+      )
+    )
+
+
 class SequenceLoss:
   """The loss of a recurrent agent on Sequences [B, T] (see the module docstring).
 
@@ -233,3 +245,187 @@ class SequenceLoss:
     loss, metrics = sequence_losses.sequence_loss(q_online, q_target, batch, self.loss_config)
     metrics["alpha"] = jnp.exp(jax.lax.stop_gradient(online.log_alpha))
     return loss, metrics
+
+
+# ------------------------------------------------------------------------------------------------
+# Actor-critic losses (float actions).
+
+
+class ParamGroup(NamedTuple):
+  """A part of the parameters (a key of the params dict) with its own optimiser: Adam at
+  `learning_rate`, stepped on the updates whose number (counted from 1) is a multiple of `period`."""
+
+  name: str
+  learning_rate: float
+  period: int = 1
+
+
+class ActorCriticLoss:
+  """The shared part of the actor-critic losses: parameter groups 'critic' (every update) and
+  'actor' (every policy_update_period updates); `critic_loss` and `actor_loss` are the subclass's.
+
+  loss(networks, online, target, batch, key, group=None) -> (loss, metrics): group 'critic' or
+  'actor' gives that group's loss, None their sum. Rows: the first batch_size of the batch.
+  """
+
+  trains_alpha = False
+  coefficients = ()
+  term_names = ("loss", "critic_loss", "actor_loss")
+
+  def __init__(self, config, head):
+    self.config = config
+    self.head = head
+    self.backup = backups_lib.get(config.backup)
+
+  @property
+  def param_groups(self) -> tuple[ParamGroup, ...]:
+    lr = self.config.learning_rate
+    return (ParamGroup("critic", lr), ParamGroup("actor", lr, int(self.config.policy_update_period)))
+
+  def check_networks(self, networks) -> None:
+    if type(getattr(networks, "head", None)) is not type(self.head):
+      raise ConfigError(
+        f"agent {self.config.name} needs a {self.head.name!r} head, the networks "
+        f"have {getattr(getattr(networks, 'head', None), 'name', None)!r}; build them with "
+        f"AgentBuilder(config).make_networks"
+      )
+
+  def check_batches(self, batches, seeds: bool, rows: int) -> None:
+    _check_transition_batches(self.config, self.head, batches, seeds, rows)
+
+  def critic_loss(self, networks, params, target_params, batch, key):
+    raise NotImplementedError
+
+  def actor_loss(self, networks, params, target_params, batch, key):
+    raise NotImplementedError
+
+  def __call__(self, networks, online: LossParams, target: LossParams, batch, key, group: Optional[str] = None):
+    if group not in (None, "critic", "actor"):
+      raise ConfigError(f"agent {self.config.name}: no parameter group {group!r} (groups: critic, actor)")
+    b1 = self.config.batch_size
+    batch = jax.tree.map(lambda x: x[:b1], batch)
+    k_critic, k_actor = jax.random.split(key)
+    total, metrics = jnp.zeros((), jnp.float32), {}
+    if group in (None, "critic"):
+      value, m = self.critic_loss(networks, online.params, target.params, batch, k_critic)
+      metrics.update(m, critic_loss=value)
+      total = total + value
+    if group in (None, "actor"):
+      value, m = self.actor_loss(networks, online.params, target.params, batch, k_actor)
+      metrics.update(m, actor_loss=value)
+      total = total + value
+    if group is None:
+      metrics["loss"] = total
+    return total, metrics
+
+
+def _float_fields(batch):
+  """(observation, action [B, D], reward, discount, next observation) of a float-action batch."""
+  f32 = jnp.float32
+  return (
+    batch.observation,
+    batch.action.astype(f32),
+    batch.reward.astype(f32),
+    batch.discount.astype(f32),
+    batch.next_observation,
+  )
+
+
+def _repeat_rows(x, m: int):
+  """[B, ...] -> [B * m, ...]: each row m times in a row (matching a [B, m, ...] reshape)."""
+  return jnp.repeat(x, m, axis=0)
+
+
+class Td3BcLoss(ActorCriticLoss):
+  """TD3+BC (Fujimoto & Gu, 2021) on twin critics Q_1, Q_2 and a deterministic actor mu:
+
+  critic  sum_k mean_B td_loss(td_k),  td_k = sg(r + d min_j Q'_j(s', a')) - Q_k(s, a),
+          a' = clip(mu'(s') + clip(sigma h n, -c h, c h), lo, hi)     (target policy smoothing)
+  actor   -lambda mean_B Q_1(s, mu(s)) + mean_{B,D} (mu(s) - a)^2,  lambda = alpha / sg(mean_B |Q_1|)
+  """
+
+  def critic_loss(self, networks, params, target_params, batch, key):
+    cfg = self.config
+    obs, a, r, d, next_obs = _float_fields(batch)
+    mu_t = networks.act(target_params, next_obs).mean
+    noise = jax.random.normal(key, mu_t.shape, jnp.float32)
+    a_t = ac_losses.smoothed_target_actions(
+      mu_t, noise, networks.action_minimum, networks.action_maximum, cfg.td3_policy_noise, cfg.td3_noise_clip
+    )
+    q_t = networks.q(target_params, next_obs, a_t)  # [B, 2]
+    q = networks.q(params, obs, a)  # [B, 2]
+    td = ac_losses.clipped_double_q_td_error(q, r, d, q_t)
+    loss = sum(jnp.mean(losses.td_loss(td[:, k], cfg.td_loss, cfg.huber_delta)) for k in range(td.shape[-1]))
+    q1 = jax.lax.stop_gradient(q[:, 0])
+    return loss, {"q_mean": jnp.mean(q1), "q_max": jnp.max(q1)}
+
+  def actor_loss(self, networks, params, target_params, batch, key):
+    del target_params, key
+    obs, a, _, _, _ = _float_fields(batch)
+    pi = networks.act(params, obs).mean
+    q_pi = networks.q(params, obs, pi)[:, 0]
+    loss, lmbda = ac_losses.td3_bc_actor_loss(q_pi, pi, a, self.config.td3_alpha)
+    return loss, {"bc_mse": jnp.mean(jnp.square(jax.lax.stop_gradient(pi) - a)), "lambda": lmbda}
+
+
+class CrrLoss(ActorCriticLoss):
+  """CRR (Wang et al., 2020) on a critic Q and a Gaussian policy pi = N(mean(s), std(s)^2):
+
+  critic  mean_w td_loss(td),  td = sg(r + d mean_j Q'(s', a'_j)) - Q(s, a),  a'_j ~ pi'(.|s')
+          clipped to the bounds, j = 1..m (backup 'policy'), or a'_1 = the dataset's next action
+          (backup 'sarsa', rows without a valid next action left out)
+  actor   mean_B -f(A(s, a)) log pi(a|s),  A(s, a) = Q(s, a) - mean_j Q(s, a_j),  a_j ~ pi(.|s)
+          clipped, f = min(exp(A / beta), max_weight) ('exp') or 1[A > 0] ('binary')
+  """
+
+  def _samples(self, networks, out, key, m: int):
+    """a_j = clip(mean + std n_j, lo, hi), [B * m, D] (row b's m samples in a row), no gradient."""
+    sg = jax.lax.stop_gradient
+    mean, std = sg(out.mean), sg(out.std)
+    b, d = mean.shape
+    noise = jax.random.normal(key, (b, m, d), jnp.float32)
+    a = jnp.clip(
+      mean[:, None] + std[:, None] * noise,
+      jnp.asarray(networks.action_minimum, jnp.float32),
+      jnp.asarray(networks.action_maximum, jnp.float32),
+    )
+    return a.reshape(b * m, d)
+
+  def _q_samples(self, networks, params, obs, a_samples, m: int):
+    """Q(s, a_j) [B, m] for the samples of _samples."""
+    rep = jax.tree.map(lambda x: _repeat_rows(x, m), obs)
+    return networks.q(params, rep, a_samples)[:, 0].reshape(-1, m)
+
+  def critic_loss(self, networks, params, target_params, batch, key):
+    cfg = self.config
+    obs, a, r, d, next_obs = _float_fields(batch)
+    if self.backup.on_dataset:
+      q_t = networks.q(target_params, next_obs, batch.next_action.astype(jnp.float32))  # [B, 1]
+    else:
+      m = int(cfg.crr_samples)
+      a_t = self._samples(networks, networks.act(target_params, next_obs), key, m)
+      q_t = self._q_samples(networks, target_params, next_obs, a_t, m)
+    q = networks.q(params, obs, a)[:, 0]
+    td = ac_losses.expected_td_error(q, r, d, q_t)
+    loss = weighted_mean(losses.td_loss(td, cfg.td_loss, cfg.huber_delta), self.backup.has_target(batch))
+    q_sg = jax.lax.stop_gradient(q)
+    return loss, {"q_mean": jnp.mean(q_sg), "q_max": jnp.max(q_sg)}
+
+  def actor_loss(self, networks, params, target_params, batch, key):
+    del target_params
+    cfg = self.config
+    obs, a, _, _, _ = _float_fields(batch)
+    m = int(cfg.crr_samples)
+    out = networks.act(params, obs)
+    q = networks.q(params, obs, a)[:, 0]
+    q_samples = self._q_samples(networks, params, obs, self._samples(networks, out, key, m), m)
+    advantage = ac_losses.crr_advantage(q, q_samples)
+    weights = ac_losses.crr_weights(advantage, cfg.crr_weight, cfg.crr_beta, cfg.crr_max_weight)
+    log_prob = ac_losses.gaussian_log_prob(a, out.mean, out.std)
+    loss = jnp.mean(ac_losses.crr_policy_loss(log_prob, weights))
+    sg = jax.lax.stop_gradient
+    return loss, {
+      "advantage_mean": jnp.mean(sg(advantage)),
+      "weight_mean": jnp.mean(weights),
+      "log_prob_mean": jnp.mean(sg(log_prob)),
+    }

@@ -235,3 +235,56 @@ class AgentNetworks:
     if head_weights is None:
       return self.transformed.apply(params, observation, taus)
     return self.transformed.apply(params, observation, taus, head_weights)
+
+
+# ------------------------------------------------------------------------------------------------
+# Actor-critic networks (float actions; rbve.agents.heads.actor_critic).
+
+
+class ActorOutput(NamedTuple):
+  """What an actor network returns: the action (deterministic actor) or the Gaussian's mean, inside
+  the action bounds [B, D], and the Gaussian's std [B, D] (None for a deterministic actor)."""
+
+  mean: jax.Array
+  std: Optional[jax.Array] = None
+
+
+@dataclasses.dataclass(frozen=True)
+class ActorCriticNetworks:
+  """An actor and a critic, with their head object and input spec; params {'actor': ..., 'critic': ...}.
+
+  init(key) -> params;  act(params, observation [B, *obs]) -> ActorOutput;
+  q(params, observation [B, *obs], action [B, D]) -> Q_k(s, a) [B, num_critics].
+  action_minimum / action_maximum: the bounds of each action dimension (D floats each).
+  """
+
+  actor: hk.Transformed
+  critic: hk.Transformed
+  head: Any
+  num_actions: int
+  observation_shape: tuple[int, ...]
+  observation_dtype: Any
+  action_minimum: tuple[float, ...]
+  action_maximum: tuple[float, ...]
+  num_critics: int = 1
+  num_heads: int = 1
+  action_grid: Any = None
+
+  @property
+  def action_size(self) -> int:
+    return len(self.action_minimum)
+
+  def dummy_observation(self, batch_size: int = 1) -> jax.Array:
+    return jnp.zeros((batch_size,) + tuple(self.observation_shape), self.observation_dtype)
+
+  def init(self, key: jax.Array) -> hk.Params:
+    k_actor, k_critic = jax.random.split(key)
+    obs = self.dummy_observation(1)
+    action = jnp.zeros((1, self.action_size), jnp.float32)
+    return {"actor": self.actor.init(k_actor, obs), "critic": self.critic.init(k_critic, obs, action)}
+
+  def act(self, params: hk.Params, observation: jax.Array) -> ActorOutput:
+    return self.actor.apply(params["actor"], observation)
+
+  def q(self, params: hk.Params, observation: jax.Array, action: jax.Array) -> jax.Array:
+    return self.critic.apply(params["critic"], observation, action)

@@ -34,7 +34,7 @@ import rbve
 from rbve import environments, errors
 from rbve import io as rbve_io
 from rbve.agents import builders
-from rbve.agents.config import AgentConfig
+from rbve.agents.config import LATER_FIELDS, AgentConfig
 from rbve.experiments import checkpointing
 
 RUN_RECORD = "run.json"
@@ -191,8 +191,9 @@ def record_differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> 
   for flat in (a, b):  # a record written before eval_backend evaluated in Python
     if "evaluation.task" in flat:
       flat.setdefault("evaluation.backend", "python")
-    if "agent.name" in flat:  # a record written before action_bins (AgentConfig._LATER_FIELDS)
-      flat.setdefault("agent.action_bins", 3)
+    if "agent.name" in flat:  # a record written before a later AgentConfig field: its default
+      for field, default in LATER_FIELDS.items():
+        flat.setdefault(f"agent.{field}", default)
   return [
     f"{k}: recorded {a.get(k)!r}, now {b.get(k)!r}"
     for k in sorted(set(a) | set(b))

@@ -9,6 +9,8 @@ action values (the loss and the policy both call it). The registry has one line 
   'bc'    BehaviourCloningHead   logits only
   'decoupled'     DecoupledQ     float actions: Q(s, a) = mean_d Q_d(s, a_d), K bins per dimension
   'decoupled_bc'  DecoupledBC    float actions: per-dimension BC logits
+  'td3bc'         Td3BcHead      float actions: twin critics + deterministic actor (TD3+BC)
+  'crr'           CrrHead        float actions: critic + Gaussian policy (CRR)
   recurrent cores (config.network in CORES): RecurrentCore (rbve.agents.heads.recurrent)
 
 `from_config(config)` picks the head of an AgentConfig; `register(name, cls)` adds one (see
@@ -18,6 +20,7 @@ docs/extending.md).
 from __future__ import annotations
 
 from rbve.agents import modules
+from rbve.agents.heads.actor_critic import ActorCriticHead, CrrHead, Td3BcHead
 from rbve.agents.heads.base import Head, HeadInputs
 from rbve.agents.heads.bc import BehaviourCloningHead
 from rbve.agents.heads.bcq import Bcq
@@ -37,6 +40,8 @@ HEADS: dict[str, type[Head]] = {
   "bc": BehaviourCloningHead,
   "decoupled": DecoupledQ,
   "decoupled_bc": DecoupledBC,
+  "td3bc": Td3BcHead,
+  "crr": CrrHead,
 }
 
 # The head a float-action (continuous) dataset uses in place of a discrete one (rbve.agents.config
@@ -80,6 +85,9 @@ def from_config(config) -> Head:
 modules._head_resolver = make
 
 __all__ = [
+  "ActorCriticHead",
+  "CrrHead",
+  "Td3BcHead",
   "CORES",
   "FLOAT_ACTION_HEADS",
   "HEADS",

@@ -45,6 +45,8 @@ class Head:
   config_selectable = True  # AgentConfig.head may name it
   reparametrizable = False  # AgentConfig.reparametrized=True may use it
   action_dims = 0  # trailing dimensions of a dataset action (1: float action vectors [D])
+  backups: tuple[str, ...] = ("sarsa", "max", "double_q", "mc", "none")  # AgentConfig.backup values it takes
+  actor_critic = False  # True: an actor and a critic (rbve.agents.heads.actor_critic), mlp torso, no terms
 
   @classmethod
   def from_config(cls, config) -> "Head":
