@@ -254,8 +254,17 @@ class PaddedStore(NamedTuple):
     return self.base.gather(index)
 
 
-def stack_stores(stores: Sequence[Any]) -> PaddedStore:
-  """Pads every DeviceStore to the largest transition and frame counts and stacks them."""
+def bucket_size(n: int) -> int:
+  """n rounded up to a power of two: the grids of one task (datasets of different sizes) share one
+  compiled program, for at most twice the memory of the largest dataset (padding costs no compute)."""
+  n = max(int(n), 1)
+  return 1 << (n - 1).bit_length()
+
+
+def stack_stores(stores: Sequence[Any], *, bucket: bool = True) -> PaddedStore:
+  """Pads every DeviceStore to the largest transition and frame counts (with `bucket`, rounded up by
+  bucket_size) and stacks them. Padding never changes what a run samples: run s draws its indices from
+  its own first count[s] transitions."""
   first = stores[0]
   for s in stores[1:]:
     if s.observation_spec != first.observation_spec:
@@ -267,6 +276,7 @@ def stack_stores(stores: Sequence[Any]) -> PaddedStore:
   for name in fields:
     leaves = [getattr(s, name) for s in stores]
     n = max(int(x.shape[0]) for x in leaves)
+    n = bucket_size(n) if bucket else n
     pads = [[(0, n - x.shape[0])] + [(0, 0)] * (x.ndim - 1) for x in leaves]
     padded.append(jnp.stack([jnp.pad(jnp.asarray(x), p) for x, p in zip(leaves, pads)]))
   base = type(first)(*padded)

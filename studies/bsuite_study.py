@@ -218,11 +218,13 @@ def run_group(
 
 
 def group_by_grid(specs: Sequence[RunSpec]) -> list[list[RunSpec]]:
-  """Runs equal up to seed, learning rate and coefficient (one method, task and epsilon: one network
-  and data shape), each group in input order: the units of --fuse."""
+  """Runs equal up to seed, learning rate, coefficient and epsilon (one method on one task: one network,
+  and datasets padded to one shape), each group in input order: the units of --fuse."""
   groups: dict[RunSpec, list[RunSpec]] = {}
   for s in specs:
-    key = dataclasses.replace(s, seed=0, learning_rate=0.0, coefficient=None if s.coefficient is None else 0.0)
+    key = dataclasses.replace(
+      s, seed=0, epsilon=0.0, learning_rate=0.0, coefficient=None if s.coefficient is None else 0.0
+    )
     groups.setdefault(key, []).append(s)
   return list(groups.values())
 
@@ -435,7 +437,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument(
     "--fuse",
     action="store_true",
-    help="train each grid (runs of one method, task and epsilon: seeds x "
+    help="train each grid (the runs of one method on one task: seeds x epsilons x "
     "learning rates x coefficients) as one vmapped program, checkpointed "
     "(rbve.launch.grid; docs/decisions/0110)",
   )

@@ -10,13 +10,15 @@ import pytest
 from rbve.agents import builders
 from rbve.agents.config import agent_config
 from rbve.agents.learning import Learner
-from rbve.datasets import write_rlds
+from rbve.datasets import device_store, write_rlds
+from rbve.datasets.rlds_reader import Episodes
 from rbve.datasets.rlds_writer import episode_from_steps
+from rbve.datasets.store import TransitionStore
 from rbve.environments import bsuite_envs
 from rbve.errors import ConfigError
 from rbve.experiments.config import ExperimentConfig
 from rbve.experiments.run import run_experiment
-from rbve.launch import grid
+from rbve.launch import grid, local
 from rbve.types import Transitions
 
 # Grid against one by one: the batched (vmapped) matrix products round differently from single
@@ -204,3 +206,25 @@ def test_a_fused_grid_gives_the_jax_grids_rows(datasets, tmp_path):
   assert grid.run_grid(fused, workdir=gdir, stop_after=200).paused
   resumed = grid.run_grid(fused, workdir=gdir).runs
   assert [r.evaluations for r in resumed] == [r.evaluations for r in fused_runs]
+
+
+def test_bucketed_padding_shares_a_program_across_dataset_sizes_and_samples_the_same():
+  assert [local.bucket_size(n) for n in (0, 1, 2, 3, 1024, 1025, 2047)] == [1, 1, 2, 4, 1024, 2048, 2048]
+  assert all(n <= local.bucket_size(n) < 2 * n for n in range(1, 5000))
+  rng = np.random.default_rng(0)
+
+  def store(n):  # one episode of n transitions with random observations, rewards and actions
+    obs = list(rng.normal(size=(n + 1, 4)).astype(np.float32))
+    steps = episode_from_steps(obs, rng.integers(3, size=n).tolist(), rng.normal(size=n).tolist(), [1.0] * n)
+    return device_store(TransitionStore.from_episodes(Episodes.concatenate("random", [steps]), num_actions=3))
+
+  a, b, c = store(1100), store(1500), store(2000)
+  one, two = local.stack_stores([a, b]), local.stack_stores([b, c])
+  assert jax.tree.map(np.shape, one.base) == jax.tree.map(np.shape, two.base)  # one compiled program for both
+  exact = local.stack_stores([a, b], bucket=False)
+  key = jax.random.PRNGKey(3)
+  for padded in (one, exact):  # each run samples its own first count transitions, padded or not
+    np.testing.assert_array_equal(np.asarray(padded.count), [1100, 1500])
+  sample = lambda s: jax.vmap(lambda base, n: local.PaddedStore(base, n).sample(key, 64))(s.base, s.count)
+  for x, y in zip(jax.tree.leaves(sample(one)), jax.tree.leaves(sample(exact))):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
