@@ -9,8 +9,9 @@
    action bins, its checkpoints played with epsilon noise, 10% kept; one training run per (task,
    seed) writes every epsilon); `tiny` plays the uniform random policy with epsilon noise, so a test
    needs no behaviour training;
-2. runs: every method x setting x dataset x seed through run_experiment (loader 'rlu_control', the
-   decoupled discretised head), evaluated in the noise-free task with the preset's episode length; a
+2. runs: every method x setting x dataset x seed through run_experiment (loader 'rlu_control': the
+   paper's agents through the decoupled discretised head, CRR and TD3BC as actor-critics at their
+   papers' learning rates), evaluated in the noise-free task with the preset's episode length; a
    run's score is the mean evaluation return over the final `score_window` share of training;
 3. outputs under DIR: runs.csv, table.md (method x (task, epsilon), mean ± standard error over seeds
    of the best setting), figures/control_score_vs_epsilon_<task>.png, sweep.json, and
@@ -21,7 +22,7 @@
 Presets: `tiny` (tests: 1 task, 2 agents, 1 noise level, 1 seed, 200 updates, 100-step episodes),
 `reduced` (2 tasks x 8 agents x 3 noise levels x 2 seeds, 1000-step episodes; about 33 minutes on
 2 CPU cores, estimated from measured per-run and per-dataset times in docs/control.md), `paper` (2 tasks x
-10 agents x 3 noise levels x 5 seeds, 500k updates).
+12 agents x 3 noise levels x 5 seeds, 500k updates).
 """
 
 from __future__ import annotations
@@ -51,7 +52,10 @@ from rbve.launch import local, ray_sweep
 from rbve.studies import figures, statistics, tables
 
 LAUNCHERS = ("local", "ray")
-METHODS: tuple[str, ...] = ("B", "BR", "BRr", "Q", "QR", "QRr", "DDQN", "CQL", "MC", "BC")
+METHODS: tuple[str, ...] = ("B", "BR", "BRr", "Q", "QR", "QRr", "DDQN", "CQL", "MC", "BC", "CRR", "TD3BC")
+# Methods trained at their own paper's learning rate instead of the preset's (the preset's batch size
+# applies to every method): TD3+BC 3e-4 (Fujimoto & Gu, 2021), CRR 1e-4 (docs/decisions/0113).
+OWN_LEARNING_RATES: dict[str, tuple[float, ...]] = {"TD3BC": (3e-4,), "CRR": (1e-4,)}
 TASKS: tuple[str, ...] = ("cartpole_swingup", "point_mass_easy")
 FIGURE_PREFIX = "control_score_vs_epsilon"
 
@@ -178,11 +182,18 @@ def make_runs(
       dataset_fraction=preset.behaviour.fraction,
     )
     for m in methods
-    for lr, c in sweeps.method_grid(m, grid)
+    for lr, c in sweeps.method_grid(m, _grid_of(m, grid))
     for t in tasks
     for e in epsilons
     for s in seeds
   ]
+
+
+def _grid_of(method: str, grid: sweeps.Preset) -> sweeps.Preset:
+  """The sweep grid of `method`: the preset's, with its own learning rates where it has them."""
+  if method in OWN_LEARNING_RATES:
+    return dataclasses.replace(grid, learning_rates=OWN_LEARNING_RATES[method])
+  return grid
 
 
 # ------------------------------------------------------------------------------------------------

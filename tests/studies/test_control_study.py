@@ -42,7 +42,7 @@ def test_list_counts(capsys):
   assert lines[-1] == "96 runs"  # 8 methods x 2 tasks x 3 epsilons x 2 seeds
   assert len(lines) == 97 and len(set(lines[:-1])) == 96
   assert cli.main(["experiment", "control", "--preset", "paper", "--list"]) == 0
-  assert capsys.readouterr().out.strip().splitlines()[-1] == "300 runs"  # 10 x 2 x 3 x 5
+  assert capsys.readouterr().out.strip().splitlines()[-1] == "360 runs"  # 12 x 2 x 3 x 5
 
 
 def test_run_ids_depend_on_the_data_source():
@@ -52,3 +52,13 @@ def test_run_ids_depend_on_the_data_source():
   assert not {s.run_id for s in tiny} & {s.run_id for s in longer}
   with pytest.raises(Exception, match="float-action"):
     control_study.make_runs(control_study.TINY, methods=["REM"])
+
+
+def test_the_actor_critics_run_at_their_papers_learning_rates():
+  runs = control_study.make_runs(control_study.TINY, methods=["B", "CRR", "TD3BC"])
+  assert {(s.method, s.learning_rate, s.coefficient) for s in runs} == {
+    ("B", 1e-4, None),
+    ("CRR", 1e-4, None),
+    ("TD3BC", 3e-4, None),
+  }
+  assert {s.batch_size for s in runs} == {control_study.TINY.batch_size}
