@@ -415,7 +415,7 @@ _BASELINES: dict[str, dict[str, Any]] = {
 # Actor-critic baselines, for float actions only (rbve.agents.heads.actor_critic).
 _CONTINUOUS_BASELINES: dict[str, dict[str, Any]] = {
   # Fujimoto & Gu (2021): lr 3e-4 (actor and critics), batch 256, 256-256 MLPs, tau 0.005, the actor
-  # and the targets every 2nd update (docs/decisions/0112).
+  # and the targets every 2nd update (docs/decisions/0113).
   "TD3BC": dict(
     backup="policy",
     head="td3bc",
@@ -427,7 +427,7 @@ _CONTINUOUS_BASELINES: dict[str, dict[str, Any]] = {
     policy_update_period=2,
   ),
   # Wang et al. (2020), Acme's CRR: lr 1e-4, batch 256, 256-256 MLPs, targets copied every 100
-  # updates, m = 4, 'exp' weights with beta 1 bounded by 20 (docs/decisions/0113).
+  # updates, m = 4, 'exp' weights with beta 1 bounded by 20 (docs/decisions/0114).
   "CRR": dict(
     backup="policy",
     head="crr",

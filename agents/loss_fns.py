@@ -265,7 +265,9 @@ class ActorCriticLoss:
   'actor' (every policy_update_period updates); `critic_loss` and `actor_loss` are the subclass's.
 
   loss(networks, online, target, batch, key, group=None) -> (loss, metrics): group 'critic' or
-  'actor' gives that group's loss, None their sum. Rows: the first batch_size of the batch.
+  'actor' gives that group's loss, None their sum. Rows: the first batch_size of the batch. The key
+  is split in two, jax.random.split(key) -> (the critic's key, the actor's key): the critic's draws
+  the target policy's noise, the actor's the samples a_j.
   """
 
   trains_alpha = False

@@ -54,7 +54,7 @@ from rbve.studies import figures, statistics, tables
 LAUNCHERS = ("local", "ray")
 METHODS: tuple[str, ...] = ("B", "BR", "BRr", "Q", "QR", "QRr", "DDQN", "CQL", "MC", "BC", "CRR", "TD3BC")
 # Methods trained at their own paper's learning rate instead of the preset's (the preset's batch size
-# applies to every method): TD3+BC 3e-4 (Fujimoto & Gu, 2021), CRR 1e-4 (docs/decisions/0113).
+# applies to every method): TD3+BC 3e-4 (Fujimoto & Gu, 2021), CRR 1e-4 (docs/decisions/0114).
 OWN_LEARNING_RATES: dict[str, tuple[float, ...]] = {"TD3BC": (3e-4,), "CRR": (1e-4,)}
 TASKS: tuple[str, ...] = ("cartpole_swingup", "point_mass_easy")
 FIGURE_PREFIX = "control_score_vs_epsilon"

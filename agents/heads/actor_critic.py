@@ -1,4 +1,4 @@
-"""Actor-critic heads for float actions: TD3+BC and CRR (docs/decisions/0112, 0113).
+"""Actor-critic heads for float actions: TD3+BC and CRR (docs/decisions/0112-0114).
 
 Both build ActorCriticNetworks (rbve.agents.modules): params {'actor': ..., 'critic': ...}, the
 critic an MLP on concat(flatten(s), a) per critic, the actor an MLP on flatten(s):
