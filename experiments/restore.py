@@ -406,39 +406,78 @@ def environment_factory(
   return environments.environment_factory(evaluation["task"], **dict(evaluation.get("task_kwargs") or {}))
 
 
-def greedy_action_fn(restored: RestoredAgent, seed: int = 0) -> Callable[[np.ndarray], int]:
+def greedy_action_fn(restored: RestoredAgent, seed: int = 0) -> Callable[[np.ndarray], int | np.ndarray]:
   """observation -> the restored agent's greedy action (epsilon 0), jitted, as a plain callable:
-  what a dataset generator plays (rbve dataset atari --policy checkpoint RUN)."""
+  what a dataset generator plays (rbve dataset atari / control --policy checkpoint RUN).
+
+  The action's type follows the restored spec: an int action index for discrete actions (bsuite,
+  Atari), a float32 vector [D] for float actions (spec.continuous: the decoupled discretised Q
+  agents' bin values, TD3BC's actor, CRR's Gaussian mean)."""
   policy = jax.jit(restored.builder.make_policy(restored.networks, evaluation=False))
   params = restored.policy_params
   key = jax.random.PRNGKey(int(seed))
+  continuous = bool(restored.spec.continuous)
   count = [0]
 
-  def act(observation: np.ndarray) -> int:
+  def act(observation: np.ndarray) -> int | np.ndarray:
     count[0] += 1
     action, _ = policy(params, jax.random.fold_in(key, count[0]), observation)
+    if continuous:
+      return np.array(action, dtype=np.float32)
     return int(np.asarray(action))
 
   return act
+
+
+def _actions_of(spec: Any) -> str:
+  if spec.continuous:
+    return f"float action vectors [{len(spec.action_minimum)}]"
+  return f"{spec.num_actions} actions"
+
+
+def check_environment(
+  restored: RestoredAgent,
+  *,
+  observation_shape: tuple[int, ...],
+  num_actions: int | None = None,
+  action_size: int | None = None,
+  environment: str = "this environment",
+  fix: str = "Use a run trained on this game",
+) -> None:
+  """ConfigError naming the run, both shapes and `fix` unless the restored agent can play an
+  environment of `observation_shape` with `num_actions` discrete actions or float action vectors of
+  `action_size` entries (exactly one of the two)."""
+  if (num_actions is None) == (action_size is None):
+    raise ValueError("check_environment: pass exactly one of num_actions (discrete) and action_size (float)")
+  spec = restored.spec
+  shape = tuple(int(d) for d in spec.observation_shape)
+  wanted = tuple(int(d) for d in observation_shape)
+  if action_size is None:
+    same = not spec.continuous and int(spec.num_actions) == int(num_actions)
+    theirs = f"{num_actions} actions"
+  else:
+    same = spec.continuous and len(spec.action_minimum) == int(action_size)
+    theirs = f"float action vectors [{int(action_size)}]"
+  if shape != wanted or not same:
+    raise errors.ConfigError(
+      f"{restored.checkpoint}: agent {restored.config.name} of run {restored.run_dir} was trained on "
+      f"observations {shape} with {_actions_of(spec)} (task {restored.record['evaluation']['task']!r}); "
+      f"{environment} gives {wanted} with {theirs}. {fix}"
+    )
 
 
 def checkpoint_policy(
   run_dir_or_checkpoint: str | Path,
   *,
   observation_shape: tuple[int, ...],
-  num_actions: int,
+  num_actions: int | None = None,
+  action_size: int | None = None,
   step: int | None = None,
   seed: int = 0,
-) -> Callable[[np.ndarray], int]:
-  """The greedy policy of a run as observation -> action, checked against the environment it will
-  play (observation shape, action count): ConfigError naming both otherwise."""
+) -> Callable[[np.ndarray], int | np.ndarray]:
+  """The greedy policy of a run as observation -> action (greedy_action_fn), checked against the
+  environment it will play (observation shape and num_actions discrete actions, or action_size float
+  entries): ConfigError naming both otherwise."""
   restored = restore_agent(run_dir_or_checkpoint, step)
-  spec = restored.spec
-  if tuple(spec.observation_shape) != tuple(observation_shape) or int(spec.num_actions) != int(num_actions):
-    raise errors.ConfigError(
-      f"{restored.checkpoint}: agent {restored.config.name} was trained on observations "
-      f"{tuple(spec.observation_shape)} with {spec.num_actions} actions (task "
-      f"{restored.record['evaluation']['task']!r}); this environment gives "
-      f"{tuple(observation_shape)} with {num_actions} actions. Use a run trained on this game"
-    )
+  check_environment(restored, observation_shape=observation_shape, num_actions=num_actions, action_size=action_size)
   return greedy_action_fn(restored, seed)

@@ -4,7 +4,11 @@
 --policy dqn      appendix C.1's recipe (rbve.datasets.control_behaviour): an online DQN on the joint action
                   bins trained in the noise-free task, its --checkpoints played greedily, --episodes in all,
                   a seeded --fraction of them written (default 0.1).
-Both with the action noise --epsilon / --gaussian-std (docs/control.md).
+--policy checkpoint RUN
+                  a trained float-action agent (the decoupled discretised Q agents, TD3BC, CRR) rebuilt from
+                  RUN (a run directory with run.json, its checkpoints/ or one ckpt_<step>; --step N picks a
+                  checkpoint) by rbve.experiments.restore and played greedily; every episode written.
+All with the action noise --epsilon / --gaussian-std (docs/control.md; --policy dqn: --epsilon only).
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from rbve.datasets import control_behaviour, control_generation
 from rbve.datasets.rlds_writer import read_metadata
 from rbve.environments import control_envs
 from rbve.errors import ConfigError
+from rbve.experiments import restore
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,13 +32,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     "--episodes",
     type=int,
     required=True,
-    help="episodes to play (random: all written; dqn: split evenly over the checkpoints)",
+    help="episodes to play (random, checkpoint: all written; dqn: split evenly over the checkpoints)",
   )
   parser.add_argument(
     "--policy",
-    default="random",
-    choices=("random", "dqn"),
-    help="behaviour policy: uniform random actions (default), or an online DQN's checkpoints",
+    nargs="+",
+    default=["random"],
+    metavar="random|dqn|checkpoint RUN",
+    help="behaviour policy: uniform random actions (default), an online DQN's checkpoints, or "
+    "'checkpoint RUN': a trained float-action run (a run directory or one of its checkpoints) played greedily",
+  )
+  parser.add_argument(
+    "--step", type=int, default=None, help="checkpoint RUN: the checkpoint at this step (default: the newest)"
   )
   parser.add_argument(
     "--epsilon",
@@ -77,10 +87,77 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def _policy(args: argparse.Namespace) -> tuple[str, str | None]:
+  """(kind, RUN) of --policy: ('random', None), ('dqn', None) or ('checkpoint', RUN)."""
+  kind, *rest = args.policy
+  if kind in ("random", "dqn") and not rest:
+    return kind, None
+  if kind == "checkpoint" and len(rest) == 1:
+    return kind, rest[0]
+  raise ConfigError(f"--policy: expected 'random', 'dqn' or 'checkpoint RUN', found {' '.join(args.policy)!r}")
+
+
+def checkpoint_behaviour(
+  path: str, domain: str, task: str, *, step: int | None = None, seed: int = 0, episode_steps: int = 1000
+) -> tuple[control_generation.Policy, dict]:
+  """The greedy float-action policy of the run at `path` (rbve.experiments.restore) and the metadata
+  naming what played, checked against domain/task's observation size and action dimension: a
+  ConfigError naming the run, both shapes and the fix when it was trained on another task or on
+  discrete actions."""
+  restored = restore.restore_agent(path, step)
+  env = control_envs.ControlEnvironment(domain, task, seed=seed, episode_steps=episode_steps)
+  name = f"control/{env.domain}/{env.task}"
+  fix = (
+    f"Pass a run trained on float actions of {name} (rbve train --loader rlu_control --dataset DATA "
+    f"--task {name} --workdir RUN, on data of that task)"
+  )
+  if not restored.spec.continuous:
+    fix = f"The run plays discrete actions (bsuite or Atari), which dm-control does not take. {fix}"
+  restore.check_environment(
+    restored,
+    observation_shape=tuple(env.observation_spec().shape),
+    action_size=int(env.action_spec().shape[0]),
+    environment=name,
+    fix=fix,
+  )
+  played = {
+    "run": str(restored.run_dir),
+    "checkpoint": str(restored.checkpoint),
+    "step": int(restored.step),
+    "agent": restored.config.name,
+    "head": restored.config.head,
+    "trained_task": restored.record["evaluation"]["task"],
+    "trained_dataset": restored.record["data"]["dataset"],
+  }
+  return restore.greedy_action_fn(restored, seed), played
+
+
 def run(args: argparse.Namespace) -> int:
-  if args.policy == "random":
-    if args.fraction is not None:
-      raise ConfigError("--fraction applies to --policy dqn; --policy random writes every episode")
+  kind, run_dir = _policy(args)
+  if kind != "dqn" and args.fraction is not None:
+    raise ConfigError(f"--fraction applies to --policy dqn; --policy {kind} writes every episode")
+  if kind != "checkpoint" and args.step is not None:
+    raise ConfigError("--step applies to --policy checkpoint RUN")
+  if kind == "checkpoint":
+    policy, played = checkpoint_behaviour(
+      run_dir, args.domain, args.task, step=args.step, seed=args.seed, episode_steps=args.episode_steps
+    )
+    path = control_generation.generate_control_dataset(
+      args.domain,
+      args.task,
+      args.episodes,
+      args.out,
+      policy=policy,
+      policy_name="checkpoint",
+      epsilon=args.epsilon,
+      gaussian_std=args.gaussian_std,
+      seed=args.seed,
+      episode_steps=args.episode_steps,
+      overwrite=args.overwrite,
+      progress=not args.no_progress,
+      extra_metadata={"checkpoint": played},
+    )
+  elif kind == "random":
     path = control_generation.generate_control_dataset(
       args.domain,
       args.task,
@@ -124,6 +201,7 @@ def run(args: argparse.Namespace) -> int:
     for k in (
       "task",
       "policy",
+      "checkpoint",
       "epsilon",
       "gaussian_std",
       "seed",
