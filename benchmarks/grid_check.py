@@ -8,9 +8,10 @@ and the coefficient traced (rbve.launch.grid's Learner); all runs sample one ran
 dataset built in this process (no TensorFlow needed). It measures:
   compile_s             the first call (compiling K updates for all R runs)
   seed_updates_per_s    R x K x calls / seconds over >= --seconds of calls
-  eval_s                one in-graph evaluation of all R runs (10 episodes each, full cartpole episodes):
-                        the fused call (K updates + evaluation, eval_backend 'jax-fused') minus the
-                        K-update call, both timed after compiling
+  eval_s                one in-graph evaluation of all R runs (10 episodes each, full cartpole episodes,
+                        grid.grid_evaluate_fn), timed after compiling
+  fused_call_s          the K updates and that evaluation in one call (eval_backend 'jax-fused'),
+                        against update_call_s, the K updates alone
 and projects the paper preset (9,450 runs x 2M updates, an evaluation of 10 episodes every 20,000
 updates) on this machine: updates at the measured seed-updates/s (a method not measured at the slowest
 measured rate), evaluations at eval_s / R per run-evaluation (cartpole's episodes stand for every task;
@@ -121,6 +122,11 @@ def time_method(method: str, store: Any, *, seconds: float, k: int, episodes: in
   states, _ = learner.update_seeds(states, stacked, stacked_store=True)
   jax.block_until_ready(states)
   update_s = time.perf_counter() - t4
+  evaluate = grid.grid_evaluate_fn(policy, "cartpole", agent.discount, episodes, 1)
+  evaluate(learner.policy_params(states), eval_seeds)  # compile
+  t5 = time.perf_counter()
+  results = evaluate(learner.policy_params(states), eval_seeds)
+  eval_s = time.perf_counter() - t5
   eval_steps = int(sum(int(r.episode_lengths.sum()) for r in results))
   return {
     "method": method,
@@ -136,7 +142,7 @@ def time_method(method: str, store: Any, *, seconds: float, k: int, episodes: in
     "fused_compile_s": fused_compile_s,
     "fused_call_s": fused_s,
     "update_call_s": update_s,
-    "eval_s": max(fused_s - update_s, 0.0),
+    "eval_s": eval_s,
     "eval_episodes": episodes,
     "eval_env_steps": eval_steps,
   }

@@ -13,8 +13,9 @@ A run directory (`ExperimentConfig.workdir`) holds `run.json`, written atomicall
 
 `restore_agent(run_dir_or_checkpoint, step=None)` rebuilds networks, learner, policy and learner state
 from it and a checkpoint (the newest, or the one at `step`), with nothing else to pass: resume in
-`run_experiment`, the separate evaluator (`rbve evaluator --workdir RUN`), the checkpoint policy of
-`rbve dataset atari --policy checkpoint RUN`, and any later user all go through it. A run directory
+`run_experiment`, the separate evaluator (`rbve evaluator --workdir RUN`), the checkpoint policies of
+`rbve dataset atari` and `rbve dataset control --policy checkpoint RUN`, and any later user all go
+through it. A run directory
 without `run.json`, or with another format version, is refused with `RunRecordError` (see
 docs/reproducing.md: retrain, or use the rbve version that wrote it).
 """
