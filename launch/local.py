@@ -347,6 +347,7 @@ def run_seeds_vmapped(configs: Sequence[Any]) -> list[SeedResult]:
     made.builder, made.policy, env_key, env_factory, backend=c0.eval_backend, task=c0.task
   )
   states = learner.init_seeds(jnp.stack([jax.random.PRNGKey(c.seed) for c in configs]))
+  has_values = restore.has_values(made.builder)  # BC's policy reports logits: no value errors
   loggers = []
   for c in configs:
     if c.workdir is None:
@@ -369,7 +370,13 @@ def run_seeds_vmapped(configs: Sequence[Any]) -> list[SeedResult]:
     for i, c in enumerate(configs):
       state_i = jax.tree.map(lambda x, i=i: x[i], states)
       row = run_lib.evaluation_row(
-        actor, learner.policy_params(state_i), step, seed=c.seed, episodes=c.eval_episodes, envs=c.eval_envs
+        actor,
+        learner.policy_params(state_i),
+        step,
+        seed=c.seed,
+        episodes=c.eval_episodes,
+        envs=c.eval_envs,
+        has_values=has_values,
       )
       evaluations[i].append(row)
       if loggers[i] is not None:

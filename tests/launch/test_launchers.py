@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -330,6 +331,22 @@ def test_vmapped_seeds_reproduce_the_sequential_runs(tmp_path, data_root, local_
     assert float(r["score"]) == float(seq[r["run_id"]]["score"])
     want = float(seq[r["run_id"]]["overestimation_error"])
     assert float(r["overestimation_error"]) == pytest.approx(want, rel=1e-4)
+
+
+def test_vmapped_bc_seeds_report_no_value_errors_as_a_run_alone_does(tmp_path, data_root):
+  """BC's policy reports logits, not action values: its value errors are NaN, vmapped or not."""
+  from rbve.studies import bsuite_study
+
+  specs = _tiny_specs(("BC",))
+  for name, vmap in (("alone", False), ("vmapped", True)):
+    res = bsuite_study.run_study(
+      specs, tmp_path / name, launcher="local", data_root=data_root, progress=False, vmap_seeds=vmap, outputs=False
+    )
+    assert res.ran == 2 and not res.failures
+    for r in tables.read_rows(tmp_path / name / "runs.csv"):
+      assert math.isnan(float(r["overestimation_error"])), (name, r["overestimation_error"])
+      for e in _eval_rows(tmp_path / name / "runs" / r["run_id"]):
+        assert math.isnan(float(e["value_error"])) and not math.isnan(float(e["mean_return"]))
 
 
 def test_fused_grids_reproduce_the_sequential_runs(tmp_path, data_root, local_study):
