@@ -20,8 +20,8 @@
    [0, 1]: the suite's reward is in [0, 1] per step). A rerun skips the runs already finished.
 
 Presets: `tiny` (tests: 1 task, 2 agents, 1 noise level, 1 seed, 200 updates, 100-step episodes),
-`reduced` (2 tasks x 8 agents x 3 noise levels x 2 seeds, 1000-step episodes; about 33 minutes on
-2 CPU cores, estimated from measured per-run and per-dataset times in docs/control.md), `paper` (2 tasks x
+`reduced` (2 tasks x 8 agents x 3 noise levels x 2 seeds, 1000-step episodes; 9 min 19 s on 2 CPU
+cores with Ray, datasets included, measured in docs/control.md), `paper` (2 tasks x
 12 agents x 3 noise levels x 5 seeds, 500k updates).
 """
 
@@ -112,8 +112,8 @@ TINY = ControlPreset(
   episodes=6,
 )
 # 2 cores: 8 agents x 2 tasks x 3 noise levels x 2 seeds = 96 runs of 5,000 updates, evaluated at
-# 2,500 and 5,000 (5 episodes of 1000 steps each), on the REDUCED behaviour data; estimated from
-# measured times at about 33 minutes, datasets included (docs/control.md).
+# 2,500 and 5,000 (5 episodes of 1000 steps each), on the REDUCED behaviour data; 9 min 19 s on 2 cores
+# with Ray, datasets included (docs/control.md).
 REDUCED = ControlPreset(
   name="reduced",
   num_steps=5_000,
@@ -419,7 +419,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.description = (
     "The paper's agents on generated control-suite data (docs/control.md). Presets: tiny (tests, "
     "under a minute, random-policy data), reduced (2 tasks x 8 agents x 3 noise levels x 2 seeds, "
-    "5,000 updates; estimated about 33 minutes on 2 CPU cores, datasets included), paper (10 agents, 5 seeds, "
+    "5,000 updates; about 10 minutes on 2 CPU cores with Ray, datasets included), paper (12 agents, 5 seeds, "
     "500k updates)."
   )
   parser.add_argument("--preset", choices=sorted(PRESETS), default="reduced")
