@@ -26,11 +26,11 @@ import time
 from pathlib import Path
 
 
-def write_random_dataset(path: Path, task: str, episodes: int, seed: int) -> str:
-  """bsuite `task` played with uniform random actions, written as RLDS."""
+def random_episodes(task: str, episodes: int, seed: int) -> list:
+  """`episodes` RLDS episode dicts of bsuite `task` played with uniform random actions (flat float32
+  observations); grid_check.py builds its in-process store from them."""
   import numpy as np
 
-  from rbve.datasets import write_rlds
   from rbve.datasets.rlds_writer import episode_from_steps
   from rbve.environments import bsuite_envs
 
@@ -50,6 +50,19 @@ def write_random_dataset(path: Path, task: str, episodes: int, seed: int) -> str
       rewards.append(float(ts.reward))
       discounts.append(float(ts.discount))
     out.append(episode_from_steps(obs, actions, rewards, discounts, episode_id=np.int64(e)))
+  return out
+
+
+def write_random_dataset(path: Path, task: str, episodes: int, seed: int) -> str:
+  """bsuite `task` played with uniform random actions, written as RLDS."""
+  import numpy as np
+
+  from rbve.datasets import write_rlds
+  from rbve.environments import bsuite_envs
+
+  out = random_episodes(task, episodes, seed)
+  num_actions = int(bsuite_envs.make_environment(task, seed=seed).action_spec().num_values)
+  obs = out[0]["steps"]["observation"]
   return str(
     write_rlds(
       path,

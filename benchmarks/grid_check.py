@@ -35,28 +35,13 @@ PAPER_EVAL_EVERY = 20_000
 
 def cartpole_store(episodes: int, seed: int) -> Any:
   """A TransitionStore of `episodes` uniform-random bsuite cartpole episodes, built in-process."""
-  import numpy as np
+  from grid_benchmark import random_episodes  # benchmarks/grid_benchmark.py, beside this script
 
   from rbve.datasets.rlds_reader import Episodes
-  from rbve.datasets.rlds_writer import episode_from_steps
   from rbve.datasets.store import TransitionStore
-  from rbve.environments import bsuite_envs
 
-  env = bsuite_envs.make_environment("cartpole", seed=seed)
-  rng = np.random.default_rng(seed)
-  out = []
-  for e in range(episodes):
-    ts = env.reset()
-    obs, actions, rewards, discounts = [np.asarray(ts.observation, np.float32).reshape(-1)], [], [], []
-    while not ts.last():
-      a = int(rng.integers(3))
-      ts = env.step(a)
-      obs.append(np.asarray(ts.observation, np.float32).reshape(-1))
-      actions.append(a)
-      rewards.append(float(ts.reward))
-      discounts.append(float(ts.discount))
-    out.append(episode_from_steps(obs, actions, rewards, discounts, episode_id=np.int64(e)))
-  return TransitionStore.from_episodes(Episodes.concatenate("random cartpole", out), num_actions=3)
+  episodes = random_episodes("cartpole", episodes, seed)
+  return TransitionStore.from_episodes(Episodes.concatenate("random cartpole", episodes), num_actions=3)
 
 
 def method_grid(method: str, tiny: bool) -> tuple[list[tuple[float, float | None]], list[int], str | None]:
