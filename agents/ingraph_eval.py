@@ -168,13 +168,15 @@ def evaluate(
 def to_eval_result(evaluation: InGraphEvaluation, discount: float) -> actors.EvalResult:
   """The `actors.EvalResult` of an in-graph evaluation (host): per-step arrays cut to each episode's
   length and concatenated in episode order; G^pi recomputed in float64 with actors.discounted_returns'
-  operations (g = r_t + gamma g from g = 0, bit for bit), all episodes at once."""
-  evaluation = jax.device_get(evaluation)
-  lengths = np.asarray(evaluation.episode_lengths, np.int32)
+  operations (g = r_t + gamma g from g = 0, bit for bit), all episodes at once. Only the lengths,
+  rewards and Q-values travel to the host (one transfer)."""
+  lengths, rewards, predicted_q = jax.device_get(
+    (evaluation.episode_lengths, evaluation.rewards, evaluation.predicted_q)
+  )
+  lengths = np.asarray(lengths, np.int32)
   t_used = int(lengths.max()) if lengths.size else 0
-  rewards = np.asarray(evaluation.rewards, np.float64)[:, :t_used]
   mask = np.arange(t_used)[None, :] < lengths[:, None]
-  rewards = np.where(mask, rewards, 0.0)
+  rewards = np.where(mask, np.asarray(rewards, np.float64)[:, :t_used], 0.0)
   returns = np.zeros_like(rewards)
   g = np.zeros(rewards.shape[:1], np.float64)
   for t in range(t_used - 1, -1, -1):  # past an episode's end r = 0 and g stays 0
@@ -182,11 +184,12 @@ def to_eval_result(evaluation: InGraphEvaluation, discount: float) -> actors.Eva
     returns[:, t] = g
   episodes = np.broadcast_to(np.arange(lengths.shape[0], dtype=np.int32)[:, None], mask.shape)
   return actors.EvalResult(
-    episode_returns=np.asarray([np.sum(r[m]) for r, m in zip(rewards, mask)], np.float64),
+    # bsuite's rewards are whole numbers, so the row sums (zeros past the end) are exact
+    episode_returns=rewards.sum(axis=1),
     episode_lengths=lengths,
-    predicted_q=np.asarray(evaluation.predicted_q, np.float64)[:, :t_used][mask],
+    predicted_q=np.asarray(predicted_q, np.float64)[:, :t_used][mask],
     realised_returns=returns[mask],
-    step_episode=episodes[mask].astype(np.int32),
+    step_episode=episodes[mask],
     discount=float(discount),
   )
 

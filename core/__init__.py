@@ -1,7 +1,7 @@
 """rbve: Regularized Behavior Value Estimation and offline-RL baselines in JAX/Haiku.
 
 Layers, each importing only those before it (checked by `.ci/layers`; docs/architecture.md):
-  rbve.errors, rbve.types, rbve.overrides  errors, batch types, small helpers
+  rbve.errors, rbve.types, rbve.overrides, rbve.io, rbve.caching  errors, batch types, small helpers
   rbve.environments  bsuite, Atari, memory testbed and DMLab environments by task name
   rbve.datasets      RLDS reading/writing, episode -> transition transforms, stores, streams, generators
   rbve.agents        losses (pure functions), networks, the generic learner, actors, builders

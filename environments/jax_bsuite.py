@@ -33,6 +33,7 @@ bsuite within 1e-4 absolute over whole random-action episodes, rewards, discount
 from __future__ import annotations
 
 import dataclasses
+import threading
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -268,6 +269,19 @@ def make_environment(task: str) -> JaxEnvironment:
   return ENVIRONMENTS[bsuite_envs.check_task(task)]
 
 
+_RNG = threading.local()
+
+
+def _reseeded(seed: int) -> np.random.RandomState:
+  """This thread's RandomState, reseeded: the stream of RandomState(seed) (a reseed costs about 2 us,
+  a new RandomState 90 us, the main host cost of a short in-graph evaluation)."""
+  rng = getattr(_RNG, "rng", None)
+  if rng is None:
+    rng = _RNG.rng = np.random.RandomState()
+  rng.seed(seed)
+  return rng
+
+
 def bsuite_initial_states(task: str, seed: int, num_episodes: int) -> np.ndarray:
   """The initial states (`reset_to`'s argument) of the first `num_episodes` episodes of
   `bsuite_envs.make_environment(task, seed=seed)`: bsuite's own RandomState calls, in its order.
@@ -276,7 +290,7 @@ def bsuite_initial_states(task: str, seed: int, num_episodes: int) -> np.ndarray
   draws rounded).
   """
   bsuite_envs.check_task(task)
-  rng = np.random.RandomState(bsuite_envs.derived_seed(seed, bsuite_envs.ENV_STREAM))
+  rng = _reseeded(bsuite_envs.derived_seed(seed, bsuite_envs.ENV_STREAM))
   if task == "catch":
     return np.asarray([rng.randint(CATCH_COLUMNS) for _ in range(num_episodes)], np.int32)
   if task == "cartpole":

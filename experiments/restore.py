@@ -22,7 +22,6 @@ docs/reproducing.md: retrain, or use the rbve version that wrote it).
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import json
 from pathlib import Path
@@ -32,7 +31,7 @@ import jax
 import numpy as np
 
 import rbve
-from rbve import environments, errors
+from rbve import caching, environments, errors
 from rbve import io as rbve_io
 from rbve.agents import builders
 from rbve.agents.config import LATER_FIELDS, AgentConfig
@@ -225,26 +224,20 @@ class Program:
   policy: Any  # the evaluation policy (evaluation epsilon)
 
 
-_PROGRAMS: "collections.OrderedDict[tuple, Program]" = collections.OrderedDict()
-_MAX_PROGRAMS = 8
+_PROGRAMS = caching.Memo(8)
 
 
 def program(agent: AgentConfig, spec: Any, updates_per_call: int) -> Program:
   """The Program of (agent, spec, K), reused in-process: learners and policies are stateless apart
   from their jit caches, so runs of one agent in one process compile the update and policy once."""
-  key = (agent, tuple(spec), int(updates_per_call))
-  if key in _PROGRAMS:
-    _PROGRAMS.move_to_end(key)
-    return _PROGRAMS[key]
-  builder = builder_of(agent)
-  networks = builder.make_networks(spec)
-  learner = builder.make_learner(networks, spec, updates_per_call=int(updates_per_call))
-  policy = builder.make_policy(networks, evaluation=True)
-  made = Program(builder, networks, learner, policy)
-  _PROGRAMS[key] = made
-  while len(_PROGRAMS) > _MAX_PROGRAMS:
-    _PROGRAMS.popitem(last=False)
-  return made
+
+  def make() -> Program:
+    builder = builder_of(agent)
+    networks = builder.make_networks(spec)
+    learner = builder.make_learner(networks, spec, updates_per_call=int(updates_per_call))
+    return Program(builder, networks, learner, builder.make_policy(networks, evaluation=True))
+
+  return _PROGRAMS.get((agent, tuple(spec), int(updates_per_call)), make)
 
 
 def has_values(builder: Any) -> bool:

@@ -30,7 +30,6 @@ restore.restore_agent from run.json and its newest checkpoint.
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import json
 import math
@@ -43,7 +42,7 @@ from typing import Any, Callable, Mapping, Sequence
 import jax
 import numpy as np
 
-from rbve import environments
+from rbve import caching, environments
 from rbve import io as rbve_io
 
 # rbve.agents before anything that loads TensorFlow (rlax -> distrax -> tfp breaks otherwise).
@@ -152,7 +151,7 @@ def _resolve_dataset(config: ExperimentConfig) -> str:
   return str(path)
 
 
-_STORE_CACHE: dict[tuple, Any] = {}
+_STORES = caching.Memo(2)
 _STORE_CACHE_MAX_BYTES = 256 * 2**20
 
 
@@ -187,19 +186,16 @@ def cached_store(builder: Any, dataset: str, load_kwargs: Mapping[str, Any], loa
     loader,
     json.dumps(kwargs, sort_keys=True, default=repr),
   )
-  if key in _STORE_CACHE:
-    return _STORE_CACHE[key]
+  found, store = _STORES.lookup(key)
+  if found:
+    return store
   store = builder.make_dataset_iterator(dataset, loader=loader, **load_kwargs)
   nbytes = sum(int(getattr(x, "nbytes", 0)) for x in jax.tree_util.tree_leaves(store))
-  if nbytes < _STORE_CACHE_MAX_BYTES:
-    while len(_STORE_CACHE) >= 2:
-      _STORE_CACHE.pop(next(iter(_STORE_CACHE)))
-    _STORE_CACHE[key] = store
-  return store
+  return _STORES.put(key, store) if nbytes < _STORE_CACHE_MAX_BYTES else store
 
 
-_ACTORS: "collections.OrderedDict[tuple, Any]" = collections.OrderedDict()
-_MAX_ACTORS = 8
+_ACTORS = caching.Memo(8)  # (policy, actor) by (id(policy), environment, backend)
+_FUSED = caching.Memo(8)  # ((learner, actor), UpdateAndEvaluate) by their ids
 
 
 def evaluation_actor(
@@ -209,9 +205,10 @@ def evaluation_actor(
   compiles once per program). backend 'jax': an InGraphEvaluator of JAX bsuite `task` (the same
   run_episodes, all episodes in one compiled call; docs/decisions/0110)."""
   key = (id(policy), env_key, backend)
-  if key in _ACTORS and _ACTORS[key][0] is policy:
-    _ACTORS.move_to_end(key)
-    return _ACTORS[key][1]
+  mine = lambda held: held[0] is policy  # an id is only unique while its object lives
+  found, held = _ACTORS.lookup(key, mine)
+  if found:
+    return held[1]
   if backend in IN_GRAPH_BACKENDS:
     if recurrent.is_recurrent(builder) or task not in jax_bsuite.ENVIRONMENTS:
       raise ConfigError(
@@ -224,25 +221,16 @@ def evaluation_actor(
     actor = recurrent.evaluation_actor(builder, policy, env_factory)
   else:
     actor = builder.make_actor(policy, env_factory)
-  _ACTORS[key] = (policy, actor)
-  while len(_ACTORS) > _MAX_ACTORS:
-    _ACTORS.popitem(last=False)
-  return actor
-
-
-_FUSED: "collections.OrderedDict[tuple, Any]" = collections.OrderedDict()
+  return _ACTORS.put(key, (policy, actor), mine)[1]
 
 
 def fused_program(learner: Any, actor: Any) -> Any:
   """The UpdateAndEvaluate of a learner and its in-graph evaluator, reused in-process as the actors are."""
-  key = (id(learner), id(actor))
-  held = _FUSED.get(key)
-  if held is None or held[0][0] is not learner or held[0][1] is not actor:
-    _FUSED[key] = ((learner, actor), ingraph_eval.UpdateAndEvaluate(learner, actor))
-  _FUSED.move_to_end(key)
-  while len(_FUSED) > _MAX_ACTORS:
-    _FUSED.popitem(last=False)
-  return _FUSED[key][1]
+  return _FUSED.get(
+    (id(learner), id(actor)),
+    lambda: ((learner, actor), ingraph_eval.UpdateAndEvaluate(learner, actor)),
+    valid=lambda held: held[0][0] is learner and held[0][1] is actor,
+  )[1]
 
 
 def task_key(task: str, task_kwargs: Mapping[str, Any]) -> tuple:

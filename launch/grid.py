@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rbve import errors
+from rbve import caching, errors
 from rbve import io as rbve_io
 from rbve.agents import actors, ingraph_eval
 from rbve.agents.builders import EnvironmentSpec
@@ -88,23 +88,27 @@ def _config_id(c: Any) -> dict[str, Any]:
   )
 
 
-_CACHE: dict[tuple, Any] = {}
+_CACHE = caching.Memo(8)
 
 
-def _cached(key: tuple, make: Callable[[], Any]) -> Any:
+def _cached(kind: str, owners: tuple, key: tuple, make: Callable[[], Any]) -> Any:
   """In-process reuse of grid learners and evaluators (their jit caches: a resumed grid or the
-  next grid of one shape compiles nothing); the latest few are kept."""
-  if key not in _CACHE:
-    while len(_CACHE) >= 8:
-      _CACHE.pop(next(iter(_CACHE)))
-    _CACHE[key] = make()
-  return _CACHE[key]
+  next grid of one shape compiles nothing); the latest few are kept, shared by concurrent grids.
+  The key holds the ids of `owners` (networks, policies), valid only while those very objects live."""
+  held = _CACHE.get(
+    (kind, *map(id, owners), *key),
+    lambda: (owners, make()),
+    valid=lambda h: all(a is b for a, b in zip(h[0], owners)),
+  )
+  return held[1]
 
 
 def grid_learner(made: Any, agent: Any, k: int, traced: tuple) -> Learner:
   """The Learner of a grid: the program's networks and loss, `traced` held in the state."""
   return _cached(
-    ("learner", id(made.networks), agent, k, traced),
+    "learner",
+    (made.networks,),
+    (agent, k, traced),
     lambda: Learner(made.networks, agent, loss=made.builder.head.make_loss(agent), updates_per_call=k, traced=traced),
   )
 
@@ -277,7 +281,9 @@ def run_grid(configs: Sequence[Any], *, workdir: str | Path | None = None, stop_
 
   if c0.eval_backend in IN_GRAPH_BACKENDS:
     play = _cached(
-      ("eval", id(made.policy), c0.task, base.discount, c0.eval_episodes, c0.eval_envs),
+      "eval",
+      (made.policy,),
+      (c0.task, base.discount, c0.eval_episodes, c0.eval_envs),
       lambda: grid_evaluate_fn(made.policy, c0.task, base.discount, c0.eval_episodes, c0.eval_envs),
     )
   else:
@@ -312,7 +318,9 @@ def run_grid(configs: Sequence[Any], *, workdir: str | Path | None = None, stop_
   update_and_evaluate = None
   if c0.eval_backend == "jax-fused":  # the K updates before an evaluation and it in one compiled call
     fused = _cached(
-      ("fused", id(learner), id(made.policy), c0.task, base.discount, c0.eval_episodes, c0.eval_envs),
+      "fused",
+      (learner, made.policy),
+      (c0.task, base.discount, c0.eval_episodes, c0.eval_envs),
       lambda: grid_update_and_evaluate_fn(learner, made.policy, c0.task, base.discount, c0.eval_episodes, c0.eval_envs),
     )
 
