@@ -105,7 +105,7 @@ def main() -> None:
 
   def forget() -> None:
     restore.clear_programs()
-    run_lib._STORE_CACHE.clear()
+    run_lib._STORES.clear()
     run_lib._ACTORS.clear()
     grid._CACHE.clear()
     jax.clear_caches()

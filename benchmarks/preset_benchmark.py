@@ -1,15 +1,17 @@
 """A bsuite study preset end to end, today's path against the compiled path, measured in one run.
 
   python benchmarks/preset_benchmark.py [--preset reduced] [--launcher local|ray] [--num-cpus N]
-      [--tasks ...] [--methods ...] [--out DIR]
+      [--tasks ...] [--methods ...] [--workers N] [--skip-serial] [--with-fused] [--out DIR]
 
 1. The preset's datasets are generated first (timed on their own; both paths then read the same cache).
 2. Today's path: `rbve experiment bsuite --preset P --launcher L` (one run after another, evaluation in
    bsuite's Python environments), in a fresh process.
 3. The compiled path: the same command with `--fuse --eval-backend jax` (each grid, a method's seeds x
-   epsilons x settings on one task, as one program, the evaluations in-graph), in a fresh process;
-   then with `--eval-backend jax-fused` (the evaluations compiled with the updates before them).
-Both write their own runs.csv; the script prints each path's wall time, the ratio, and how far the two
+   epsilons x settings on one task, as one program, the evaluations in-graph), in a fresh process:
+   first one grid at a time (`--workers 1`, "compiled_serial"; local launcher only), then with the
+   CLI's default of concurrent grids (the cores, docs/decisions/0115; or --workers N); with
+   --with-fused also `--eval-backend jax-fused` (the evaluations compiled with the updates before them).
+Each path writes its own runs.csv; the script prints each path's wall time, the ratio, and how far the two
 score columns are apart (catch is exact; cartpole and mountain_car agree within float rounding of the
 batched matrix products, which can flip a greedy action late in a run).
 """
@@ -60,6 +62,12 @@ def main() -> int:
   parser.add_argument("--methods", nargs="+", default=None)
   parser.add_argument("--out", default="results/preset-benchmark")
   parser.add_argument("--with-fused", action="store_true", help="also time --eval-backend jax-fused")
+  parser.add_argument(
+    "--workers", type=int, default=None, help="concurrent grids of the compiled path (default: the CLI's, the cores)"
+  )
+  parser.add_argument(
+    "--skip-serial", action="store_true", help="leave out the compiled path one grid at a time (--workers 1)"
+  )
   args = parser.parse_args()
   out = Path(args.out)
   out.mkdir(parents=True, exist_ok=True)
@@ -89,13 +97,21 @@ def main() -> int:
 
     ray.shutdown()
   facts["datasets_s"] = time.perf_counter() - t0
+  from rbve.launch import local
+
+  on_ray = args.launcher == "ray"  # Ray runs its tasks in parallel on its own workers: no --workers
+  workers = [] if args.workers is None or on_ray else ["--workers", str(args.workers)]
+  facts["workers"] = None if on_ray else args.workers if args.workers is not None else local.default_workers()
   paths = {
     "today": [],
-    "compiled": ["--fuse", "--eval-backend", "jax"],
-    "compiled_fused": ["--fuse", "--eval-backend", "jax-fused"],
+    "compiled_serial": ["--fuse", "--eval-backend", "jax", "--workers", "1"],  # one grid at a time
+    "compiled": ["--fuse", "--eval-backend", "jax", *workers],
+    "compiled_fused": ["--fuse", "--eval-backend", "jax-fused", *workers],
   }
   if not args.with_fused:
     del paths["compiled_fused"]
+  if args.skip_serial or on_ray:
+    del paths["compiled_serial"]
   walls = {}
   for name, extra in paths.items():
     before = load_average()

@@ -19,13 +19,19 @@ from typing import Any, Callable, Hashable, Optional
 
 
 class Memo:
-  """At most `capacity` values by key, the least recently used dropped first."""
+  """At most `capacity` values by key, the least recently used dropped first; with `max_bytes`, also
+  at most that many bytes in all (`size(value)` each; a value larger than max_bytes is not held)."""
 
-  def __init__(self, capacity: int):
+  def __init__(self, capacity: int, *, max_bytes: Optional[int] = None, size: Optional[Callable[[Any], int]] = None):
     if capacity < 1:
       raise ValueError(f"Memo capacity must be >= 1, got {capacity}")
+    if (max_bytes is None) != (size is None):
+      raise ValueError("Memo: pass max_bytes and size together")
     self.capacity = int(capacity)
+    self.max_bytes = max_bytes
+    self._size = size
     self._items: collections.OrderedDict[Hashable, Any] = collections.OrderedDict()
+    self._bytes: dict[Hashable, int] = {}
     self._lock = threading.Lock()
 
   def lookup(self, key: Hashable, valid: Optional[Callable[[Any], bool]] = None) -> tuple[bool, Any]:
@@ -39,15 +45,29 @@ class Memo:
   def put(self, key: Hashable, value: Any, valid: Optional[Callable[[Any], bool]] = None) -> Any:
     """Holds `value` under `key` and returns it; where another thread put a (valid) value under `key`
     first, that one is kept and returned instead, so both threads share one object."""
+    nbytes = int(self._size(value)) if self._size is not None else 0
     with self._lock:
       if key in self._items and (valid is None or valid(self._items[key])):
         self._items.move_to_end(key)
         return self._items[key]
+      if self.max_bytes is not None and nbytes > self.max_bytes:
+        self._drop(key)
+        return value
       self._items[key] = value
       self._items.move_to_end(key)
-      while len(self._items) > self.capacity:
-        self._items.popitem(last=False)
+      self._bytes[key] = nbytes
+      while len(self._items) > self.capacity or (self.max_bytes is not None and self.nbytes > self.max_bytes):
+        self._drop(next(iter(self._items)))
       return value
+
+  def _drop(self, key: Hashable) -> None:
+    self._items.pop(key, None)
+    self._bytes.pop(key, None)
+
+  @property
+  def nbytes(self) -> int:
+    """The bytes held, by `size` (0 without one)."""
+    return sum(self._bytes.values())
 
   def get(self, key: Hashable, make: Callable[[], Any], valid: Optional[Callable[[Any], bool]] = None) -> Any:
     """The value held under `key`, or `make()`'s (then held)."""
@@ -55,6 +75,11 @@ class Memo:
     if found:
       return value
     return self.put(key, make(), valid)
+
+  def keys(self) -> list[Hashable]:
+    """The keys held, least recently used first."""
+    with self._lock:
+      return list(self._items.keys())
 
   def values(self) -> list[Any]:
     """The values held, least recently used first."""
@@ -64,6 +89,7 @@ class Memo:
   def clear(self) -> None:
     with self._lock:
       self._items.clear()
+      self._bytes.clear()
 
   def __len__(self) -> int:
     with self._lock:

@@ -151,8 +151,13 @@ def _resolve_dataset(config: ExperimentConfig) -> str:
   return str(path)
 
 
-_STORES = caching.Memo(2)
-_STORE_CACHE_MAX_BYTES = 256 * 2**20
+def _nbytes(tree: Any) -> int:
+  return sum(int(getattr(x, "nbytes", 0)) for x in jax.tree_util.tree_leaves(tree))
+
+
+# Datasets read in this process, kept up to 1 GiB in all: a study's grids and runs read each once.
+STORE_CACHE_BYTES = 2**30
+_STORES = caching.Memo(64, max_bytes=STORE_CACHE_BYTES, size=_nbytes)
 
 
 def _streaming_spec(builder: Any, dataset: str, config: ExperimentConfig, env_spec: Any) -> Any:
@@ -178,8 +183,8 @@ def _stream_opener(builder: Any, dataset: str, config: ExperimentConfig, k: int)
 
 
 def cached_store(builder: Any, dataset: str, load_kwargs: Mapping[str, Any], loader: str) -> Any:
-  """The DeviceStore of (dataset, loader, load kwargs). The latest two small stores (< 256 MiB) are
-  cached in-process, so the demo's agents and repeated runs read a bsuite dataset once."""
+  """The DeviceStore of (dataset, loader, load kwargs), cached in-process (the most recently used, up to
+  STORE_CACHE_BYTES in all), so the demo's agents, a study's runs and its grids read a dataset once."""
   kwargs = builder.load_kwargs(**load_kwargs)
   key = (
     os.path.abspath(dataset) if os.path.exists(dataset) else dataset,
@@ -189,9 +194,7 @@ def cached_store(builder: Any, dataset: str, load_kwargs: Mapping[str, Any], loa
   found, store = _STORES.lookup(key)
   if found:
     return store
-  store = builder.make_dataset_iterator(dataset, loader=loader, **load_kwargs)
-  nbytes = sum(int(getattr(x, "nbytes", 0)) for x in jax.tree_util.tree_leaves(store))
-  return _STORES.put(key, store) if nbytes < _STORE_CACHE_MAX_BYTES else store
+  return _STORES.put(key, builder.make_dataset_iterator(dataset, loader=loader, **load_kwargs))
 
 
 _ACTORS = caching.Memo(8)  # (policy, actor) by (id(policy), environment, backend)

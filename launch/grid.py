@@ -32,7 +32,6 @@ from pathlib import Path
 from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from rbve import caching, errors
@@ -237,7 +236,7 @@ def run_grid(configs: Sequence[Any], *, workdir: str | Path | None = None, stop_
     state = learner.init(jax.random.PRNGKey(c.seed))
     return learner.with_hyperparams(state, {n: float(getattr(a, n)) for n in traced})
 
-  states = jax.tree.map(lambda *xs: jnp.stack(xs), *[initial_state(c, a) for c, a in zip(configs, agents)])
+  states = local.stack_trees([initial_state(c, a) for c, a in zip(configs, agents)])
   step = 0
   evaluations: list[list[dict[str, float]]] = [[] for _ in configs]
   ckpt_root = None

@@ -11,10 +11,12 @@ skip both.
 
 from __future__ import annotations
 
+import concurrent.futures
 import csv
 import dataclasses
 import io
 import json
+import os
 import socket
 import sys
 import time
@@ -192,6 +194,19 @@ def progress_bar(total: int, initial: int, desc: str, enabled: bool, unit: str =
   return tqdm(total=total, initial=initial, desc=desc, unit=unit, file=sys.stderr, dynamic_ncols=True)
 
 
+def default_workers() -> int:
+  """Concurrent grids for `run_sweep(workers=None)`: the CPU cores this process may use, at most
+  MAX_DEFAULT_WORKERS (docs/decisions/0115-concurrent-grids.md)."""
+  try:
+    cores = len(os.sched_getaffinity(0))
+  except (AttributeError, OSError):  # not Linux
+    cores = os.cpu_count() or 1
+  return max(1, min(cores, MAX_DEFAULT_WORKERS))
+
+
+MAX_DEFAULT_WORKERS = 4
+
+
 def run_sweep(
   specs: Sequence[RunSpec],
   run_fn: RunFn,
@@ -201,38 +216,82 @@ def run_sweep(
   progress: bool = True,
   stop_on_error: bool = False,
   group_by: Callable[[Sequence[RunSpec]], list[list[RunSpec]]] | None = None,
+  workers: int = 1,
 ) -> SweepResult:
   """Runs every unfinished spec in this process, in order; with group_fn a cell's seeds at once
-  (or the groups `group_by` forms, default sweeps.group_by_seeds)."""
+  (or the groups `group_by` forms, default sweeps.group_by_seeds).
+
+  workers > 1 runs that many units at once, in threads of this process (compiled programs run
+  outside the GIL, and the threads share the in-process program and dataset caches): meant for
+  whole-grid units, whose Python side is small. Rows reach runs.csv in the order units finish,
+  written by this thread only; a unit's done markers are written as it finishes, so an interrupted
+  sweep loses no finished unit. Each unit's numbers are those it gives alone."""
+  if workers < 1:
+    raise errors.ConfigError(f"workers must be >= 1, got {workers}")
   store = ResultsStore(out_dir)
   pending = store.pending(specs)
   skipped = len(specs) - len(pending)
   bar = progress_bar(len(specs), skipped, "sweep", progress)
   rows, failures = [], []
   units: list[list[RunSpec]] = (group_by or group_by_seeds)(pending) if group_fn else [[s] for s in pending]
-  for unit in units:
-    try:
-      if group_fn is not None and len(unit) > 1:
-        new = execute_group(unit, group_fn, out_dir)
-      else:
-        new = [execute_run(unit[0], run_fn, out_dir)]
-    except Exception as e:  # noqa: BLE001 - a failed run is recorded, the sweep goes on
-      if stop_on_error:
-        raise
-      for s in unit:
-        failures.append((s.run_id, f"{type(e).__name__}: {e}"))
-        print(f"[run] FAILED {s.run_id}: {type(e).__name__}: {e}", file=sys.stderr, flush=True)
-      if bar:
-        bar.update(len(unit))
-      continue
+
+  def execute(unit: list[RunSpec]) -> list[dict[str, Any]]:
+    if group_fn is not None and len(unit) > 1:
+      return execute_group(unit, group_fn, out_dir)
+    return [execute_run(unit[0], run_fn, out_dir)]
+
+  def failed(unit: list[RunSpec], e: Exception) -> None:
+    for s in unit:
+      failures.append((s.run_id, f"{type(e).__name__}: {e}"))
+      print(f"[run] FAILED {s.run_id}: {type(e).__name__}: {e}", file=sys.stderr, flush=True)
+
+  def finished(unit: list[RunSpec], new: list[dict[str, Any]]) -> None:
     for row in new:
       store.append(row)
     rows.extend(new)
+
+  try:
+    if workers == 1 or len(units) < 2:
+      for unit in units:
+        try:
+          finished(unit, execute(unit))
+        except Exception as e:  # noqa: BLE001 - a failed run is recorded, the sweep goes on
+          if stop_on_error:
+            raise
+          failed(unit, e)
+        if bar:
+          bar.update(len(unit))
+    else:
+      _run_concurrently(units, execute, finished, failed, workers, stop_on_error, bar)
+  finally:
     if bar:
-      bar.update(len(unit))
-  if bar:
-    bar.close()
+      bar.close()
   return SweepResult(rows, skipped, failures)
+
+
+def _run_concurrently(units, execute, finished, failed, workers, stop_on_error, bar) -> None:
+  """run_sweep's units on `workers` threads; results handled here, in the calling thread."""
+  pool = concurrent.futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="rbve-unit")
+  futures = {pool.submit(execute, unit): unit for unit in units}
+  try:
+    for future in concurrent.futures.as_completed(futures):
+      unit = futures[future]
+      try:
+        new = future.result()
+      except Exception as e:  # noqa: BLE001 - a failed run is recorded, the sweep goes on
+        if stop_on_error:
+          raise
+        failed(unit, e)
+      else:
+        finished(unit, new)
+      if bar:
+        bar.update(len(unit))
+  except BaseException:
+    # Units not started are dropped; running ones finish (a thread cannot be stopped) and leave
+    # their done markers, which the next start gathers into runs.csv.
+    pool.shutdown(wait=False, cancel_futures=True)
+    raise
+  pool.shutdown(wait=True)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -277,10 +336,25 @@ def stack_stores(stores: Sequence[Any], *, bucket: bool = True) -> PaddedStore:
     leaves = [getattr(s, name) for s in stores]
     n = max(int(x.shape[0]) for x in leaves)
     n = bucket_size(n) if bucket else n
-    pads = [[(0, n - x.shape[0])] + [(0, 0)] * (x.ndim - 1) for x in leaves]
-    padded.append(jnp.stack([jnp.pad(jnp.asarray(x), p) for x, p in zip(leaves, pads)]))
+    padded.append(jax.device_put(stack_padded(leaves, n)))
   base = type(first)(*padded)
-  return PaddedStore(base, jnp.asarray(np.array([s.size for s in stores], np.int32)))
+  return PaddedStore(base, jax.device_put(np.array([s.size for s in stores], np.int32)))
+
+
+def stack_padded(arrays: Sequence[Any], n: int) -> np.ndarray:
+  """[len(arrays), n, ...]: each array zero-padded to n rows. Built on the host in numpy: on the
+  device each array shape would compile a pad and a stack program of its own (1-2 s per grid)."""
+  first = np.asarray(arrays[0])
+  out = np.zeros((len(arrays), n) + first.shape[1:], first.dtype)
+  for i, x in enumerate(arrays):
+    x = np.asarray(x)
+    out[i, : x.shape[0]] = x
+  return out
+
+
+def stack_trees(trees: Sequence[Any]) -> Any:
+  """The pytrees stacked leaf by leaf on a new leading axis, on the host (no program compiled)."""
+  return jax.device_put(jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *trees))
 
 
 @dataclasses.dataclass(frozen=True)

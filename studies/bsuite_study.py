@@ -341,8 +341,10 @@ def run_study(
   vmap_seeds: bool = False,
   eval_backend: str = "python",
   fuse: bool = False,
+  workers: int | None = None,
 ) -> StudyResult:
-  """Datasets, then every unfinished run on `launcher`, then the table and figures."""
+  """Datasets, then every unfinished run on `launcher`, then the table and figures. With `fuse` on
+  the local launcher, `workers` grids run at once (default local.default_workers())."""
   if launcher not in LAUNCHERS:
     raise errors.ConfigError(f"--launcher {launcher!r}: expected one of {LAUNCHERS}")
   out = Path(out)
@@ -355,6 +357,13 @@ def run_study(
     )
   if launcher == "ray" and vmap_seeds:
     raise errors.ConfigError("--vmap-seeds is for --launcher local; on Ray use --fuse (a grid per task)")
+  if workers is not None and workers != 1 and not (fuse and launcher == "local"):
+    raise errors.ConfigError(
+      f"--workers {workers} runs whole grids concurrently in one process: it needs --fuse and "
+      "--launcher local (without --fuse, use --launcher ray to run runs in parallel)"
+    )
+  if workers is not None and workers < 1:
+    raise errors.ConfigError(f"--workers must be >= 1, got {workers}")
   if launcher == "ray" and pending:
     started = ray_sweep.init_ray(ray_address, num_cpus)
     try:
@@ -393,7 +402,8 @@ def run_study(
       if launcher == "processes":
         raise errors.ConfigError("--vmap-seeds runs a cell's seeds in one process: use --launcher local")
       group_fn = functools.partial(run_group, data_root=data_root, progress=run_progress, eval_backend=eval_backend)
-    res = local.run_sweep(specs, fn, out, progress=progress, group_fn=group_fn, group_by=group_by)
+    concurrent = (workers or local.default_workers()) if fuse else 1
+    res = local.run_sweep(specs, fn, out, progress=progress, group_fn=group_fn, group_by=group_by, workers=concurrent)
   table_path, figs = write_outputs(out, select=select) if outputs else (None, [])
   return StudyResult(
     out / "runs.csv", table_path, figs, len(specs), len(res.rows), res.skipped, res.failures, time.perf_counter() - t0
@@ -440,6 +450,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     help="train each grid (the runs of one method on one task: seeds x epsilons x "
     "learning rates x coefficients) as one vmapped program, checkpointed "
     "(rbve.launch.grid; docs/decisions/0110)",
+  )
+  parser.add_argument(
+    "--workers",
+    type=int,
+    default=None,
+    help="with --fuse on the local launcher: grids trained at once, in threads of one process "
+    f"(default: the CPU cores available, at most {local.MAX_DEFAULT_WORKERS}; docs/decisions/0115)",
   )
   parser.add_argument(
     "--vmap-seeds", action="store_true", help="local launcher: train the seeds of each cell as one vmapped program"
@@ -506,6 +523,7 @@ def run(args: argparse.Namespace) -> int:
     run_progress=args.run_progress,
     vmap_seeds=args.vmap_seeds,
     fuse=args.fuse,
+    workers=args.workers,
     eval_backend=args.eval_backend,
   )
   if res.table_path is not None:

@@ -98,3 +98,17 @@ def test_bsuite_initial_states_are_the_same_from_concurrent_threads():
     t.join()
   assert got.keys() == want.keys()
   assert not wrong
+
+
+def test_a_byte_budget_drops_the_oldest_and_never_holds_a_value_larger_than_it():
+  memo = Memo(10, max_bytes=100, size=len)
+  memo.put("a", b"x" * 40)
+  memo.put("b", b"x" * 40)
+  assert memo.nbytes == 80
+  memo.get("a", lambda: b"")  # a is now the most recent
+  memo.put("c", b"x" * 40)  # 120 > 100: b, the least recently used, goes
+  assert memo.keys() == ["a", "c"] and memo.nbytes == 80
+  big = memo.put("d", b"x" * 101)  # returned to the caller, not held
+  assert len(big) == 101 and "d" not in memo and memo.keys() == ["a", "c"]
+  with pytest.raises(ValueError, match="together"):
+    Memo(2, max_bytes=10)

@@ -195,7 +195,7 @@ def test_a_fused_grid_gives_the_jax_grids_rows(datasets, tmp_path):
   jax_runs = grid.run_grid(configs).runs
   fused = [c.replace(eval_backend="jax-fused") for c in configs]
   fused_runs = grid.run_grid(fused).runs
-  assert any(key[0] == "fused" for key in grid._CACHE)  # the fused program ran
+  assert any(key[0] == "fused" for key in grid._CACHE.keys())  # the fused program ran
   for a, b in zip(jax_runs, fused_runs):
     assert [e["step"] for e in b.evaluations] == [100, 200, 300]
     assert [e["mean_return"] for e in a.evaluations] == [e["mean_return"] for e in b.evaluations]

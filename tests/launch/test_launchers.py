@@ -108,6 +108,38 @@ def test_a_failed_run_is_reported_and_retried_on_the_next_call(tmp_path):
   assert [r["run_id"] for r in res.rows] == [specs[0].run_id] and res.skipped == 3
 
 
+def test_units_on_several_workers_run_at_once_and_every_row_arrives(tmp_path):
+  """workers=2: two units are inside group_fn together (a two-party barrier that would time out
+  otherwise); a failed unit is recorded while the others finish, and runs again on the next call."""
+  specs = _specs()  # 4 cells of 2 seeds: 4 units
+  meet = threading.Barrier(2, timeout=60)
+  threads, calls = set(), []
+
+  def group(unit, dirs):
+    calls.append(unit[0].run_id)
+    threads.add(threading.current_thread().name)
+    meet.wait()
+    if unit[0] is specs[2] and calls.count(unit[0].run_id) == 1:
+      raise RuntimeError("boom")
+    return [{"score": synthetic_score(s)} for s in unit]
+
+  res = local.run_sweep(specs, CountingRun(str(tmp_path / "log")), tmp_path, group_fn=group, workers=2, progress=False)
+  assert len(threads) == 2 and all(t.startswith("rbve-unit") for t in threads)
+  assert sorted(f[0] for f in res.failures) == sorted(s.run_id for s in specs[2:4])
+  rows = tables.read_rows(tmp_path / "runs.csv")
+  assert sorted(r["run_id"] for r in rows) == sorted(s.run_id for s in specs[:2] + specs[4:])
+  for r in rows:
+    spec = next(s for s in specs if s.run_id == r["run_id"])
+    assert float(r["score"]) == synthetic_score(spec)
+  meet = threading.Barrier(1)  # one unit left: it runs alone
+  again = local.run_sweep(
+    specs, CountingRun(str(tmp_path / "log")), tmp_path, group_fn=group, workers=2, progress=False
+  )
+  assert sorted(r["run_id"] for r in again.rows) == sorted(s.run_id for s in specs[2:4]) and again.skipped == 6
+  with pytest.raises(errors.ConfigError, match="workers must be >= 1"):
+    local.run_sweep(specs, CountingRun(str(tmp_path / "log")), tmp_path / "x", workers=0, progress=False)
+
+
 _KILLED_SWEEP = r"""
 import os, signal, sys, time
 from rbve.experiments import sweeps
@@ -372,6 +404,45 @@ def test_fused_grids_reproduce_the_sequential_runs(tmp_path, data_root, local_st
       assert float(r["overestimation_error"]) == pytest.approx(want, rel=1e-3)
   assert compared == 2
   assert list((tmp_path / "grids").iterdir())  # the grid's checkpoints
+
+
+def test_concurrent_fused_grids_give_the_numbers_of_one_grid_at_a_time(tmp_path, data_root):
+  """--fuse --workers 2: three grids (one per method), two at a time in threads of this process;
+  every run's evaluations and score equal those of --workers 1, bit for bit."""
+  from rbve.studies import bsuite_study
+
+  specs = _tiny_specs(("DDQN", "BR", "BRr"))
+  assert len(bsuite_study.group_by_grid(specs)) == 3
+  for workers in (1, 2):
+    res = bsuite_study.run_study(
+      specs,
+      tmp_path / f"w{workers}",
+      launcher="local",
+      data_root=data_root,
+      progress=False,
+      fuse=True,
+      workers=workers,
+      eval_backend="jax",
+      outputs=False,
+    )
+    assert res.ran == 6 and not res.failures
+  one = {r["run_id"]: r for r in tables.read_rows(tmp_path / "w1" / "runs.csv")}
+  two = {r["run_id"]: r for r in tables.read_rows(tmp_path / "w2" / "runs.csv")}
+  assert sorted(one) == sorted(two) == sorted(s.run_id for s in specs)
+  for rid in one:
+    assert (
+      two[rid]["score"] == one[rid]["score"] and two[rid]["overestimation_error"] == one[rid]["overestimation_error"]
+    )
+    assert _eval_rows(tmp_path / "w2" / "runs" / rid) == _eval_rows(tmp_path / "w1" / "runs" / rid)
+  for kwargs, match in (
+    ({"workers": 2}, "needs --fuse and --launcher local"),
+    ({"workers": 2, "fuse": True, "launcher": "ray"}, "needs --fuse and --launcher local"),
+    ({"workers": 0, "fuse": True}, "--workers must be >= 1"),
+  ):
+    with pytest.raises(errors.ConfigError, match=match):
+      bsuite_study.run_study(
+        specs, tmp_path / "x", data_root=data_root, progress=False, **{"launcher": "local", **kwargs}
+      )
 
 
 def test_fused_grids_on_ray_are_one_task_each_and_match_the_sequential_runs(
