@@ -11,7 +11,7 @@
    first one grid at a time (`--workers 1`, "compiled_serial"; local launcher only), then with the
    CLI's default of concurrent grids (the cores, docs/decisions/0115; or --workers N); with
    --with-fused also `--eval-backend jax-fused` (the evaluations compiled with the updates before them).
-Each path writes its own runs.csv; the script prints each path's wall time, the ratio, and how far the two
+Each path writes its own runs.csv; the script prints each path's wall time and CPU time, the ratio, and how far the two
 score columns are apart (catch is exact; cartpole and mountain_car agree within float rounding of the
 batched matrix products, which can flip a greedy action late in a run).
 """
@@ -22,6 +22,7 @@ import argparse
 import csv
 import json
 import os
+import resource
 import subprocess
 import sys
 import time
@@ -30,15 +31,21 @@ from pathlib import Path
 RBVE = [sys.executable, "-m", "rbve.cli"]
 
 
-def run(cmd: list[str], log: Path) -> float:
-  """Runs cmd with its output in `log`; the wall time in seconds."""
-  t0 = time.perf_counter()
+def child_cpu_s() -> float:
+  """CPU seconds (user + system) of this process's finished children so far."""
+  r = resource.getrusage(resource.RUSAGE_CHILDREN)
+  return r.ru_utime + r.ru_stime
+
+
+def run(cmd: list[str], log: Path) -> tuple[float, float]:
+  """Runs cmd with its output in `log`; (wall seconds, CPU seconds of the process)."""
+  t0, c0 = time.perf_counter(), child_cpu_s()
   with log.open("w") as f:
     proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-  wall = time.perf_counter() - t0
+  wall, cpu = time.perf_counter() - t0, child_cpu_s() - c0
   if proc.returncode != 0:
     raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}); see {log}")
-  return wall
+  return wall, cpu
 
 
 def scores(path: Path) -> dict[str, float]:
@@ -112,12 +119,17 @@ def main() -> int:
     del paths["compiled_fused"]
   if args.skip_serial or on_ray:
     del paths["compiled_serial"]
-  walls = {}
+  walls, cpus = {}, {}
   for name, extra in paths.items():
     before = load_average()
-    walls[name] = run(RBVE + common + extra + ["--out", str(out / name)], out / f"{name}.log")
-    print(f"{name}: {walls[name]:.0f} s (load average before {before}, after {load_average()})", flush=True)
+    walls[name], cpus[name] = run(RBVE + common + extra + ["--out", str(out / name)], out / f"{name}.log")
+    print(
+      f"{name}: {walls[name]:.0f} s, {cpus[name]:.0f} CPU-s ({cpus[name] / walls[name]:.2f} cores busy; "
+      f"load average before {before}, after {load_average()})",
+      flush=True,
+    )
   facts.update({f"{k}_s": v for k, v in walls.items()})
+  facts.update({f"{k}_cpu_s": v for k, v in cpus.items()})
   a = scores(out / "today" / "runs.csv")
   line = f"result preset={args.preset} launcher={args.launcher} runs={len(a)} datasets_s={facts['datasets_s']:.0f}"
   line += f" today_s={walls['today']:.0f}"
