@@ -191,10 +191,7 @@ def cached_store(builder: Any, dataset: str, load_kwargs: Mapping[str, Any], loa
     loader,
     json.dumps(kwargs, sort_keys=True, default=repr),
   )
-  found, store = _STORES.lookup(key)
-  if found:
-    return store
-  return _STORES.put(key, builder.make_dataset_iterator(dataset, loader=loader, **load_kwargs))
+  return _STORES.get(key, lambda: builder.make_dataset_iterator(dataset, loader=loader, **load_kwargs))
 
 
 _ACTORS = caching.Memo(8)  # (policy, actor) by (id(policy), environment, backend)

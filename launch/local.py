@@ -21,7 +21,7 @@ import socket
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable, Iterable, NamedTuple, Sequence
+from typing import Any, Callable, Iterable, Iterator, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -195,7 +195,7 @@ def progress_bar(total: int, initial: int, desc: str, enabled: bool, unit: str =
 
 
 def default_workers() -> int:
-  """Concurrent grids for `run_sweep(workers=None)`: the CPU cores this process may use, at most
+  """The default number of concurrent grids (the study's --workers): the CPU cores this process may use, at most
   MAX_DEFAULT_WORKERS (docs/decisions/0115-concurrent-grids.md)."""
   try:
     cores = len(os.sched_getaffinity(0))
@@ -240,52 +240,52 @@ def run_sweep(
       return execute_group(unit, group_fn, out_dir)
     return [execute_run(unit[0], run_fn, out_dir)]
 
-  def failed(unit: list[RunSpec], e: Exception) -> None:
-    for s in unit:
-      failures.append((s.run_id, f"{type(e).__name__}: {e}"))
-      print(f"[run] FAILED {s.run_id}: {type(e).__name__}: {e}", file=sys.stderr, flush=True)
-
-  def finished(unit: list[RunSpec], new: list[dict[str, Any]]) -> None:
-    for row in new:
-      store.append(row)
-    rows.extend(new)
-
+  outcomes = _in_order(units, execute) if workers == 1 or len(units) < 2 else _as_finished(units, execute, workers)
   try:
-    if workers == 1 or len(units) < 2:
-      for unit in units:
-        try:
-          finished(unit, execute(unit))
-        except Exception as e:  # noqa: BLE001 - a failed run is recorded, the sweep goes on
-          if stop_on_error:
-            raise
-          failed(unit, e)
-        if bar:
-          bar.update(len(unit))
-    else:
-      _run_concurrently(units, execute, finished, failed, workers, stop_on_error, bar)
+    for unit, new, error in outcomes:
+      if error is not None:  # a failed run is recorded, the sweep goes on
+        if stop_on_error:
+          raise error
+        for s in unit:
+          failures.append((s.run_id, f"{type(error).__name__}: {error}"))
+          print(f"[run] FAILED {s.run_id}: {type(error).__name__}: {error}", file=sys.stderr, flush=True)
+      else:
+        for row in new:
+          store.append(row)
+        rows.extend(new)
+      if bar:
+        bar.update(len(unit))
   finally:
+    outcomes.close()
     if bar:
       bar.close()
   return SweepResult(rows, skipped, failures)
 
 
-def _run_concurrently(units, execute, finished, failed, workers, stop_on_error, bar) -> None:
-  """run_sweep's units on `workers` threads; results handled here, in the calling thread."""
+Outcome = tuple[list[RunSpec], list[dict[str, Any]], Exception | None]  # (unit, rows, error)
+
+
+def _in_order(units: list[list[RunSpec]], execute: Callable[[list[RunSpec]], Any]) -> Iterator[Outcome]:
+  """Each unit's outcome, one unit after another in this thread."""
+  for unit in units:
+    try:
+      new = execute(unit)
+    except Exception as e:  # noqa: BLE001 - handed to run_sweep
+      yield unit, [], e
+    else:
+      yield unit, new, None
+
+
+def _as_finished(
+  units: list[list[RunSpec]], execute: Callable[[list[RunSpec]], Any], workers: int
+) -> Iterator[Outcome]:
+  """The units on `workers` threads; their outcomes as they finish, to the consuming thread."""
   pool = concurrent.futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="rbve-unit")
   futures = {pool.submit(execute, unit): unit for unit in units}
   try:
     for future in concurrent.futures.as_completed(futures):
-      unit = futures[future]
-      try:
-        new = future.result()
-      except Exception as e:  # noqa: BLE001 - a failed run is recorded, the sweep goes on
-        if stop_on_error:
-          raise
-        failed(unit, e)
-      else:
-        finished(unit, new)
-      if bar:
-        bar.update(len(unit))
+      error = future.exception()
+      yield futures[future], [] if error is not None else future.result(), error
   except BaseException:
     # Units not started are dropped; running ones finish (a thread cannot be stopped) and leave
     # their done markers, which the next start gathers into runs.csv.
