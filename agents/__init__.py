@@ -10,6 +10,9 @@ from rbve.agents.config import AGENTS, AgentConfig, agent_config, atari_config
 from rbve.agents.learning import Learner, LearnerState, PolicyParams
 from rbve.agents.loss_fns import LossParams, SequenceLoss, TransitionLoss
 from rbve.agents.modules import AgentNetworks, NetworkOutput
+from rbve.jax_runtime import unroll_threefry_on_cpu
+
+unroll_threefry_on_cpu()  # same bits as JAX's CPU lowering, without its loop (rbve.jax_runtime)
 
 __all__ = [
   "AGENTS",

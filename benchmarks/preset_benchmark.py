@@ -11,7 +11,9 @@
    first one grid at a time (`--workers 1`, "compiled_serial"; local launcher only), then with the
    CLI's default of concurrent grids (the cores, docs/decisions/0115; or --workers N); with
    --with-fused also `--eval-backend jax-fused` (the evaluations compiled with the updates before them).
-Each path writes its own runs.csv; the script prints each path's wall time and CPU time, the ratio, and how far the two
+Each path starts with an empty persistent compilation cache of its own (rbve.jax_runtime: programs of
+equal HLO compile once within the path, none is carried over from another path or an earlier run), and
+writes its own runs.csv; the script prints each path's wall time and CPU time, the ratio, and how far the two
 score columns are apart (catch is exact; cartpole and mountain_car agree within float rounding of the
 batched matrix products, which can flip a greedy action late in a run).
 """
@@ -23,6 +25,7 @@ import csv
 import json
 import os
 import resource
+import shutil
 import subprocess
 import sys
 import time
@@ -37,11 +40,15 @@ def child_cpu_s() -> float:
   return r.ru_utime + r.ru_stime
 
 
-def run(cmd: list[str], log: Path) -> tuple[float, float]:
-  """Runs cmd with its output in `log`; (wall seconds, CPU seconds of the process)."""
+def run(cmd: list[str], log: Path, xla_cache: Path) -> tuple[float, float]:
+  """Runs cmd with its output in `log` and an empty compilation cache of its own at `xla_cache` (each
+  path compiles from nothing, as on a fresh machine); (wall seconds, CPU seconds of the process)."""
+  shutil.rmtree(xla_cache, ignore_errors=True)
+  env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", "RBVE_COMPILE_CACHE")}
+  env.update(PYTHONUNBUFFERED="1", RBVE_COMPILE_CACHE=str(xla_cache))
   t0, c0 = time.perf_counter(), child_cpu_s()
   with log.open("w") as f:
-    proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
   wall, cpu = time.perf_counter() - t0, child_cpu_s() - c0
   if proc.returncode != 0:
     raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}); see {log}")
@@ -122,7 +129,8 @@ def main() -> int:
   walls, cpus = {}, {}
   for name, extra in paths.items():
     before = load_average()
-    walls[name], cpus[name] = run(RBVE + common + extra + ["--out", str(out / name)], out / f"{name}.log")
+    cmd = RBVE + common + extra + ["--out", str(out / name)]
+    walls[name], cpus[name] = run(cmd, out / f"{name}.log", out / "xla-cache" / name)
     print(
       f"{name}: {walls[name]:.0f} s, {cpus[name]:.0f} CPU-s ({cpus[name] / walls[name]:.2f} cores busy; "
       f"load average before {before}, after {load_average()})",

@@ -2,6 +2,7 @@
 
 Layers, each importing only those before it (checked by `.ci/layers`; docs/architecture.md):
   rbve.errors, rbve.types, rbve.overrides, rbve.io, rbve.caching  errors, batch types, small helpers
+  rbve.jax_runtime   process-wide JAX settings (CPU threefry lowering, persistent XLA cache)
   rbve.environments  bsuite, Atari, memory testbed and DMLab environments by task name
   rbve.datasets      RLDS reading/writing, episode -> transition transforms, stores, streams, generators
   rbve.agents        losses (pure functions), networks, the generic learner, actors, builders

@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 import rbve
-from rbve import errors
+from rbve import errors, jax_runtime
 
 # (command words) -> (module, one-line help)
 COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
@@ -78,6 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     return 2
   words, rest = found
   module_name, text = COMMANDS[words]
+  os.environ.update(jax_runtime.compilation_cache_environment(os.environ))  # before JAX is imported
   try:
     module = importlib.import_module(module_name)
   except ModuleNotFoundError as e:

@@ -182,3 +182,25 @@ def test_default_dataset_and_flag_parsing(monkeypatch, tmp_path):
   rlu.validate()
   assert rlu.loader == "rlu_atari"
   assert dict(rlu.load_kwargs) == {"data_dir": "gs://bucket/tfds", "checkpoints": [3, 7], "return_bin": "below_mean"}
+
+
+def test_train_command_fills_the_compilation_cache_and_a_second_process_compiles_nothing_new(tiny_catch, tmp_path):
+  # The CLI turns on JAX's persistent cache in $RBVE_CACHE/xla (rbve.jax_runtime): the first process
+  # writes its programs there, the same command again only loads them, with the same numbers.
+  env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_") and k != "RBVE_COMPILE_CACHE"}
+  env.update(RBVE_CACHE=str(tmp_path / "cache"), TF_CPP_MIN_LOG_LEVEL="3")
+  xla = tmp_path / "cache" / "xla"
+
+  def train(workdir):
+    cmd = [sys.executable, "-m", "rbve.cli", *train_args(tiny_catch, workdir)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return (workdir / "logs" / "eval.csv").read_text()
+
+  first = train(tmp_path / "a")
+  entries = sorted(p.name for p in xla.glob("*-cache"))
+  assert len(entries) >= 3  # at least the init, update and evaluation programs
+  assert train(tmp_path / "b") == first
+  assert sorted(p.name for p in xla.glob("*-cache")) == entries
+  env["RBVE_COMPILE_CACHE"] = "off"
+  assert train(tmp_path / "c") == first
