@@ -1,7 +1,7 @@
 """A bsuite study preset end to end, today's path against the compiled path, measured in one run.
 
   python benchmarks/preset_benchmark.py [--preset reduced] [--launcher local|ray] [--num-cpus N]
-      [--tasks ...] [--methods ...] [--workers N] [--skip-serial] [--with-fused] [--out DIR]
+      [--tasks ...] [--methods ...] [--workers N] [--skip-serial] [--with-fused] [--warm-rerun] [--out DIR]
 
 1. The preset's datasets are generated first (timed on their own; both paths then read the same cache).
 2. Today's path: `rbve experiment bsuite --preset P --launcher L` (one run after another, evaluation in
@@ -12,10 +12,11 @@
    CLI's default of concurrent grids (the cores, docs/decisions/0115; or --workers N); with
    --with-fused also `--eval-backend jax-fused` (the evaluations compiled with the updates before them).
 Each path starts with an empty persistent compilation cache of its own (rbve.jax_runtime: programs of
-equal HLO compile once within the path, none is carried over from another path or an earlier run), and
-writes its own runs.csv; the script prints each path's wall time and CPU time, the ratio, and how far the two
-score columns are apart (catch is exact; cartpole and mountain_car agree within float rounding of the
-batched matrix products, which can flip a greedy action late in a run).
+equal HLO compile once within the path, none is carried over from another path or an earlier run; with
+--warm-rerun the compiled path runs once more with the cache its first run filled, as a study run again
+on the same machine), and writes its own runs.csv; the script prints each path's wall time and CPU
+time, the ratio, and how far the two score columns are apart (catch is exact; cartpole and mountain_car
+agree within float rounding of the batched matrix products, which can flip a greedy action late in a run).
 """
 
 from __future__ import annotations
@@ -40,10 +41,11 @@ def child_cpu_s() -> float:
   return r.ru_utime + r.ru_stime
 
 
-def run(cmd: list[str], log: Path, xla_cache: Path) -> tuple[float, float]:
-  """Runs cmd with its output in `log` and an empty compilation cache of its own at `xla_cache` (each
-  path compiles from nothing, as on a fresh machine); (wall seconds, CPU seconds of the process)."""
-  shutil.rmtree(xla_cache, ignore_errors=True)
+def run(cmd: list[str], log: Path, xla_cache: Path, fresh: bool = True) -> tuple[float, float]:
+  """Runs cmd with its output in `log` and the compilation cache at `xla_cache`, emptied first when
+  `fresh` (the path compiles from nothing, as on a fresh machine); (wall seconds, CPU seconds)."""
+  if fresh:
+    shutil.rmtree(xla_cache, ignore_errors=True)
   env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", "RBVE_COMPILE_CACHE")}
   env.update(PYTHONUNBUFFERED="1", RBVE_COMPILE_CACHE=str(xla_cache))
   t0, c0 = time.perf_counter(), child_cpu_s()
@@ -81,6 +83,11 @@ def main() -> int:
   )
   parser.add_argument(
     "--skip-serial", action="store_true", help="leave out the compiled path one grid at a time (--workers 1)"
+  )
+  parser.add_argument(
+    "--warm-rerun",
+    action="store_true",
+    help="then run the compiled path again with the compilation cache its first run filled",
   )
   args = parser.parse_args()
   out = Path(args.out)
@@ -126,11 +133,14 @@ def main() -> int:
     del paths["compiled_fused"]
   if args.skip_serial or on_ray:
     del paths["compiled_serial"]
+  if args.warm_rerun:
+    paths["compiled_warm"] = paths["compiled"]
   walls, cpus = {}, {}
   for name, extra in paths.items():
     before = load_average()
     cmd = RBVE + common + extra + ["--out", str(out / name)]
-    walls[name], cpus[name] = run(cmd, out / f"{name}.log", out / "xla-cache" / name)
+    cache = out / "xla-cache" / ("compiled" if name == "compiled_warm" else name)
+    walls[name], cpus[name] = run(cmd, out / f"{name}.log", cache, fresh=name != "compiled_warm")
     print(
       f"{name}: {walls[name]:.0f} s, {cpus[name]:.0f} CPU-s ({cpus[name] / walls[name]:.2f} cores busy; "
       f"load average before {before}, after {load_average()})",

@@ -57,8 +57,9 @@ def test_the_cpu_lowering_is_the_unrolled_one_and_jax_random_draws_equal_the_num
 ROLLED_PROBE = """
 import jax, jax.numpy as jnp
 import rbve.agents
-f = jax.jit(jax.extend.random.threefry_2x32)
-print("while" if "stablehlo.while" in f.lower(jnp.zeros(2, jnp.uint32), jnp.arange(8, dtype=jnp.uint32)).as_text() else "none")
+hashed = jax.jit(jax.extend.random.threefry_2x32)
+text = hashed.lower(jnp.zeros(2, jnp.uint32), jnp.arange(8, dtype=jnp.uint32)).as_text()
+print("while" if "stablehlo.while" in text else "none")
 """
 
 
