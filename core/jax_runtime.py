@@ -4,11 +4,12 @@
   compilation_cache_environment(os.environ)   # the CLI's persistent XLA cache (RBVE_COMPILE_CACHE)
 
 1. JAX lowers the Threefry-2x32 hash (every jax.random call) on CPU as a rolled five-step loop, to keep
-   programs small. Inside rbve's update loop (a batch index draw and a key split per update) the loop
-   costs about a sixth of an update. `threefry2x32` below is the same hash written out (Salmon et al.
-   2011, 20 rounds, key injection every 4): it gives the same bits, so registering it as the CPU
-   lowering changes speed only (tests/core/test_jax_runtime.py checks the bits against the
-   published test vectors and a numpy transcription). docs/decisions/0116-cpu-threefry-and-xla-cache.md.
+   programs small. Inside rbve's update loop (a batch index draw and a key split per update) that is a
+   fixed cost per draw: unrolled, a study's grids train 7-8% faster on 2 cores. `threefry2x32` below
+   is the same hash written out (Salmon et al. 2011, 20 rounds, key injection every 4): it gives the
+   same bits, so registering it as the CPU lowering changes speed only (tests/core/test_jax_runtime.py
+   checks the bits against the published test vectors and a numpy transcription).
+   docs/decisions/0116-cpu-threefry-and-xla-cache.md.
 2. Programs of equal HLO compile once per machine with JAX's persistent compilation cache: the methods
    of a study that share a network share their evaluation and initialisation programs, and a study run
    again compiles nothing. The CLI sets it up through JAX's own environment variables (a user's JAX_*
