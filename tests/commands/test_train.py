@@ -191,10 +191,13 @@ def test_train_command_fills_the_compilation_cache_and_a_second_process_compiles
   env.update(RBVE_CACHE=str(tmp_path / "cache"), TF_CPP_MIN_LOG_LEVEL="3")
   xla = tmp_path / "cache" / "xla"
 
+  stderr = {}
+
   def train(workdir):
     cmd = [sys.executable, "-m", "rbve.cli", *train_args(tiny_catch, workdir)]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    stderr[workdir.name] = proc.stderr
     return (workdir / "logs" / "eval.csv").read_text()
 
   first = train(tmp_path / "a")
@@ -202,5 +205,10 @@ def test_train_command_fills_the_compilation_cache_and_a_second_process_compiles
   assert len(entries) >= 3  # at least the init, update and evaluation programs
   assert train(tmp_path / "b") == first
   assert sorted(p.name for p in xla.glob("*-cache")) == entries
-  env["RBVE_COMPILE_CACHE"] = "off"
+  # A truncated entry (a process killed while writing it): JAX warns, naming the program, and compiles it.
+  update = next(p for p in xla.glob("*-cache") if "update" in p.name)
+  update.write_bytes(update.read_bytes()[:100])
   assert train(tmp_path / "c") == first
+  assert "Error reading persistent compilation cache entry" in stderr["c"]
+  env["RBVE_COMPILE_CACHE"] = "off"
+  assert train(tmp_path / "d") == first
