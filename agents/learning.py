@@ -52,6 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from rbve import jax_runtime
 from rbve.agents.config import AgentConfig
 from rbve.agents.loss_fns import LossParams
 from rbve.errors import ConfigError, NonFiniteLossError
@@ -289,11 +290,12 @@ class Learner:
     )
 
   def init(self, key: jax.Array) -> LearnerState:
-    return self._init_jit(key)
+    with jax_runtime.rolled_threefry():  # same bits; compiles in 0.6 s, unrolled in 1.2 (bsuite MLP)
+      return self._init_jit(key)
 
   def init_seeds(self, keys: jax.Array) -> LearnerState:
     """States for S seeds at once (a leading seed axis on every leaf); keys [S] (or [S, 2] raw)."""
-    return self._init_seeds_jit(keys)
+    return self._init_seeds_jit(keys)  # vmapped, the unrolled hash compiles faster (0.34 s against 1.1)
 
   def policy_params(self, state: LearnerState) -> PolicyParams:
     return PolicyParams(params=state.params, log_alpha=state.log_alpha)

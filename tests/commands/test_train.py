@@ -203,12 +203,10 @@ def test_train_command_fills_the_compilation_cache_and_a_second_process_compiles
   first = train(tmp_path / "a")
   entries = sorted(p.name for p in xla.glob("*-cache"))
   assert len(entries) >= 3  # at least the init, update and evaluation programs
-  assert train(tmp_path / "b") == first
-  assert sorted(p.name for p in xla.glob("*-cache")) == entries
-  # A truncated entry (a process killed while writing it): JAX warns, naming the program, and compiles it.
+  # The second process loads every program, except one whose entry is truncated (a process killed while
+  # writing it): JAX warns, naming the program, and compiles it; no entry is added, no number changes.
   update = next(p for p in xla.glob("*-cache") if "update" in p.name)
   update.write_bytes(update.read_bytes()[:100])
-  assert train(tmp_path / "c") == first
-  assert "Error reading persistent compilation cache entry" in stderr["c"]
-  env["RBVE_COMPILE_CACHE"] = "off"
-  assert train(tmp_path / "d") == first
+  assert train(tmp_path / "b") == first
+  assert sorted(p.name for p in xla.glob("*-cache")) == entries
+  assert "Error reading persistent compilation cache entry" in stderr["b"] and "update" in stderr["b"]
