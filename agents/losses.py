@@ -418,12 +418,19 @@ def quantile_double_q_target(r_t: Array, discount_t: Array, dist_t_target: Array
 
 
 def action_gap(q: Array) -> Array:
-  """Best minus second-best action value per state (0 when A = 1).  q [B, A] -> [B]."""
+  """Best minus second-best action value per state (0 when A = 1).  q [B, A] -> [B].
+
+  max_a q - max_{a != a*} q with a* = argmax q (ties give 0): two reductions instead of top_k's sort,
+  which XLA:CPU runs as a sort per row (about a tenth of a small network's update).
+  """
   chex.assert_rank(q, 2)
-  if q.shape[-1] < 2:
+  num_actions = q.shape[-1]
+  if num_actions < 2:
     return jnp.zeros(q.shape[:1], q.dtype)
-  top2 = jax.lax.top_k(q, 2)[0]
-  return top2[:, 0] - top2[:, 1]
+  best = jnp.argmax(q, axis=-1)
+  first = jnp.max(q, axis=-1)
+  rest = jnp.where(jnp.arange(num_actions) == best[:, None], -jnp.inf, q)
+  return first - jnp.max(rest, axis=-1)
 
 
 def ranking_violations(q: Array, a: Array, margin: float = 0.05) -> Array:

@@ -350,6 +350,16 @@ def test_action_gap_and_violations_by_hand():
   _close(losses.action_gap(jnp.ones((2, 1))), [0.0, 0.0])
 
 
+def test_action_gap_equals_the_sorted_difference_exactly():
+  """The two-reduction form gives the top-two difference of a sort, bit for bit, ties included."""
+  rng = np.random.default_rng(0)
+  q = rng.normal(size=(64, 5)).astype(np.float32)
+  q[:8, 1] = q[:8, 3] = q[:8].max(axis=1) + 1.0  # tied best actions: gap 0
+  q[8:12, 2] = -np.inf
+  top = np.sort(q, axis=1)[:, ::-1]
+  np.testing.assert_array_equal(np.asarray(jax.jit(losses.action_gap)(jnp.asarray(q))), top[:, 0] - top[:, 1])
+
+
 # ------------------------------------------------------------------------------------------------
 # Gradients, jit, vmap, shape checks.
 
