@@ -179,7 +179,6 @@ class Learner:
     self._update_seeds_jit = jax.jit(jax.vmap(self._update_many, in_axes=(0, None)))
     self._update_seeds_stacked_jit = jax.jit(jax.vmap(self._update_many, in_axes=(0, 0)))
     self._update_seeds_batches_jit = jax.jit(jax.vmap(self._update_batches_many))
-    self._init_jit = jax.jit(self.init_pure)
     self._init_seeds_jit = jax.jit(jax.vmap(self.init_pure))
 
   def _alpha_lr(self, learning_rate):
@@ -290,8 +289,12 @@ class Learner:
     )
 
   def init(self, key: jax.Array) -> LearnerState:
-    with jax_runtime.rolled_threefry():  # same bits; compiles in 0.6 s, unrolled in 1.2 (bsuite MLP)
-      return self._init_jit(key)
+    """init_pure run op by op (not compiled as one program): the same bits as jit(init_pure) (a test
+    checks every agent), and each op's small program is compiled once per process and shared by every
+    learner, where a jitted init compiled a program of its own per agent and network (0.6-1.2 s each;
+    docs/decisions/0117). The hash ops keep the rolled Threefry form, which compiles faster."""
+    with jax_runtime.rolled_threefry():
+      return self.init_pure(key)
 
   def init_seeds(self, keys: jax.Array) -> LearnerState:
     """States for S seeds at once (a leading seed axis on every leaf); keys [S] (or [S, 2] raw)."""

@@ -146,6 +146,24 @@ def test_default_updates_per_call():
   assert default_updates_per_call("mlp", "cpu") > 1
 
 
+# ----------------------------------------------------------------------- init
+
+
+@pytest.mark.parametrize("name", AGENTS + ("Qr",))
+def test_init_run_op_by_op_equals_the_compiled_init_bit_for_bit(name):
+  """Learner.init runs init_pure op by op (decision 0117): its state equals jit(init_pure)'s, and
+  each seed's row of the vmapped init_seeds."""
+  learner, _ = _learner(name, updates_per_call=K)
+  key = jax.random.PRNGKey(7)
+  eager, compiled = learner.init(key), jax.jit(learner.init_pure)(key)
+  assert jax.tree.structure(eager) == jax.tree.structure(compiled)
+  for a, b in zip(jax.tree.leaves(eager), jax.tree.leaves(compiled)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  seeds = learner.init_seeds(jnp.stack([jax.random.PRNGKey(3), key]))
+  for a, b in zip(jax.tree.leaves(eager), jax.tree.leaves(seeds)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[1])
+
+
 # ----------------------------------------------------------------------- every agent trains
 
 

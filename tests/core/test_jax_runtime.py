@@ -56,7 +56,8 @@ def test_a_learner_init_keeps_the_rolled_hash_and_the_bits_of_the_unrolled_one()
   builder = builder_for("BRr", batch_size=32)
   learner = builder.make_learner(builder.make_networks(EnvironmentSpec((4,), np.dtype(np.float32), 3)))
   key = jax.random.PRNGKey(11)
-  state = learner.init(key)  # compiled inside rolled_threefry
+  with jax_runtime.rolled_threefry():
+    state = jax.jit(learner.init_pure)(key)
   unrolled = jax.jit(learner.init_pure)(key)
   for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(unrolled)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
