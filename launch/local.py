@@ -14,9 +14,11 @@ from __future__ import annotations
 import concurrent.futures
 import csv
 import dataclasses
+import functools
 import io
 import json
 import os
+import pickle
 import socket
 import sys
 import time
@@ -197,11 +199,7 @@ def progress_bar(total: int, initial: int, desc: str, enabled: bool, unit: str =
 def default_workers() -> int:
   """The default number of concurrent grids (the study's --workers): the CPU cores this process may use, at most
   MAX_DEFAULT_WORKERS (docs/decisions/0115-concurrent-grids.md)."""
-  try:
-    cores = len(os.sched_getaffinity(0))
-  except (AttributeError, OSError):  # not Linux
-    cores = os.cpu_count() or 1
-  return max(1, min(cores, MAX_DEFAULT_WORKERS))
+  return max(1, min(len(usable_cpus()), MAX_DEFAULT_WORKERS))
 
 
 MAX_DEFAULT_WORKERS = 4
@@ -217,17 +215,23 @@ def run_sweep(
   stop_on_error: bool = False,
   group_by: Callable[[Sequence[RunSpec]], list[list[RunSpec]]] | None = None,
   workers: int = 1,
+  pool: str = "auto",
 ) -> SweepResult:
   """Runs every unfinished spec in this process, in order; with group_fn a cell's seeds at once
   (or the groups `group_by` forms, default sweeps.group_by_seeds).
 
-  workers > 1 runs that many units at once, in threads of this process (compiled programs run
-  outside the GIL, and the threads share the in-process program and dataset caches): meant for
-  whole-grid units, whose Python side is small. Rows reach runs.csv in the order units finish,
-  written by this thread only; a unit's done markers are written as it finishes, so an interrupted
-  sweep loses no finished unit. Each unit's numbers are those it gives alone."""
+  workers > 1 runs that many units at once (meant for whole-grid units): with pool 'processes' in
+  spawned worker processes, each pinned to one of the CPUs this process may use, so every compiled
+  program runs single-threaded on a core of its own (run_fn and group_fn must pickle); with
+  'threads' in threads of this process, sharing its program and dataset caches. 'auto' picks
+  processes on a CPU backend and threads on an accelerator, whose one device the units share
+  (docs/decisions/0117). Rows reach runs.csv in the order units finish, written by this thread only;
+  a unit's done markers are written as it finishes, so an interrupted sweep loses no finished unit.
+  Each unit's numbers are those it gives alone."""
   if workers < 1:
     raise errors.ConfigError(f"workers must be >= 1, got {workers}")
+  if pool not in POOLS:
+    raise errors.ConfigError(f"pool must be one of {POOLS}, got {pool!r}")
   store = ResultsStore(out_dir)
   pending = store.pending(specs)
   skipped = len(specs) - len(pending)
@@ -235,12 +239,11 @@ def run_sweep(
   rows, failures = [], []
   units: list[list[RunSpec]] = (group_by or group_by_seeds)(pending) if group_fn else [[s] for s in pending]
 
-  def execute(unit: list[RunSpec]) -> list[dict[str, Any]]:
-    if group_fn is not None and len(unit) > 1:
-      return execute_group(unit, group_fn, out_dir)
-    return [execute_run(unit[0], run_fn, out_dir)]
-
-  outcomes = _in_order(units, execute) if workers == 1 or len(units) < 2 else _as_finished(units, execute, workers)
+  execute = functools.partial(execute_unit, run_fn=run_fn, group_fn=group_fn, out_dir=out_dir)
+  if workers == 1 or len(units) < 2:
+    outcomes = _in_order(units, execute)
+  else:
+    outcomes = _as_finished(units, execute, _unit_pool(execute, min(workers, len(units)), pool))
   try:
     for unit, new, error in outcomes:
       if error is not None:  # a failed run is recorded, the sweep goes on
@@ -276,19 +279,82 @@ def _in_order(units: list[list[RunSpec]], execute: Callable[[list[RunSpec]], Any
       yield unit, new, None
 
 
+def execute_unit(
+  unit: list[RunSpec], *, run_fn: RunFn, group_fn: GroupRunFn | None, out_dir: str | Path
+) -> list[dict[str, Any]]:
+  """One unit of a sweep: a group through group_fn (execute_group), or one run (execute_run)."""
+  if group_fn is not None and len(unit) > 1:
+    return execute_group(unit, group_fn, out_dir)
+  return [execute_run(unit[0], run_fn, out_dir)]
+
+
+POOLS = ("auto", "processes", "threads")
+
+
+def usable_cpus() -> list[int]:
+  """The CPUs this process may run on (all of os.cpu_count() where affinity is unknown)."""
+  try:
+    return sorted(os.sched_getaffinity(0))
+  except (AttributeError, OSError):  # not Linux
+    return list(range(os.cpu_count() or 1))
+
+
+def pin_to_one_cpu(slot: Any, cpus: Sequence[int]) -> None:
+  """A worker process's initializer: takes the next slot and pins every thread of the process to
+  cpus[slot % len(cpus)] before JAX creates its CPU client, whose thread pool then holds one thread:
+  the worker's programs run single-threaded on that core (no-op where affinity cannot be set)."""
+  with slot.get_lock():
+    index = slot.value
+    slot.value += 1
+  cpu = {cpus[index % len(cpus)]}
+  try:
+    threads = [int(t) for t in os.listdir("/proc/self/task")]
+  except OSError:
+    threads = [0]
+  for tid in threads:
+    try:
+      os.sched_setaffinity(tid, cpu)
+    except (AttributeError, OSError):
+      return
+
+
+def _unit_pool(execute: Callable[..., Any], workers: int, pool: str) -> concurrent.futures.Executor:
+  """The executor of concurrent units (run_sweep's `pool`)."""
+  if pool == "auto":
+    pool = "processes" if jax.default_backend() == "cpu" else "threads"
+  if pool == "threads":
+    return concurrent.futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="rbve-unit")
+  try:
+    pickle.dumps(execute)
+  except Exception as e:  # noqa: BLE001 - any pickling failure gets the same advice
+    raise errors.ConfigError(
+      f"run_sweep(workers={workers}): units run in worker processes, but the run function does not pickle "
+      f"({type(e).__name__}: {e}); pass module-level functions (or functools.partial of them), or pool='threads'"
+    ) from e
+  import multiprocessing
+
+  context = multiprocessing.get_context("spawn")  # a fresh interpreter: no JAX client inherited
+  return concurrent.futures.ProcessPoolExecutor(
+    max_workers=workers,
+    mp_context=context,
+    initializer=pin_to_one_cpu,
+    initargs=(context.Value("i", 0), usable_cpus()),
+  )
+
+
 def _as_finished(
-  units: list[list[RunSpec]], execute: Callable[[list[RunSpec]], Any], workers: int
+  units: list[list[RunSpec]], execute: Callable[[list[RunSpec]], Any], pool: concurrent.futures.Executor
 ) -> Iterator[Outcome]:
-  """The units on `workers` threads; their outcomes as they finish, to the consuming thread."""
-  pool = concurrent.futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="rbve-unit")
+  """The units on `pool`; their outcomes as they finish, to the consuming thread."""
   futures = {pool.submit(execute, unit): unit for unit in units}
   try:
     for future in concurrent.futures.as_completed(futures):
       error = future.exception()
       yield futures[future], [] if error is not None else future.result(), error
   except BaseException:
-    # Units not started are dropped; running ones finish (a thread cannot be stopped) and leave
-    # their done markers, which the next start gathers into runs.csv.
+    # Units not started are dropped; running ones finish (a thread cannot be stopped; a worker
+    # process gets the terminal's Ctrl-C itself) and leave their done markers, which the next start
+    # gathers into runs.csv.
     pool.shutdown(wait=False, cancel_futures=True)
     raise
   pool.shutdown(wait=True)

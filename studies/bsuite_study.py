@@ -359,7 +359,7 @@ def run_study(
     raise errors.ConfigError("--vmap-seeds is for --launcher local; on Ray use --fuse (a grid per task)")
   if workers is not None and workers != 1 and not (fuse and launcher == "local"):
     raise errors.ConfigError(
-      f"--workers {workers} runs whole grids concurrently in one process: it needs --fuse and "
+      f"--workers {workers} runs whole grids concurrently: it needs --fuse and "
       "--launcher local (without --fuse, use --launcher ray to run runs in parallel)"
     )
   if workers is not None and workers < 1:
@@ -455,8 +455,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     "--workers",
     type=int,
     default=None,
-    help="with --fuse on the local launcher: grids trained at once, in threads of one process "
-    f"(default: the CPU cores available, at most {local.MAX_DEFAULT_WORKERS}; docs/decisions/0115)",
+    help="with --fuse on the local launcher: grids trained at once; on a CPU each in a worker process "
+    "pinned to one core, on an accelerator in threads of one process (default: the CPU cores "
+    f"available, at most {local.MAX_DEFAULT_WORKERS}; docs/decisions/0115, 0117)",
   )
   parser.add_argument(
     "--vmap-seeds", action="store_true", help="local launcher: train the seeds of each cell as one vmapped program"

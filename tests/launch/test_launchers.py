@@ -108,9 +108,9 @@ def test_a_failed_run_is_reported_and_retried_on_the_next_call(tmp_path):
   assert [r["run_id"] for r in res.rows] == [specs[0].run_id] and res.skipped == 3
 
 
-def test_units_on_several_workers_run_at_once_and_every_row_arrives(tmp_path):
-  """workers=2: two units are inside group_fn together (a two-party barrier that would time out
-  otherwise); a failed unit is recorded while the others finish, and runs again on the next call."""
+def test_units_on_several_worker_threads_run_at_once_and_every_row_arrives(tmp_path):
+  """workers=2, pool='threads': two units are inside group_fn together (a two-party barrier that would
+  time out otherwise); a failed unit is recorded while the others finish, and runs again on the next call."""
   specs = _specs()  # 4 cells of 2 seeds: 4 units
   meet = threading.Barrier(2, timeout=60)
   threads, calls = set(), []
@@ -123,7 +123,9 @@ def test_units_on_several_workers_run_at_once_and_every_row_arrives(tmp_path):
       raise RuntimeError("boom")
     return [{"score": synthetic_score(s)} for s in unit]
 
-  res = local.run_sweep(specs, CountingRun(str(tmp_path / "log")), tmp_path, group_fn=group, workers=2, progress=False)
+  res = local.run_sweep(
+    specs, CountingRun(str(tmp_path / "log")), tmp_path, group_fn=group, workers=2, pool="threads", progress=False
+  )
   assert len(threads) == 2 and all(t.startswith("rbve-unit") for t in threads)
   assert sorted(f[0] for f in res.failures) == sorted(s.run_id for s in specs[2:4])
   rows = tables.read_rows(tmp_path / "runs.csv")
@@ -133,11 +135,67 @@ def test_units_on_several_workers_run_at_once_and_every_row_arrives(tmp_path):
     assert float(r["score"]) == synthetic_score(spec)
   meet = threading.Barrier(1)  # one unit left: it runs alone
   again = local.run_sweep(
-    specs, CountingRun(str(tmp_path / "log")), tmp_path, group_fn=group, workers=2, progress=False
+    specs, CountingRun(str(tmp_path / "log")), tmp_path, group_fn=group, workers=2, pool="threads", progress=False
   )
   assert sorted(r["run_id"] for r in again.rows) == sorted(s.run_id for s in specs[2:4]) and again.skipped == 6
   with pytest.raises(errors.ConfigError, match="workers must be >= 1"):
     local.run_sweep(specs, CountingRun(str(tmp_path / "log")), tmp_path / "x", workers=0, progress=False)
+
+
+class MeetingGroup:
+  """A picklable group function for worker processes: each call waits (up to a minute) until `meet`
+  calls have arrived in `rendezvous`, fails once for `fail_id`, and reports its process and CPUs."""
+
+  def __init__(self, rendezvous: str, meet: int, fail_id: str = ""):
+    self.rendezvous, self.meet, self.fail_id = rendezvous, meet, fail_id
+
+  def __call__(self, unit, dirs):
+    folder = Path(self.rendezvous)
+    (folder / f"{unit[0].run_id}.{os.getpid()}").write_text("")
+    deadline = time.monotonic() + 60
+    while len(list(folder.iterdir())) < self.meet:
+      if time.monotonic() > deadline:
+        raise TimeoutError("the other worker never arrived: units did not run at once")
+      time.sleep(0.01)
+    if unit[0].run_id == self.fail_id and not (folder / "failed").exists():
+      (folder / "failed").write_text("")
+      raise RuntimeError("boom")
+    cpus = ",".join(map(str, sorted(os.sched_getaffinity(0))))
+    return [{"score": synthetic_score(s), "pid": os.getpid(), "cpus": cpus} for s in unit]
+
+
+def test_units_in_worker_processes_run_at_once_each_pinned_to_one_cpu(tmp_path):
+  """workers=2, pool='processes': two spawned processes run units at once (a two-party rendezvous),
+  each pinned to one CPU (distinct ones where there are two); a failed unit is recorded and runs again
+  on the next call; a run function that does not pickle is refused with the fix."""
+  specs = _specs()  # 4 cells of 2 seeds: 4 units
+  meeting = tmp_path / "meet"
+  meeting.mkdir()
+  group = MeetingGroup(str(meeting), 2, fail_id=specs[2].run_id)
+  res = local.run_sweep(
+    specs, CountingRun(str(tmp_path / "log")), tmp_path, group_fn=group, workers=2, pool="processes", progress=False
+  )
+  assert sorted(f[0] for f in res.failures) == sorted(s.run_id for s in specs[2:4])
+  assert "RuntimeError: boom" in res.failures[0][1]
+  pids = {r["pid"] for r in res.rows}
+  assert len(pids) == 2 and os.getpid() not in pids
+  cpus = {r["pid"]: r["cpus"] for r in res.rows}
+  assert all("," not in c for c in cpus.values())  # one CPU each
+  if len(local.usable_cpus()) >= 2:
+    assert len(set(cpus.values())) == 2
+  for r in tables.read_rows(tmp_path / "runs.csv"):
+    spec = next(s for s in specs if s.run_id == r["run_id"])
+    assert float(r["score"]) == synthetic_score(spec)
+  again = local.run_sweep(
+    specs, CountingRun(str(tmp_path / "log")), tmp_path, group_fn=group, workers=2, pool="processes", progress=False
+  )
+  assert sorted(r["run_id"] for r in again.rows) == sorted(s.run_id for s in specs[2:4]) and again.skipped == 6
+  with pytest.raises(errors.ConfigError, match="does not pickle.*pool='threads'"):
+    local.run_sweep(
+      specs, CountingRun(str(tmp_path / "log")), tmp_path / "y", group_fn=lambda u, d: [], workers=2, progress=False
+    )
+  with pytest.raises(errors.ConfigError, match="pool must be one of"):
+    local.run_sweep(specs, CountingRun(str(tmp_path / "log")), tmp_path / "z", workers=2, pool="fibers", progress=False)
 
 
 _KILLED_SWEEP = r"""
@@ -407,8 +465,9 @@ def test_fused_grids_reproduce_the_sequential_runs(tmp_path, data_root, local_st
 
 
 def test_concurrent_fused_grids_give_the_numbers_of_one_grid_at_a_time(tmp_path, data_root):
-  """--fuse --workers 2: three grids (one per method), two at a time in threads of this process;
-  every run's evaluations and score equal those of --workers 1, bit for bit."""
+  """--fuse --workers 2: three grids (one per method), two at a time in worker processes pinned to one
+  core each (the CPU default); every run's evaluations and score equal those of --workers 1 (in this
+  process, XLA's threads), bit for bit."""
   from rbve.studies import bsuite_study
 
   specs = _tiny_specs(("DDQN", "BR", "BRr"))
