@@ -38,8 +38,10 @@ ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
 KEY_PARITY = 0x1BD11BDA
 
 
-def _rotl(x, d: int):
-  return (x << np.uint32(d)) | (x >> np.uint32(32 - d))
+def _rotl(x, d):
+  """x rotated left by d bits (uint32; d a Python int or a traced uint32)."""
+  d = np.uint32(d) if isinstance(d, int) else d
+  return (x << d) | (x >> (np.uint32(32) - d))
 
 
 def threefry2x32(k1, k2, x1, x2):
@@ -71,7 +73,7 @@ def threefry2x32_rolled(k1, k2, x1, x2):
     r = rotations[i % 2]
     for j in range(4):
       x0 = x0 + x1
-      x1 = ((x1 << r[j]) | (x1 >> (np.uint32(32) - r[j]))) ^ x0
+      x1 = _rotl(x1, r[j]) ^ x0
     return x0 + a, x1 + b + (i + 1).astype(jnp.uint32), b, c, a
 
   x0, x1, *_ = jax.lax.fori_loop(0, 5, step, (x1 + ks[0], x2 + ks[1], ks[1], ks[2], ks[0]))
