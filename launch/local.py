@@ -12,6 +12,7 @@ skip both.
 from __future__ import annotations
 
 import concurrent.futures
+import concurrent.futures.process
 import csv
 import dataclasses
 import functools
@@ -350,6 +351,11 @@ def _as_finished(
   try:
     for future in concurrent.futures.as_completed(futures):
       error = future.exception()
+      if isinstance(error, concurrent.futures.process.BrokenProcessPool):
+        error = errors.RbveError(
+          "a worker process died (killed, or out of memory) while this unit ran or waited for one; "
+          "the units finished before it are kept: run the same command again to run the rest"
+        )
       yield futures[future], [] if error is not None else future.result(), error
   except BaseException:
     # Units not started are dropped; running ones finish (a thread cannot be stopped; a worker

@@ -198,6 +198,34 @@ def test_units_in_worker_processes_run_at_once_each_pinned_to_one_cpu(tmp_path):
     local.run_sweep(specs, CountingRun(str(tmp_path / "log")), tmp_path / "z", workers=2, pool="fibers", progress=False)
 
 
+class DyingGroup:
+  """A picklable group function whose worker process SIGKILLs itself on the unit of `die_id`."""
+
+  def __init__(self, die_id: str):
+    self.die_id = die_id
+
+  def __call__(self, unit, dirs):
+    if unit[0].run_id == self.die_id:
+      os.kill(os.getpid(), 9)
+    return [{"score": synthetic_score(s)} for s in unit]
+
+
+def test_a_dead_worker_process_is_reported_and_a_rerun_runs_what_is_left(tmp_path):
+  specs = _specs()  # 4 units
+  group = DyingGroup(specs[6].run_id)  # the last unit
+  res = local.run_sweep(
+    specs, CountingRun(str(tmp_path / "log")), tmp_path, group_fn=group, workers=2, pool="processes", progress=False
+  )
+  failed = {f[0] for f in res.failures}
+  assert {specs[6].run_id, specs[7].run_id} <= failed and len(res.rows) + len(failed) == len(specs)
+  assert all("a worker process died" in f[1] and "run the same command again" in f[1] for f in res.failures)
+  again = local.run_sweep(
+    specs, CountingRun(str(tmp_path / "log")), tmp_path, group_fn=DyingGroup(""), workers=2, progress=False
+  )
+  assert sorted(r["run_id"] for r in again.rows) == sorted(failed) and not again.failures
+  assert sorted(r["run_id"] for r in tables.read_rows(tmp_path / "runs.csv")) == sorted(s.run_id for s in specs)
+
+
 _KILLED_SWEEP = r"""
 import os, signal, sys, time
 from rbve.experiments import sweeps
