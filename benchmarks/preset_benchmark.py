@@ -9,7 +9,8 @@
 3. The compiled path: the same command with `--fuse --eval-backend jax` (each grid, a method's seeds x
    epsilons x settings on one task, as one program, the evaluations in-graph), in a fresh process:
    first one grid at a time (`--workers 1`, "compiled_serial"; local launcher only), then with the
-   CLI's default of concurrent grids (the cores, docs/decisions/0115; or --workers N); with
+   CLI's default of concurrent grids (the cores, each grid in a worker process pinned to one core,
+   docs/decisions/0115 and 0117; or --workers N); with
    --with-fused also `--eval-backend jax-fused` (the evaluations compiled with the updates before them).
 Each path starts with an empty persistent compilation cache of its own (rbve.jax_runtime: programs of
 equal HLO compile once within the path, none is carried over from another path or an earlier run; with
