@@ -142,6 +142,15 @@ def test_units_on_several_worker_threads_run_at_once_and_every_row_arrives(tmp_p
     local.run_sweep(specs, CountingRun(str(tmp_path / "log")), tmp_path / "x", workers=0, progress=False)
 
 
+@pytest.fixture
+def importable_tests(monkeypatch):
+  """Spawned worker processes unpickle this module's functions by name, with this process's sys.path:
+  append the repository root, so `tests.launch.test_launchers` imports there (pytest's importlib
+  mode does not put it on sys.path; appended, it shadows no installed package)."""
+  root = str(Path(__file__).resolve().parents[2])
+  monkeypatch.setattr(sys, "path", [*sys.path, root])
+
+
 class MeetingGroup:
   """A picklable group function for worker processes: each call waits (up to a minute) until `meet`
   calls have arrived in `rendezvous`, fails once for `fail_id`, and reports its process and CPUs."""
@@ -164,7 +173,7 @@ class MeetingGroup:
     return [{"score": synthetic_score(s), "pid": os.getpid(), "cpus": cpus} for s in unit]
 
 
-def test_units_in_worker_processes_run_at_once_each_pinned_to_one_cpu(tmp_path):
+def test_units_in_worker_processes_run_at_once_each_pinned_to_one_cpu(tmp_path, importable_tests):
   """workers=2, pool='processes': two spawned processes run units at once (a two-party rendezvous),
   each pinned to one CPU (distinct ones where there are two); a failed unit is recorded and runs again
   on the next call; a run function that does not pickle is refused with the fix."""
@@ -210,7 +219,7 @@ class DyingGroup:
     return [{"score": synthetic_score(s)} for s in unit]
 
 
-def test_a_dead_worker_process_is_reported_and_a_rerun_runs_what_is_left(tmp_path):
+def test_a_dead_worker_process_is_reported_and_a_rerun_runs_what_is_left(tmp_path, importable_tests):
   specs = _specs()  # 4 units
   group = DyingGroup(specs[6].run_id)  # the last unit
   res = local.run_sweep(
