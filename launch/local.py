@@ -1,4 +1,5 @@
-"""One-process launcher, and the results store every launcher shares.
+"""The local launcher (one process; concurrent units in pinned worker processes or threads), and the
+results store every launcher shares.
 
 A sweep's output directory holds
   runs.csv                  one row per finished run (its config, seed, score, wall time, metrics)
@@ -218,8 +219,8 @@ def run_sweep(
   workers: int = 1,
   pool: str = "auto",
 ) -> SweepResult:
-  """Runs every unfinished spec in this process, in order; with group_fn a cell's seeds at once
-  (or the groups `group_by` forms, default sweeps.group_by_seeds).
+  """Runs every unfinished spec, in order (in this process unless workers > 1); with group_fn a cell's
+  seeds at once (or the groups `group_by` forms, default sweeps.group_by_seeds).
 
   workers > 1 runs that many units at once (meant for whole-grid units): with pool 'processes' in
   spawned worker processes, each pinned to one of the CPUs this process may use, so every compiled
