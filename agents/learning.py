@@ -52,7 +52,6 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from rbve import jax_runtime
 from rbve.agents.config import AgentConfig
 from rbve.agents.loss_fns import LossParams
 from rbve.errors import ConfigError, NonFiniteLossError
@@ -292,13 +291,12 @@ class Learner:
     """init_pure run op by op (not compiled as one program): the same bits as jit(init_pure) (a test
     checks every agent), and each op's small program is compiled once per process and shared by every
     learner, where a jitted init compiled a program of its own per agent and network (0.6-1.2 s each;
-    docs/decisions/0117). The hash ops keep the rolled Threefry form, which compiles faster."""
-    with jax_runtime.rolled_threefry():
-      return self.init_pure(key)
+    docs/decisions/0117)."""
+    return self.init_pure(key)
 
   def init_seeds(self, keys: jax.Array) -> LearnerState:
     """States for S seeds at once (a leading seed axis on every leaf); keys [S] (or [S, 2] raw)."""
-    return self._init_seeds_jit(keys)  # vmapped, the unrolled hash compiles faster (0.34 s against 1.1)
+    return self._init_seeds_jit(keys)
 
   def policy_params(self, state: LearnerState) -> PolicyParams:
     return PolicyParams(params=state.params, log_alpha=state.log_alpha)

@@ -1,7 +1,6 @@
 """Process-wide JAX settings that make rbve's programs cheaper on CPU without changing a number.
 
   unroll_threefry_on_cpu()       # applied when rbve.agents is imported (RBVE_ROLLED_THREEFRY=1: not)
-  with rolled_threefry(): ...    # programs compiled here keep the loop (run-once programs: init)
   compilation_cache_environment(os.environ)   # the CLI's persistent XLA cache (RBVE_COMPILE_CACHE)
 
 1. JAX lowers the Threefry-2x32 hash (every jax.random call) on CPU as a rolled five-step loop, to keep
@@ -20,11 +19,9 @@
 
 from __future__ import annotations
 
-import contextlib
-import contextvars
 import os
 from pathlib import Path
-from typing import Iterator, Mapping
+from typing import Mapping
 
 import numpy as np
 
@@ -38,10 +35,8 @@ ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
 KEY_PARITY = 0x1BD11BDA
 
 
-def _rotl(x, d):
-  """x rotated left by d bits (uint32; d a Python int or a traced uint32)."""
-  d = np.uint32(d) if isinstance(d, int) else d
-  return (x << d) | (x >> (np.uint32(32) - d))
+def _rotl(x, d: int):
+  return (x << np.uint32(d)) | (x >> np.uint32(32 - d))
 
 
 def threefry2x32(k1, k2, x1, x2):
@@ -57,42 +52,6 @@ def threefry2x32(k1, k2, x1, x2):
     x[0] = x[0] + ks[(i + 1) % 3]
     x[1] = x[1] + ks[(i + 2) % 3] + np.uint32(i + 1)
   return x[0], x[1]
-
-
-def threefry2x32_rolled(k1, k2, x1, x2):
-  """The same hash as `threefry2x32` with its 5 key-injection steps as a loop (the form JAX lowers on
-  CPU): a smaller program that compiles faster, for programs run once."""
-  import jax  # lazy: the base layer imports no JAX at import time
-  import jax.numpy as jnp  # lazy: as above
-
-  rotations = jnp.asarray(ROTATIONS, jnp.uint32)
-  ks = (k1, k2, k1 ^ k2 ^ np.uint32(KEY_PARITY))
-
-  def step(i, carry):
-    x0, x1, a, b, c = carry  # a, b = ks[i+1 mod 3], ks[i+2 mod 3]
-    r = rotations[i % 2]
-    for j in range(4):
-      x0 = x0 + x1
-      x1 = _rotl(x1, r[j]) ^ x0
-    return x0 + a, x1 + b + (i + 1).astype(jnp.uint32), b, c, a
-
-  x0, x1, *_ = jax.lax.fori_loop(0, 5, step, (x1 + ks[0], x2 + ks[1], ks[1], ks[2], ks[0]))
-  return x0, x1
-
-
-_ROLLED_HERE = contextvars.ContextVar("rbve_rolled_threefry", default=False)
-
-
-@contextlib.contextmanager
-def rolled_threefry() -> Iterator[None]:
-  """Programs first compiled inside keep the rolled hash (same bits): for programs run once, such as
-  a learner's initialisation, where the loop costs nothing that matters and the unrolled hash would
-  double the compile time (0.6 s against 1.15 s for the bsuite MLP's init)."""
-  token = _ROLLED_HERE.set(True)
-  try:
-    yield
-  finally:
-    _ROLLED_HERE.reset(token)
 
 
 _UNROLLED = False
@@ -112,13 +71,7 @@ def unroll_threefry_on_cpu() -> bool:
     from jax.interpreters import mlir  # lazy: as above
   except ImportError:
     return False
-  unrolled = mlir.lower_fun(threefry2x32, multiple_results=True)
-  rolled = mlir.lower_fun(threefry2x32_rolled, multiple_results=True)
-
-  def lowering(ctx, *args):
-    return (rolled if _ROLLED_HERE.get() else unrolled)(ctx, *args)
-
-  mlir.register_lowering(threefry2x32_p, lowering, platform="cpu")
+  mlir.register_lowering(threefry2x32_p, mlir.lower_fun(threefry2x32, multiple_results=True), platform="cpu")
   _UNROLLED = True
   return True
 

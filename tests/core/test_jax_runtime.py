@@ -35,34 +35,6 @@ def test_threefry2x32_gives_the_published_answers_in_numpy_and_in_a_compiled_pro
   assert [int(o[0]) for o in compiled] == list(expected)
 
 
-@pytest.mark.parametrize("key, counter, expected", KNOWN_ANSWERS)
-def test_the_rolled_form_gives_the_same_answers_and_programs_compiled_in_its_context_hold_the_loop(
-  key, counter, expected
-):
-  args = [jnp.asarray(a) for a in u32(*key, *counter)]
-  assert [int(o[0]) for o in jax.jit(jax_runtime.threefry2x32_rolled)(*args)] == list(expected)
-  prim = jax.extend.random.threefry2x32_p
-  with jax_runtime.rolled_threefry():
-    rolled = jax.jit(lambda *a: prim.bind(*a)).lower(*args)
-  assert "stablehlo.while" in rolled.as_text()
-  # jit keeps a function's first lowering: a new function lowered outside the context is unrolled.
-  assert "stablehlo.while" not in jax.jit(lambda *a: prim.bind(*a)).lower(*args).as_text()
-  assert [int(o[0]) for o in rolled.compile()(*args)] == list(expected)
-
-
-def test_a_learner_init_keeps_the_rolled_hash_and_the_bits_of_the_unrolled_one():
-  from rbve.agents.builders import EnvironmentSpec, builder_for
-
-  builder = builder_for("BRr", batch_size=32)
-  learner = builder.make_learner(builder.make_networks(EnvironmentSpec((4,), np.dtype(np.float32), 3)))
-  key = jax.random.PRNGKey(11)
-  with jax_runtime.rolled_threefry():
-    state = jax.jit(learner.init_pure)(key)
-  unrolled = jax.jit(learner.init_pure)(key)
-  for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(unrolled)):
-    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-
-
 def test_the_cpu_lowering_is_the_unrolled_one_and_jax_random_draws_equal_the_numpy_transcription():
   assert jax_runtime.unroll_threefry_on_cpu()
   key = jnp.asarray([0x12345678, 0x9ABCDEF0], jnp.uint32)
