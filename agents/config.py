@@ -27,6 +27,7 @@ from rbve.agents import heads as heads_lib
 from rbve.agents import terms as terms_lib
 from rbve.agents.backups import BACKUP_NAMES as BACKUPS
 from rbve.agents.constants import EVALUATION_EPSILON
+from rbve.agents.terms.ranking import RANKING_VALUES, RANKING_WEIGHTS
 from rbve.errors import ConfigError
 
 
@@ -65,6 +66,10 @@ class AgentConfig:
     reparametrized: Q = alpha * Qhat, Qhat = tanh(.) in [-1, 1] (section 2.3).
     refine_gates: the refine-gated tanh of appendix E (see networks.py).
     ranking_coef, ranking_margin, ranking_beta: eq. 5's weight, nu and beta.
+    ranking_values: what the hinge ranks: 'q' (Q; alpha Qhat with alpha held fixed for a
+      reparametrised head) or 'qhat' (Qhat, appendix F's eqs. 13-14); equal without a scale.
+    ranking_weights: how eq. 5 weighs by G^B: 'batch_mean' (exp((G - mean_B G) / beta), as written)
+      or 'standardised' (exp((G - mean_B G) / (beta std_B G))); both guarded at e^20.
     alpha_reg_coef: weight of eq. 7's C(alpha) in L_alpha (1.0: eq. 7 added as written).
     alpha_batch_multiplier: B2 / B1 (appendix E: 4).
     alpha_lr_factor: eta2 / eta1 (appendix E: 1/2).
@@ -111,6 +116,8 @@ class AgentConfig:
   ranking_coef: float = 0.0
   ranking_margin: float = 0.05
   ranking_beta: float = 0.5
+  ranking_values: str = "q"
+  ranking_weights: str = "batch_mean"
   alpha_reg_coef: float = 1.0
   alpha_batch_multiplier: int = 4
   alpha_lr_factor: float = 0.5
@@ -232,6 +239,8 @@ class AgentConfig:
     choice("network", NETWORKS)
     choice("alpha_factor_mode", ALPHA_FACTOR_MODES)
     choice("crr_weight", CRR_WEIGHTS)
+    choice("ranking_values", RANKING_VALUES)
+    choice("ranking_weights", RANKING_WEIGHTS)
 
     def positive_int(field):
       value = getattr(self, field)
@@ -367,6 +376,8 @@ LATER_FIELDS: dict[str, Any] = {
   "crr_beta": 1.0,
   "crr_max_weight": 20.0,
   "crr_samples": 4,
+  "ranking_values": "q",
+  "ranking_weights": "batch_mean",
 }
 _LATER_FIELDS = LATER_FIELDS
 

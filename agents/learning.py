@@ -60,6 +60,12 @@ from rbve.errors import ConfigError, NonFiniteLossError
 LOSS_TERMS = ("loss", "td_loss", "ranking_loss", "cql_loss", "bc_loss", "alpha_loss", "alpha_reg_loss")
 
 
+# Gradient diagnostics (Learner._gradient_diagnostics) run once per compiled call of at least this many
+# updates by default (their cost, a forward and a backward pass per loss part, is then under 1%).
+DIAGNOSTICS_MIN_K = 100
+DIAGNOSTICS_STREAM = 0x6469  # fold_in constant of the diagnostics' batch key
+
+
 class LearnerState(NamedTuple):
   """Everything an update reads and writes (a pytree: checkpoint it whole)."""
 
@@ -121,6 +127,7 @@ class Learner:
     loss: Any = None,
     updates_per_call: Optional[int] = None,
     traced: Sequence[str] = (),
+    diagnostics: Optional[bool] = None,
   ):
     self._networks = networks
     self._config = config
@@ -172,6 +179,10 @@ class Learner:
       self._optimizer = self._make_optimizer(config.learning_rate)
       self._alpha_optimizer = optax.adam(self._alpha_lr(config.learning_rate), eps=config.adam_eps)
     self._group_optimizers = {g.name: self._make_optimizer(g.learning_rate) for g in self._groups}
+    can_diagnose = hasattr(loss, "parts") and not self._groups
+    if diagnostics and not can_diagnose:
+      raise ConfigError(f"agent {config.name}: its loss has no parts to take gradient diagnostics of")
+    self._diagnose = can_diagnose and (self._k >= DIAGNOSTICS_MIN_K if diagnostics is None else bool(diagnostics))
 
     self._update_jit = jax.jit(self._update_many)
     self._update_batches_jit = jax.jit(self._update_batches_many)
@@ -415,7 +426,32 @@ class Learner:
 
   def _update_many(self, state: LearnerState, store):
     state, per_step = self._scan(lambda s, _: self._sampled_step(s, store), state, None, self._k)
-    return (state,) + self._summarise(per_step)
+    means, first_bad = self._summarise(per_step)
+    if self._diagnose:
+      means.update(self._gradient_diagnostics(state, store))
+    return state, means, first_bad
+
+  def _gradient_diagnostics(self, state: LearnerState, store) -> dict:
+    """<part>_grad_norm = |grad_theta part| and <part>_grad_share = that norm / the sum of the parts'
+    norms, for each part of the theta loss (loss.parts: td_loss and the weighted terms), at the
+    state after the call's K updates, on one batch drawn from a stream of its own (fold_in of the
+    state's key: the training draws are unchanged)."""
+    k_sample, k_loss = jax.random.split(jax.random.fold_in(state.rng, DIAGNOSTICS_STREAM))
+    batch = store.sample(k_sample, self.sample_batch_size)
+    extra = {}
+    if self._traced_coefs:
+      extra["weights"] = {n: state.opt_state.hyperparams[n] for n in self._traced_coefs}
+    target = LossParams(state.target_params, state.target_log_alpha)
+
+    def parts(params):
+      return self._loss_fn.parts(self._networks, LossParams(params, state.log_alpha), target, batch, k_loss, **extra)
+
+    grads = jax.jacrev(parts)(state.params)
+    norms = {n: optax.global_norm(g) for n, g in grads.items()}
+    total = jnp.maximum(sum(norms.values()), jnp.finfo(jnp.float32).tiny)
+    out = {f"{n}_grad_norm": v for n, v in norms.items()}
+    out.update({f"{n}_grad_share": v / total for n, v in norms.items()})
+    return out
 
   def _update_batches_many(self, state: LearnerState, batches: Any):
     length = int(np.shape(batches.action)[0])

@@ -86,6 +86,23 @@ class TransitionLoss:
     return tuple(t.coef for t in self.terms if t.coef and t.weight is not None)
 
   def __call__(self, networks, online: LossParams, target: LossParams, batch, key, weights=None):
+    total, metrics, _ = self.compose(networks, online, target, batch, key, weights)
+    return total, metrics
+
+  def parts(self, networks, online: LossParams, target: LossParams, batch, key, weights=None) -> dict:
+    """The weighted parts of the theta loss {td_loss: ..., <term name>: weight x term} (the scale
+    terms of reparametrised agents, which train alpha alone, left out): what the learner's
+    gradient diagnostics differentiate one by one."""
+    return self.compose(networks, online, target, batch, key, weights)[2]
+
+  def compose(self, networks, online: LossParams, target: LossParams, batch, key, weights=None):
+    """(loss, metrics, theta parts): the loss of __call__, its metrics and `parts`.
+
+    Diagnostics among the metrics, beside the terms: <part>_share = |part| / sum |parts| over the
+    theta parts (td_loss and the terms, weighted); behaviour_value_error = mean Q(s, a) - G^B(s)
+    and behaviour_td_error = sqrt(mean (r + d Q'(s', a') - Q(s, a))^2) with a' the dataset's next
+    action and Q' the target network (rows with a valid next action), the fit of the behaviour
+    value whatever the backup; the head's own (rbve.agents.heads.base.Head.diagnostics)."""
     cfg, head, backup = self.config, self.head, self.backup
     b1 = cfg.batch_size
     inputs = head.sample_inputs(key, b1)
@@ -158,13 +175,18 @@ class TransitionLoss:
       out_t=out_t_all,
       out_t_online=out_t_online_all,
       has_target=has_target,
+      alpha=alpha_fixed,
     )
     ctx = head.term_view(ctx)
+    parts = {"td_loss": td_term} if backup.has_td else {}
     for term in self.terms:
       value = term(ctx)
       metrics[term.name] = value
       weight = term.weight if weights is None else weights.get(term.coef, term.weight)
-      total = total + (value if weight is None else weight * value)
+      weighted = value if weight is None else weight * value
+      total = total + weighted
+      if not term.scale_only:
+        parts[term.name] = weighted
     metrics["loss"] = total
 
     if head.has_values:
@@ -173,8 +195,31 @@ class TransitionLoss:
       metrics["q_max"] = jnp.max(q_sg)
       metrics["action_gap"] = jnp.mean(losses.action_gap(q_sg))
       metrics["ranking_violations"] = jnp.mean(losses.ranking_violations(q_sg, ctx.a_tm1, cfg.ranking_margin))
+      metrics.update(
+        self._behaviour_diagnostics(sg(q1), out_t_all, alpha_target, inputs, a_tm1, a_t, r_t, d_t, g, batch)
+      )
     metrics["alpha"] = jnp.exp(sg(online.log_alpha))
-    return total, metrics
+    if len(parts) > 1:
+      magnitude = {n: jnp.abs(sg(v)) for n, v in parts.items()}
+      norm = jnp.maximum(sum(magnitude.values()), jnp.finfo(jnp.float32).tiny)
+      metrics.update({f"{n}_share": m / norm for n, m in magnitude.items()})
+    metrics.update(ctx.diagnostics)
+    metrics.update(head.diagnostics(jax.tree.map(sg, out)))
+    return total, metrics, parts
+
+  def _behaviour_diagnostics(self, q, out_t_all, alpha_target, inputs, a_tm1, a_t, r_t, d_t, g, batch) -> dict:
+    """behaviour_value_error and behaviour_td_error (compose's docstring) on the first B1 rows."""
+    head, b1 = self.head, self.config.batch_size
+    q_a = head.q_of_action(q, a_tm1[:b1])
+    out = {"behaviour_value_error": jnp.mean(q_a - g[:b1])}
+    if out_t_all is not None:
+      sg = jax.lax.stop_gradient
+      q_t = head.action_values(jax.tree.map(lambda x: sg(x[:b1]), out_t_all), sg(alpha_target), inputs)
+      target = r_t[:b1] + d_t[:b1] * head.q_of_action(q_t, a_t[:b1])
+      valid = getattr(batch, "next_action_valid", None)
+      w = None if valid is None else valid[:b1].astype(jnp.float32)
+      out["behaviour_td_error"] = jnp.sqrt(weighted_mean(jnp.square(target - q_a), w))
+    return out
 
 
 def _check_transition_batches(config, head, batches, seeds: bool, rows: int) -> None:

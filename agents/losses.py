@@ -268,11 +268,44 @@ def ranking_regularizer(q_tm1: Array, a_tm1: Array, weights: Optional[Array] = N
   return jax.lax.stop_gradient(weights) * penalty
 
 
+def return_weight_exponents(
+  return_to_go: Array,
+  beta: float = 0.5,
+  mask: Optional[Array] = None,
+  standardise: bool = False,
+) -> Array:
+  """The exponents of eq. 5's weights before the guard: (G - mean_batch G) / beta, gradient stopped.
+
+  standardise=True divides G - mean by the batch's standard deviation of G as well (a reading in
+  which beta is a temperature in units of the spread of the returns, not of the reward:
+  (G - mean) / (beta * std), std floored at 1e-6 * max(max |G|, 1)). Masked-out rows get -inf.
+  The batch statistics are computed on G / scale, scale = max(max |G|, 1), so that no sum overflows
+  for finite returns. Shapes: return_to_go [B] -> [B].
+  """
+  chex.assert_rank(return_to_go, 1)
+  _check_concrete("beta", beta, 0.0, low_open=True)
+  g = jax.lax.stop_gradient(return_to_go)
+  valid = jnp.ones(g.shape, bool) if mask is None else mask.astype(bool)
+  if mask is not None:
+    chex.assert_equal_shape([return_to_go, mask])
+  g = jnp.where(valid, g, 0.0)
+  scale = jnp.maximum(jnp.max(jnp.abs(g)), 1.0)
+  count = jnp.maximum(jnp.sum(valid.astype(g.dtype)), 1.0)
+  mean = scale * (jnp.sum(g / scale) / count)
+  centred = jnp.where(valid, g - mean, 0.0)
+  if standardise:
+    var = jnp.sum(jnp.square(centred / scale)) / count
+    std = scale * jnp.maximum(jnp.sqrt(var), 1e-6)
+    centred = centred / std
+  return jax.lax.stop_gradient(jnp.where(valid, centred / beta, -jnp.inf))
+
+
 def return_weights(
   return_to_go: Array,
   beta: float = 0.5,
   mask: Optional[Array] = None,
   max_exponent: Optional[float] = DEFAULT_MAX_EXPONENT,
+  standardise: bool = False,
 ) -> Array:
   """Ranking weights of eq. 5: exp(min((G - mean_batch G) / beta, max_exponent)), gradient stopped.
 
@@ -283,26 +316,14 @@ def return_weights(
   G - mean <= beta * max_exponent.
   Large negative exponents underflow to 0, their exact limit; max_exponent=None computes eq. 5
   unguarded (and overflows as described). Where `mask` ([B], true for real examples) is given, the
-  mean runs over masked-in examples and masked-out weights are 0.
+  mean runs over masked-in examples and masked-out weights are 0. standardise=True: the exponent is
+  (G - mean) / (beta * std_batch G) (`return_weight_exponents`).
   Shapes: return_to_go [B] -> [B].
   """
-  chex.assert_rank(return_to_go, 1)
-  _check_concrete("beta", beta, 0.0, low_open=True)
-  g = jax.lax.stop_gradient(return_to_go)
-  valid = jnp.ones(g.shape, bool) if mask is None else mask.astype(bool)
-  if mask is not None:
-    chex.assert_equal_shape([return_to_go, mask])
-  g = jnp.where(valid, g, 0.0)
-  # Batch mean computed on g / scale so that the sum cannot overflow for any finite returns.
-  scale = jnp.maximum(jnp.max(jnp.abs(g)), 1.0)
-  count = jnp.maximum(jnp.sum(valid.astype(g.dtype)), 1.0)
-  mean = scale * (jnp.sum(g / scale) / count)
-  centred = jnp.where(valid, g - mean, -jnp.inf)
-  exponent = centred / beta
+  exponent = return_weight_exponents(return_to_go, beta, mask, standardise)
   if max_exponent is not None:
     exponent = jnp.minimum(exponent, max_exponent)
-  weights = jnp.exp(exponent)
-  return jax.lax.stop_gradient(weights)
+  return jax.lax.stop_gradient(jnp.exp(exponent))
 
 
 def alpha_regularizer(q_tm1_a: Array, return_to_go: Array) -> Array:

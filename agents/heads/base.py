@@ -120,6 +120,11 @@ class Head:
     [rows, A] values here; see rbve.agents.heads.decoupled)."""
     return ctx
 
+  def diagnostics(self, out: NetworkOutput) -> dict:
+    """Scalar metrics of the network output on a batch (gradient stopped), logged with the loss's."""
+    del out
+    return {}
+
   def q_of_action(self, values, a) -> jax.Array:
     """values[b, a[b]] [B] (Q(s, a) from a head's values)."""
     return losses.select(values, a)

@@ -138,6 +138,10 @@ class DecoupledQ(Head):
     """Q_d(s, .) [B, D, K] (the inner head's map on every dimension)."""
     return self.inner.action_values(out, alpha, inputs)
 
+  def diagnostics(self, out):
+    """The inner head's diagnostics on every dimension's values."""
+    return self.inner.diagnostics(out)
+
   def q_of_action(self, values, a):
     """mean_d values[b, d, a[b, d]]: [B, D, K], [B, D] -> [B]."""
     picked = jnp.take_along_axis(values, a[..., None], axis=-1)[..., 0]

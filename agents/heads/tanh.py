@@ -10,6 +10,8 @@ from rbve.agents import losses
 from rbve.agents.heads.base import Head
 from rbve.agents.modules import NetworkOutput, TanhHead, make_torso
 
+SATURATED = 0.99  # |Qhat| above this counts as tanh's saturated regime (the qhat_saturated metric)
+
 
 class TanhQ(Head):
   name = "tanh"
@@ -36,6 +38,12 @@ class TanhQ(Head):
     """Q = alpha Qhat."""
     del inputs
     return alpha * out.values
+
+  def diagnostics(self, out):
+    """qhat_saturated: the share of tanh outputs with |Qhat| > 0.99 (section 2.3's saturated regime);
+    qhat_abs_mean: mean |Qhat|."""
+    qhat = jnp.abs(out.values)
+    return {"qhat_saturated": jnp.mean((qhat > SATURATED).astype(jnp.float32)), "qhat_abs_mean": jnp.mean(qhat)}
 
   def bootstrap_action(self, backup, out_t, out_t_online, a_t):
     """a' of eq. 6: the dataset's a_t (SARSA), None (max over Qhat', 'max'), or the online

@@ -59,6 +59,7 @@ def alpha_terms(ctx):
 
 class AlphaTd(Term):
   name = "alpha_loss"
+  scale_only = True
 
   @classmethod
   def from_config(cls, config):
@@ -70,6 +71,7 @@ class AlphaTd(Term):
 
 class AlphaRegularizer(Term):
   name = "alpha_reg_loss"
+  scale_only = True
 
   @classmethod
   def from_config(cls, config):

@@ -16,7 +16,9 @@ class LossContext:
   a_tm1, r_t, d_t, a_t, g: the batch's action, reward, discount, next action and G^B, rows B1;
   batch: the whole batch (B2 rows for reparametrised agents); out_t, out_t_online: next-state
   outputs over all rows (None where the backup needs none); has_target [B2] or None;
-  online, target: LossParams (params, log_alpha); cache: a dict terms may share results through.
+  online, target: LossParams (params, log_alpha); alpha: the scale exp(log_alpha) held fixed (1 for
+  heads without one); cache: a dict terms may share results through; diagnostics: a dict of scalar
+  metrics a term may add (logged with the loss's metrics, not differentiated).
   A head's term_view may map q, the actions, r_t, d_t, g and out to rows of its own (the decoupled
   head: one row per action dimension); `unviewed` is then the context before that view.
   """
@@ -39,7 +41,9 @@ class LossContext:
   out_t: Any = None
   out_t_online: Any = None
   has_target: Optional[jax.Array] = None
+  alpha: Any = 1.0
   cache: dict = dataclasses.field(default_factory=dict)
+  diagnostics: dict = dataclasses.field(default_factory=dict)
   unviewed: Optional["LossContext"] = None
 
 
@@ -56,6 +60,7 @@ class Term:
 
   name = ""
   coef = ""
+  scale_only = False  # True: the term trains the scale alpha alone (no gradient reaches theta)
 
   def __init__(self, weight: Optional[float] = None):
     self.weight = weight

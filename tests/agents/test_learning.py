@@ -177,15 +177,23 @@ def test_each_agent_runs_with_finite_metrics(name, store):
   cfg = learner.config
   expected = {"loss", "td_loss", "alpha"}
   if cfg.head != "bc":
-    expected |= {"q_mean", "q_max", "action_gap", "ranking_violations"}
+    expected |= {"q_mean", "q_max", "action_gap", "ranking_violations", "behaviour_value_error"}
+  if cfg.backup in ("sarsa", "max", "double_q"):
+    expected.add("behaviour_td_error")
+  parts = ["td_loss"] if cfg.backup != "none" else []
   if cfg.ranking_coef:
-    expected.add("ranking_loss")
+    expected |= {"ranking_loss", "ranking_at_guard", "ranking_weight_mean"}
+    parts.append("ranking_loss")
   if cfg.reparametrized:
-    expected |= {"alpha_loss", "alpha_reg_loss"}
+    expected |= {"alpha_loss", "alpha_reg_loss", "qhat_saturated", "qhat_abs_mean"}
   if cfg.cql_coef:
     expected.add("cql_loss")
+    parts.append("cql_loss")
   if cfg.bc_coef:
     expected.add("bc_loss")
+    parts.append("bc_loss")
+  if len(parts) > 1:  # each part's share of the loss (K = 3: no gradient diagnostics)
+    expected |= {f"{p}_share" for p in parts}
   assert set(metrics) == expected
   # Parameters moved, the target did not (period 2500).
   assert not _leaves_equal(state.params, state.target_params)

@@ -160,6 +160,24 @@ def test_return_weights_by_hand():
     losses.return_weights(jnp.array([1.0, 2.0]), beta=0.0)
 
 
+def test_return_weights_standardised_by_hand():
+  g = jnp.array([1.0, 2.0, 3.0])
+  # Mean 2, population std sqrt(2/3): exponents [-1, 0, 1] / (0.5 sqrt(2/3)).
+  z = 1.0 / (0.5 * math.sqrt(2.0 / 3.0))
+  _close(losses.return_weights(g, standardise=True), [math.exp(-z), 1.0, math.exp(z)], rtol=1e-5)
+  # Scale-free: the same weights for returns 100 times larger, where eq. 5 as written hits the guard.
+  _close(losses.return_weights(100.0 * g, standardise=True), [math.exp(-z), 1.0, math.exp(z)], rtol=1e-5)
+  _close(losses.return_weights(100.0 * g), [0.0, 1.0, math.exp(20)], rtol=1e-5)
+  # Equal returns: std floored, every exponent 0.
+  _close(losses.return_weights(jnp.full(4, 7.0), standardise=True), np.ones(4))
+  # A mask leaves padded rows out of mean and std: mean 2, std 1 over [1, 3].
+  w = losses.return_weights(jnp.array([1.0, 3.0, 500.0]), mask=jnp.array([True, True, False]), standardise=True)
+  _close(w, [math.exp(-2), math.exp(2), 0.0], rtol=1e-5)
+  np.testing.assert_array_equal(
+    np.asarray(losses.return_weight_exponents(g)), np.log(np.asarray(losses.return_weights(g))).round(5)
+  )
+
+
 def test_return_weights_mask():
   w = losses.return_weights(jnp.array([1.0, 3.0, 100.0]), mask=jnp.array([True, True, False]))
   # Mean over the two real examples is 2: [e^-2, e^2], padded example 0.
