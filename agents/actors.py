@@ -89,7 +89,7 @@ class EvalResult:
       "overestimation_error": self.overestimation_error,
       "value_error": self.value_error,
       "squared_value_error": self.squared_value_error,
-      "mean_q": float(np.mean(self.predicted_q)) if self.predicted_q.size else float("nan"),
+      "q_mean": float(np.mean(self.predicted_q)) if self.predicted_q.size else float("nan"),
       "episodes": float(self.num_episodes),
       "episode_length": (float(np.mean(self.episode_lengths)) if self.num_episodes else float("nan")),
     }

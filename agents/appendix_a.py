@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from rbve.agents import losses
+from rbve.agents import heads, losses
 from rbve.agents.networks import AgentNetworks, NetworkOutput
 from rbve.types import Transitions
 
@@ -145,7 +145,7 @@ def networks(w0: float = 1.0) -> AgentNetworks:
 
   return AgentNetworks(
     transformed=hk.without_apply_rng(hk.transform(fn)),
-    head="q",
+    head=heads.make("q"),
     num_actions=NUM_ACTIONS,
     observation_shape=(1,),
     observation_dtype=np.dtype(np.float32),

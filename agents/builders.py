@@ -11,7 +11,7 @@ Final public API (stable; rbve.experiments builds on it):
     .config -> AgentConfig;  .head -> the rbve.agents.heads Head object
     .make_networks(spec: EnvironmentSpec) -> AgentNetworks (RecurrentNetworks for recurrent cores)
     .make_learner(networks: AgentNetworks, spec: EnvironmentSpec | None = None, *,
-                  updates_per_call: int | None = None) -> Learner
+                  updates_per_call: int | None = None, traced: tuple[str, ...] = ()) -> Learner
     .make_policy(networks: AgentNetworks, evaluation: bool = True, epsilon: float | None = None)
         -> policy(policy_params: PolicyParams, key, observation [*obs])
            -> (action int32[], q float32[])
@@ -200,19 +200,27 @@ class AgentBuilder:
     return self._head.make_networks(self._config, spec)
 
   def make_learner(
-    self, networks: AgentNetworks, spec: Optional[EnvironmentSpec] = None, *, updates_per_call: Optional[int] = None
+    self,
+    networks: AgentNetworks,
+    spec: Optional[EnvironmentSpec] = None,
+    *,
+    updates_per_call: Optional[int] = None,
+    traced: tuple[str, ...] = (),
   ) -> Learner:
-    """The generic Learner for this config. `spec`, if given, is checked against the networks (a
-    PRNG key passed here, as an earlier draft of the interface had it, is ignored: keys go to
-    learner.init(key))."""
-    if not hasattr(spec, "num_actions"):
-      spec = None
+    """The generic Learner for this config (`traced`: hyperparameters held in its state, see Learner).
+    `spec`, if given, is checked against the networks."""
     if spec is not None and spec.num_actions != networks.num_actions:
       raise ConfigError(
         f"make_learner: spec has {spec.num_actions} actions, the networks "
         f"{networks.num_actions}; build the networks from the same spec"
       )
-    return Learner(networks, self._config, loss=self._head.make_loss(self._config), updates_per_call=updates_per_call)
+    return Learner(
+      networks,
+      self._config,
+      loss=self._head.make_loss(self._config),
+      updates_per_call=updates_per_call,
+      traced=tuple(traced),
+    )
 
   def make_policy(self, networks: AgentNetworks, evaluation: bool = True, epsilon: Optional[float] = None) -> Policy:
     """policy(policy_params, key, observation) -> (action, q_of_action); see the module doc

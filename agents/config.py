@@ -205,7 +205,7 @@ class AgentConfig:
   @property
   def network_head(self) -> str:
     """The registered head (rbve.agents.heads): 'tanh' for a reparametrised 'q' head, else `head`."""
-    return "tanh" if self.reparametrized and self.head == "q" else self.head
+    return heads_lib.HEADS[self.head].network_head(self.reparametrized)
 
   @property
   def recurrent(self) -> bool:
@@ -339,11 +339,6 @@ class AgentConfig:
     if not head_cls.has_values and self.bc_coef <= 0:
       raise ConfigError(
         f"AgentConfig {self.name}: head='bc' trains only the BC loss; bc_coef must be > 0, found {self.bc_coef}"
-      )
-    if self.head == "iqn" and self.backup not in ("sarsa", "max", "double_q"):
-      raise ConfigError(
-        f"AgentConfig {self.name}: head='iqn' needs a bootstrapped backup "
-        f"('sarsa', 'max' or 'double_q'), found {self.backup!r}"
       )
     if self.backup == "none" and head_cls.has_values:
       raise ConfigError(f"AgentConfig {self.name}: backup='none' (no TD term) is only for head='bc'")

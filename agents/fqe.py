@@ -141,6 +141,10 @@ class FQELoss(TransitionLoss):
     metrics = {"td_loss": td_term, "loss": td_term, "q_mean": jnp.mean(q), "alpha": jnp.ones((), jnp.float32)}
     return td_term, metrics
 
+  def parts(self, networks, online, target, batch, key):
+    """The one part of the loss, the TD term (the learner's gradient diagnostics)."""
+    return {"td_loss": self(networks, online, target, batch, key)[0]}
+
 
 def critic_config(
   *,

@@ -66,7 +66,7 @@ class InGraphEvaluation(NamedTuple):
       "overestimation_error": per_step(jnp.maximum(errors, 0.0) ** 2),
       "value_error": per_step(errors),
       "squared_value_error": per_step(errors**2),
-      "mean_q": per_step(self.predicted_q),
+      "q_mean": per_step(self.predicted_q),
       "episodes": jnp.float32(self.episode_returns.shape[0]),
       "episode_length": jnp.mean(lengths.astype(jnp.float32)),
     }

@@ -287,6 +287,9 @@ class Learner:
       opt_state = {g.name: self._group_optimizers[g.name].init(params[g.name]) for g in self._groups}
     else:
       opt_state = self._optimizer.init(params)
+    if self._traced_coefs:  # the traced coefficients beside the learning rate (optax keeps only its own)
+      coefs = {n: jnp.asarray(getattr(self._config, n), jnp.float32) for n in self._traced_coefs}
+      opt_state = opt_state._replace(hyperparams={**opt_state.hyperparams, **coefs})
     return LearnerState(
       params=params,
       target_params=params,

@@ -16,7 +16,7 @@ saturation.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, NamedTuple, Optional, Sequence
+from typing import Any, NamedTuple, Optional, Sequence
 
 import haiku as hk
 import jax
@@ -191,9 +191,6 @@ def cosine_embedding(taus: jax.Array, num_cosines: int = IQN_NUM_COSINES) -> jax
 # ------------------------------------------------------------------------------------------------
 # A transformed network with its head.
 
-# Set by rbve.agents.heads on import: head name -> Head object (so AgentNetworks(head='q') works).
-_head_resolver: Optional[Callable[[str], Any]] = None
-
 
 @dataclasses.dataclass(frozen=True)
 class AgentNetworks:
@@ -203,7 +200,7 @@ class AgentNetworks:
   apply(params, observation [B, *obs], taus [B, N] or None, head_weights [H] or None)
     -> NetworkOutput (taus for IQN; head_weights for REM: the mixture sum_k w_k Q_k [B, A]
     instead of the heads [B, H, A]).
-  `head` is a rbve.agents.heads Head (a registered name is resolved to one with default options).
+  `head` is a rbve.agents.heads Head object (rbve.agents.heads.make(name) gives one with default options).
   action_grid: the bin values [D, K] of float actions (rbve.agents.heads.decoupled), else None.
   """
 
@@ -214,10 +211,6 @@ class AgentNetworks:
   observation_dtype: Any
   num_heads: int = 1
   action_grid: Any = None
-
-  def __post_init__(self):
-    if isinstance(self.head, str):
-      object.__setattr__(self, "head", _head_resolver(self.head))
 
   def dummy_observation(self, batch_size: int = 1) -> jax.Array:
     return jnp.zeros((batch_size,) + tuple(self.observation_shape), self.observation_dtype)

@@ -10,7 +10,7 @@ after the other, from the same datasets (uniform-random behaviour, written once 
 directory; seed s trains on the dataset of behaviour seed s):
   python   run_experiment per run, evaluation in bsuite's Python environments (today's path)
   jax      run_experiment per run, eval_backend='jax' (in-graph evaluation)
-  grid     rbve.launch.grid.run_grid: the whole cell as one vmapped program, in-graph evaluation
+  grid     rbve.experiments.plan.run: the whole cell as one plan (one vmapped program), in-graph evaluation
 Each way runs twice: 'cold' after forgetting every compiled program and loaded dataset (today's
 path compiles one program per setting, the grid one per cell), 'warm' again with them kept; the
 ratios python/jax and python/grid are measured in the same run. --tiny: catch, BR, 2 seeds x 2 learning
@@ -97,17 +97,15 @@ def main() -> None:
 
   import jax
 
-  from rbve.experiments import restore, sweeps
-  from rbve.experiments import run as run_lib
+  from rbve.experiments import data, evaluation, plan, restore, sweeps
   from rbve.experiments.config import ExperimentConfig
   from rbve.experiments.run import run_experiment
-  from rbve.launch import grid
 
   def forget() -> None:
     restore.clear_programs()
-    run_lib._STORES.clear()
-    run_lib._ACTORS.clear()
-    grid._CACHE.clear()
+    data.clear_stores()
+    evaluation._ACTORS.clear()
+    evaluation._GRID.clear()
     jax.clear_caches()
 
   print(
@@ -154,7 +152,7 @@ def main() -> None:
         def run(way: str) -> float:
           t0 = time.perf_counter()
           if way == "grid":
-            grid.run_grid(configs("jax"))
+            plan.run(configs("jax"))
           else:
             for c in configs(way):
               run_experiment(c)

@@ -4,12 +4,12 @@
 
 For each method, every setting of its paper grid (appendix D.1: learning rates x its regularisation
 coefficients) x the 5 seeds (BRr: 3 x 5 x 5 = 75 runs) trains as one vmapped program, the learning rate
-and the coefficient traced (rbve.launch.grid's Learner); all runs sample one random-policy cartpole
+and the coefficient traced (the Learner of rbve.experiments.plan); all runs sample one random-policy cartpole
 dataset built in this process (no TensorFlow needed). It measures:
   compile_s             the first call (compiling K updates for all R runs)
   seed_updates_per_s    R x K x calls / seconds over >= --seconds of calls
   eval_s                one in-graph evaluation of all R runs (10 episodes each, full cartpole episodes,
-                        grid.grid_evaluate_fn), timed after compiling
+                        evaluation.members_evaluate_fn), timed after compiling
   fused_call_s          the K updates and that evaluation in one call (eval_backend 'jax-fused'),
                         against update_call_s, the K updates alone
 and projects the paper preset (9,450 runs x 2M updates, an evaluation of 10 episodes every 20,000
@@ -64,7 +64,7 @@ def time_method(method: str, store: Any, *, seconds: float, k: int, episodes: in
   from rbve.agents import builders
   from rbve.agents.learning import Learner
   from rbve.datasets import device_store
-  from rbve.launch import grid
+  from rbve.experiments import evaluation
 
   settings, seeds, field = method_grid(method, tiny)
   builder = builders.builder_for(method)
@@ -95,7 +95,7 @@ def time_method(method: str, store: Any, *, seconds: float, k: int, episodes: in
   rate = runs * k * calls / elapsed
 
   policy = builder.make_policy(networks, evaluation=True)
-  fused = grid.grid_update_and_evaluate_fn(learner, policy, "cartpole", agent.discount, episodes, 1)
+  fused = evaluation.members_update_and_evaluate_fn(learner, policy, "cartpole", agent.discount, episodes, 1)
   eval_seeds = list(range(runs))
   t2 = time.perf_counter()
   states, _, _ = fused(states, stacked, eval_seeds)
@@ -107,7 +107,7 @@ def time_method(method: str, store: Any, *, seconds: float, k: int, episodes: in
   states, _ = learner.update_seeds(states, stacked, stacked_store=True)
   jax.block_until_ready(states)
   update_s = time.perf_counter() - t4
-  evaluate = grid.grid_evaluate_fn(policy, "cartpole", agent.discount, episodes, 1)
+  evaluate = evaluation.members_evaluate_fn(policy, "cartpole", agent.discount, episodes, 1)
   evaluate(learner.policy_params(states), eval_seeds)  # compile
   t5 = time.perf_counter()
   results = evaluate(learner.policy_params(states), eval_seeds)

@@ -4,9 +4,9 @@
       [--tasks ...] [--methods ...] [--workers N] [--skip-serial] [--with-fused] [--warm-rerun] [--out DIR]
 
 1. The preset's datasets are generated first (timed on their own; both paths then read the same cache).
-2. Today's path: `rbve experiment bsuite --preset P --launcher L` (one run after another, evaluation in
-   bsuite's Python environments), in a fresh process.
-3. The compiled path: the same command with `--fuse --eval-backend jax` (each grid, a method's seeds x
+2. The one-by-one path: `rbve experiment bsuite --preset P --launcher L --no-fuse --eval-backend python`
+   (one run after another, evaluation in bsuite's Python environments), in a fresh process.
+3. The compiled path, the default: `rbve experiment bsuite --preset P --launcher L` (each grid, a method's seeds x
    epsilons x settings on one task, as one program, the evaluations in-graph), in a fresh process:
    first one grid at a time (`--workers 1`, "compiled_serial"; local launcher only), then with the
    CLI's default of concurrent grids (the cores, each grid in a worker process pinned to one core,
@@ -125,7 +125,7 @@ def main() -> int:
   workers = [] if args.workers is None or on_ray else ["--workers", str(args.workers)]
   facts["workers"] = None if on_ray else args.workers if args.workers is not None else local.default_workers()
   paths = {
-    "today": [],
+    "today": ["--no-fuse", "--eval-backend", "python"],  # one run after another, bsuite's Python envs
     "compiled_serial": ["--fuse", "--eval-backend", "jax", "--workers", "1"],  # one grid at a time
     "compiled": ["--fuse", "--eval-backend", "jax", *workers],
     "compiled_fused": ["--fuse", "--eval-backend", "jax-fused", *workers],

@@ -5,7 +5,7 @@
 
 For each (method, task) at epsilon 0 with the reduced preset's settings, one cell (all its seeds) is
 run twice in this process: each seed by run_experiment in turn, then all seeds as one vmapped
-program (rbve.launch.local.run_seeds_vmapped), each from a fresh working directory; both print their
+program (a plan of the cell's seeds, rbve.experiments.plan), each from a fresh working directory; both print their
 wall time and the ratio. Then, per method, the learner's update throughput (K updates per
 compiled call, one seed vs `--paper-seeds` vmapped) and the evaluation cost per environment step
 are measured and extrapolated to the paper preset (2M updates, batch 128, an evaluation of 10
@@ -36,7 +36,7 @@ def time_cell(specs: list[RunSpec], work: Path, data_root: str | None) -> tuple[
   seq = [bsuite_study.run_spec(s, seq_dir / s.run_id, data_root=data_root) for s in specs]
   t_seq = time.perf_counter() - t0
   t0 = time.perf_counter()
-  vm = bsuite_study.run_group(specs, [vm_dir / s.run_id for s in specs], data_root=data_root)
+  vm = bsuite_study.run_members(specs, [vm_dir / s.run_id for s in specs], data_root=data_root)
   t_vm = time.perf_counter() - t0
   return t_seq, t_vm, [m["score"] for m in seq], [m["score"] for m in vm]
 
@@ -47,7 +47,7 @@ def update_throughput(method: str, dataset: str, seeds: int, calls: int = 3) -> 
   import jax.numpy as jnp
 
   from rbve.agents import builders
-  from rbve.launch import local
+  from rbve.experiments import data
 
   builder = builders.builder_for(method, batch_size=128)
   store = builder.make_dataset_iterator(dataset)
@@ -61,9 +61,9 @@ def update_throughput(method: str, dataset: str, seeds: int, calls: int = 3) -> 
     state, _ = learner.update(state, store)
   jax.block_until_ready(state)
   one = calls * 1000 / (time.perf_counter() - t0)
-  stacked = local.stack_stores([store] * seeds)
+  stacked = data.stack_stores([store] * seeds)
   states = learner.init_seeds(jnp.stack([jax.random.PRNGKey(i) for i in range(seeds)]))
-  update = local._vmapped_update(learner)  # pylint: disable=protected-access
+  update = lambda s, st: learner.update_seeds(s, st, stacked_store=True)  # noqa: E731
   states, _ = update(states, stacked)
   jax.block_until_ready(states)
   t0 = time.perf_counter()

@@ -7,12 +7,13 @@ are imported only when their command runs, so `rbve --help` stays fast (JAX and 
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import os
 import sys
 
 import rbve
-from rbve import errors, jax_runtime
+from rbve import errors, jax_runtime, signals
 
 # (command words) -> (module, one-line help)
 COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
@@ -46,12 +47,30 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
 }
 
 
+# Commands that train or evaluate: they say which JAX backend runs them.
+JAX_COMMANDS = {("demo",), ("train",), ("evaluator",), ("evaluate-offline",), ("export",)} | {
+  w for w in COMMANDS if w[0] == "experiment"
+}
+
+
 def _top_level_help() -> str:
-  lines = ["usage: rbve COMMAND [SUBCOMMAND] [options]", "", "commands:"]
+  lines = ["usage: rbve [--verbose] COMMAND [SUBCOMMAND] [options]", "", "commands:"]
   for words, (_, text) in COMMANDS.items():
     lines.append(f"  {' '.join(words):<22} {text}")
   lines.append("")
-  lines.append("Run `rbve COMMAND [SUBCOMMAND] --help` for a command's options.")
+  lines.append("Run `rbve COMMAND [SUBCOMMAND] --help` for a command's options. --verbose (or RBVE_VERBOSE=1) shows")
+  lines.append("TensorFlow's and absl's own start-up logging, hidden by default.")
+  return "\n".join(lines)
+
+
+def _group_help(group: str) -> str:
+  """The subcommands of `rbve GROUP` (dataset, experiment)."""
+  lines = [f"usage: rbve {group} SUBCOMMAND [options]", "", f"{group} subcommands:"]
+  for words, (_, text) in COMMANDS.items():
+    if words[0] == group and len(words) > 1:
+      lines.append(f"  {words[1]:<16} {text}")
+  lines.append("")
+  lines.append(f"Run `rbve {group} SUBCOMMAND --help` for its options.")
   return "\n".join(lines)
 
 
@@ -63,13 +82,27 @@ def _find(argv: list[str]) -> tuple[tuple[str, ...], list[str]] | None:
   return None
 
 
+def _say_backend() -> None:
+  import jax
+
+  devices = jax.devices()
+  print(f"rbve: JAX {jax.__version__} on {jax.default_backend()} ({len(devices)} device(s))", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
   argv = list(sys.argv[1:] if argv is None else argv)
-  if not argv or argv[0] in ("-h", "--help"):
+  if argv and argv[0] == "--verbose":
+    os.environ["RBVE_VERBOSE"] = "1"
+    argv = argv[1:]
+  if not argv or argv[0] in ("-h", "--help", "help"):
     print(_top_level_help())
     return 0
   if argv[0] == "--version":
     print(rbve.__version__)
+    return 0
+  groups = {w[0] for w in COMMANDS if len(w) > 1}
+  if argv[0] in groups and (len(argv) == 1 or argv[1] in ("-h", "--help", "help")):
+    print(_group_help(argv[0]))
     return 0
   found = _find(argv)
   if found is None:
@@ -80,6 +113,7 @@ def main(argv: list[str] | None = None) -> int:
   words, rest = found
   module_name, text = COMMANDS[words]
   os.environ.update(jax_runtime.compilation_cache_environment(os.environ))  # before JAX is imported
+  os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "0" if os.environ.get("RBVE_VERBOSE") else "2")
   try:
     module = importlib.import_module(module_name)
   except ModuleNotFoundError as e:
@@ -90,14 +124,30 @@ def main(argv: list[str] | None = None) -> int:
   parser = argparse.ArgumentParser(prog=f"rbve {' '.join(words)}", description=text)
   module.add_arguments(parser)
   args = parser.parse_args(rest)
-  try:
-    return int(module.run(args) or 0)
-  except errors.RbveError as e:
-    print(f"rbve: error: {e}", file=sys.stderr)
-    return 2
-  except KeyboardInterrupt:
-    print("rbve: interrupted", file=sys.stderr)
-    return 130
+  with signals.graceful():
+    try:
+      if words in JAX_COMMANDS:
+        _say_backend()
+      return int(module.run(args) or 0)
+    except errors.StopRequested as e:
+      print(f"rbve: {e}", file=sys.stderr)
+      return signals.STOPPED_EXIT_CODE
+    except errors.RbveError as e:
+      print(f"rbve: error: {e}", file=sys.stderr)
+      return 2
+    except OSError as e:
+      if e.errno == errno.ENOSPC:
+        where = f" writing {e.filename}" if getattr(e, "filename", None) else ""
+        print(
+          f"rbve: error: no space left on the device{where}: free space there, then run the same command "
+          "again (complete files were kept; partial ones are removed or ignored on the rerun)",
+          file=sys.stderr,
+        )
+        return 2
+      raise
+    except KeyboardInterrupt:
+      print("rbve: interrupted", file=sys.stderr)
+      return 130
 
 
 if __name__ == "__main__":

@@ -35,3 +35,24 @@ class CheckpointWriteError(RbveError, OSError):
 
 class RunRecordError(ConfigError):
   """A run directory has no run record (run.json), or one of another format version."""
+
+
+class LockedError(RbveError, RuntimeError):
+  """A directory (a run's workdir, a study's output, a dataset root) is in use by another process.
+
+  The message names the holder (pid, host, since when, its command) and the fix (rbve.locks)."""
+
+
+class StopRequested(RbveError):
+  """SIGTERM or SIGINT asked the process to stop; the work in flight was finished and checkpointed.
+
+  `step` is the update step the checkpoint holds (None where there is no step, e.g. an evaluator);
+  the CLI prints one line and exits with STOPPED_EXIT_CODE (rbve.signals)."""
+
+  def __init__(self, message: str, step: int | None = None):
+    super().__init__(message)
+    self.step = step
+
+
+class DiskFullError(RbveError, OSError):
+  """A write failed for lack of space (ENOSPC); the message names the path, says what was kept, and the fix."""

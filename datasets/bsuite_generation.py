@@ -18,6 +18,7 @@ d_{T-1}, and is_terminal = (d_{T-1} == 0).
 from __future__ import annotations
 
 import os
+import shutil
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -271,7 +272,6 @@ def is_complete(path: str | os.PathLike) -> bool:
 
 def remove_stale_temporaries(path: str | os.PathLike) -> list[Path]:
   """Removes the write_rlds temporaries (.<name>.tmp-*) a killed run left beside `path`."""
-  import shutil
 
   path = Path(path)
   if not path.parent.is_dir():

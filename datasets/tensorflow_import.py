@@ -6,22 +6,59 @@ these two functions, and nowhere at module level (docs/decisions/0036-tensorflow
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
+import sys
+import tempfile
+from typing import Iterator
+
+VERBOSE_ENV = "RBVE_VERBOSE"  # set (the CLI's --verbose) to see TensorFlow's own start-up logging
+
+
+def verbose() -> bool:
+  return os.environ.get(VERBOSE_ENV, "") not in ("", "0")
+
+
+@contextlib.contextmanager
+def quiet_native_stderr() -> Iterator[None]:
+  """Hides what native code writes to file descriptor 2 meanwhile (TensorFlow's and absl's C++ start-up
+  lines: "Could not find cuda drivers", "failed call to cuInit" on a machine without a GPU), unless
+  verbose(); if the block raises, what was written is passed on to stderr with the error."""
+  if verbose():
+    yield
+    return
+  sys.stderr.flush()
+  saved = os.dup(2)
+  with tempfile.TemporaryFile() as captured:
+    os.dup2(captured.fileno(), 2)
+    try:
+      yield
+    except BaseException:
+      os.dup2(saved, 2)
+      captured.seek(0)
+      sys.stderr.write(captured.read().decode(errors="replace"))
+      raise
+    finally:
+      os.dup2(saved, 2)
+      os.close(saved)
 
 
 def tf_module():
   """Imports TensorFlow quietly (no GPU: JAX owns accelerators) and returns it."""
-  os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+  if "tensorflow" in sys.modules:
+    return sys.modules["tensorflow"]
+  os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "0" if verbose() else "2")
   os.environ.setdefault("TF_ENABLE_ONEDNN_OPTS", "0")
-  import tensorflow as tf
+  with quiet_native_stderr():
+    import tensorflow as tf
 
-  logging.getLogger("tensorflow").setLevel(logging.ERROR)  # deprecation notices from tfds' decoders
-  logging.getLogger("absl").addFilter(_quiet_tfds)
-  try:
-    tf.config.set_visible_devices([], "GPU")
-  except (RuntimeError, ValueError):  # already initialised: leave it
-    pass
+    logging.getLogger("tensorflow").setLevel(logging.ERROR)  # deprecation notices from tfds' decoders
+    logging.getLogger("absl").addFilter(_quiet_tfds)
+    try:
+      tf.config.set_visible_devices([], "GPU")
+    except (RuntimeError, ValueError):  # already initialised: leave it
+      pass
   return tf
 
 
@@ -31,6 +68,7 @@ def _quiet_tfds(record: logging.LogRecord) -> bool:
 
 def tfds_module():
   tf_module()
-  import tensorflow_datasets as tfds
+  with quiet_native_stderr():
+    import tensorflow_datasets as tfds
 
   return tfds

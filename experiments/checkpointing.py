@@ -216,6 +216,24 @@ def _step_of(path: Path) -> int | None:
   return int(m.group(1)) if m else None
 
 
+def step_of(path: str | os.PathLike) -> int:
+  """The step of checkpoint directory `path` (ckpt_<step>); ConfigError for another name."""
+  step = _step_of(Path(path))
+  if step is None:
+    raise ConfigError(f"{path}: not a checkpoint directory (expected ckpt_<step>)")
+  return step
+
+
+def prune(root: str | os.PathLike, keep: int | None) -> None:
+  """Removes all but the newest `keep` complete checkpoints under `root` (None: keeps all)."""
+  if keep is None:
+    return
+  if keep < 1:
+    raise ConfigError(f"keep must be >= 1 or None, got {keep}")
+  for old in list_checkpoints(root)[:-keep]:
+    shutil.rmtree(old, ignore_errors=True)
+
+
 def list_checkpoints(root: str | os.PathLike) -> list[Path]:
   """Complete checkpoints under `root`, oldest (lowest step) first."""
   root = Path(root)

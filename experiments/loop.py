@@ -8,10 +8,12 @@
                                           hooks.update_and_evaluate, the K updates and it in one call)
     every checkpoint_every / end / pause: hooks.checkpoint(step, state)
     hooks.after_call(step, state)
+    a stop asked for (SIGTERM / SIGINT, rbve.signals): hooks.checkpoint(step, state) unless just
+                                          written, then StopRequested("stopped at step N; ...")
 
 In-memory runs, streaming runs, seeds vmapped in one program and sequence (recurrent) runs differ only
-in their source and their hooks: `run_experiment` (rbve.experiments.run) and `run_seeds_vmapped`
-(rbve.launch.local) both call `train`.
+in their source and their hooks: rbve.experiments.plan.execute calls `train`
+for one run and for a plan of several alike.
 
 A source is anything with `next_update(learner, state) -> (state, metrics)`; one whose position is part
 of a run's state (a stream) also saves and restores it with a checkpoint (`save_state(directory)`,
@@ -23,6 +25,9 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 from typing import Any, Callable, Iterator, Protocol, Sequence, runtime_checkable
+
+from rbve import signals
+from rbve.errors import StopRequested
 
 
 @runtime_checkable
@@ -189,10 +194,15 @@ def train(
       hooks.log(step, metrics)
     if evaluating and not fused:
       hooks.evaluate(step, state)
-    if hooks.checkpoint is not None and (
+    checkpointed = hooks.checkpoint is not None and (
       cadence.checkpoint_at(step) or (stop_after is not None and step >= stop_after)
-    ):
+    )
+    if checkpointed:
       hooks.checkpoint(step, state)
     for hook in hooks.after_call:
       hook(step, state)
+    if signals.requested() and step < cadence.num_steps:
+      if hooks.checkpoint is not None and not checkpointed:
+        hooks.checkpoint(step, state)
+      raise StopRequested(f"stopped at step {step} ({signals.signal_name()}); the same command resumes", step=step)
   return LoopEnd(state, step, False)

@@ -9,7 +9,11 @@ A run directory (`ExperimentConfig.workdir`) holds `run.json`, written atomicall
    "data":             {"dataset", "loader", "load_kwargs", "streaming", "shuffle_buffer", "batches"},
    "evaluation":       {"task", "task_kwargs", "environment", "episodes", "envs", "every", "at_start",
                         "backend"},   (backend: 'python' or 'jax', ExperimentConfig.eval_backend)
-   "training":         {"seed", "num_steps", "updates_per_call"}}
+   "training":         {"seed", "num_steps", "updates_per_call", "traced"}}
+
+`training.traced` (version 2) names the hyperparameters the run's learner held in its state (a member of a
+plan of several runs: rbve.experiments.plan); its checkpoints hold that learner's state. Version 1 records
+(no `traced`: none) are read as well.
 
 `restore_agent(run_dir_or_checkpoint, step=None)` rebuilds networks, learner, policy and learner state
 from it and a checkpoint (the newest, or the one at `step`), with nothing else to pass: resume in
@@ -39,7 +43,9 @@ from rbve.experiments import checkpointing
 
 RUN_RECORD = "run.json"
 RECORD_FORMAT = "rbve.run"
-RECORD_VERSION = 1
+RECORD_VERSION = 2
+# Versions this rbve reads: 1 (before plans: no training.traced) and 2.
+READ_VERSIONS = (1, 2)
 CHECKPOINT_SUBDIR = "checkpoints"
 # Record entries a resumed run may change: how long it trains (num_steps) and who wrote it.
 _MUTABLE = (("training", "num_steps"), ("rbve_version",))
@@ -99,9 +105,17 @@ def record_path(run_dir: str | Path) -> Path:
 
 
 def make_record(
-  config: Any, agent: AgentConfig, spec: Any, dataset: str, updates_per_call: int, *, batches: str = "transitions"
+  config: Any,
+  agent: AgentConfig,
+  spec: Any,
+  dataset: str,
+  updates_per_call: int,
+  *,
+  batches: str = "transitions",
+  traced: tuple[str, ...] = (),
 ) -> dict[str, Any]:
-  """The run record of ExperimentConfig `config` resolved to `agent`, `spec`, `dataset` and K."""
+  """The run record of ExperimentConfig `config` resolved to `agent`, `spec`, `dataset`, K and the
+  learner's traced hyperparameters."""
   return jsonable(
     {
       "format": RECORD_FORMAT,
@@ -132,6 +146,7 @@ def make_record(
         "seed": int(config.seed),
         "num_steps": int(config.num_steps),
         "updates_per_call": int(updates_per_call),
+        "traced": list(traced),
       },
     }
   )
@@ -164,13 +179,28 @@ def read_record(run_dir: str | Path) -> dict[str, Any]:
       f"{path}: not an rbve run record (format {record.get('format')!r} is not "
       f"{RECORD_FORMAT!r}); pass the directory of an rbve run"
     )
-  if record.get("version") != RECORD_VERSION:
+  if record.get("version") not in READ_VERSIONS:
     raise errors.RunRecordError(
       f"{path}: run record version {record.get('version')!r}, written by rbve "
-      f"{record.get('rbve_version', '?')}; this rbve {rbve.__version__} reads version "
-      f"{RECORD_VERSION}. Retrain the run, or use rbve {record.get('rbve_version', '?')} to read it"
+      f"{record.get('rbve_version', '?')}; this rbve {rbve.__version__} reads versions "
+      f"{', '.join(map(str, READ_VERSIONS))}. Retrain the run, or use rbve {record.get('rbve_version', '?')} to read it"
     )
+  return upgrade_record(record)
+
+
+def upgrade_record(record: Mapping[str, Any]) -> dict[str, Any]:
+  """A record of any version this rbve reads, in the current version's form (version 1: no traced
+  hyperparameters)."""
+  record = json.loads(json.dumps(record))
+  if record.get("version") == 1:
+    record["training"].setdefault("traced", [])
+    record["version"] = RECORD_VERSION
   return record
+
+
+def traced_of(record: Mapping[str, Any]) -> tuple[str, ...]:
+  """The hyperparameters a run's learner held in its state (rbve.experiments.plan)."""
+  return tuple(record["training"].get("traced", ()))
 
 
 def _flatten(values: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -227,26 +257,24 @@ class Program:
 _PROGRAMS = caching.Memo(8)
 
 
-def program(agent: AgentConfig, spec: Any, updates_per_call: int) -> Program:
-  """The Program of (agent, spec, K), reused in-process: learners and policies are stateless apart
-  from their jit caches, so runs of one agent in one process compile the update and policy once."""
+def program(agent: AgentConfig, spec: Any, updates_per_call: int, traced: tuple[str, ...] = ()) -> Program:
+  """The Program of (agent, spec, K, traced hyperparameters), reused in-process: learners and policies
+  are stateless apart from their jit caches, so runs of one agent in one process compile the update and
+  policy once. `traced`: what the learner holds in its state (Learner(traced=...)), for plans of
+  several members."""
 
   def make() -> Program:
     builder = builder_of(agent)
     networks = builder.make_networks(spec)
-    learner = builder.make_learner(networks, spec, updates_per_call=int(updates_per_call))
+    learner = builder.make_learner(networks, spec, updates_per_call=int(updates_per_call), traced=tuple(traced))
     return Program(builder, networks, learner, builder.make_policy(networks, evaluation=True))
 
-  return _PROGRAMS.get((agent, tuple(spec), int(updates_per_call)), make)
+  return _PROGRAMS.get((agent, tuple(spec), int(updates_per_call), tuple(traced)), make)
 
 
 def has_values(builder: Any) -> bool:
-  """Whether the agent's outputs are action values (BC's are logits): its head says so where the
-  builder has one (rbve.agents.heads), else its config's head is not 'bc'."""
-  head = getattr(builder, "head", None)
-  if head is not None and hasattr(head, "has_values"):
-    return bool(head.has_values)
-  return builder.config.head != "bc"
+  """Whether the agent's outputs are action values (BC's are logits): its head says so."""
+  return bool(builder.head.has_values)
 
 
 def clear_programs() -> None:
@@ -321,6 +349,20 @@ def find_checkpoint(run_dir: Path, step: int | None = None) -> Path:
   return path
 
 
+def restore_checkpoint(checkpoint: str | Path, learner: Any, seed: int, *, record_path: Any = None) -> Any:
+  """The checkpoint of a run as checkpointing.Checkpoint, its tree {'learner': state} restored into the
+  structure of `learner`'s state: the one way a learner state comes back (restore_agent, and every
+  resume of rbve.experiments.plan). RunRecordError when the checkpoint holds another learner's state."""
+  try:
+    return checkpointing.restore(checkpoint, like={"learner": state_template(learner, seed)})
+  except ValueError as e:
+    where = f"{Path(record_path) / RUN_RECORD} describes" if record_path is not None else "the run needs"
+    raise errors.RunRecordError(
+      f"{checkpoint}: does not hold the learner state that {where} ({e}); the checkpoint and the "
+      f"record come from different runs"
+    ) from None
+
+
 def restore_agent(
   run_dir_or_checkpoint: str | Path,
   step: int | None = None,
@@ -349,15 +391,9 @@ def restore_agent(
   agent = agent_config_from_dict(record["agent"])
   spec = spec_from_dict(record["environment_spec"])
   k = int(updates_per_call or record["training"]["updates_per_call"])
-  made = program(agent, spec, k)
+  made = program(agent, spec, k, traced_of(record))
   seed = int(record["training"]["seed"])
-  try:
-    restored = checkpointing.restore(checkpoint, like={"learner": state_template(made.learner, seed)})
-  except ValueError as e:
-    raise errors.RunRecordError(
-      f"{checkpoint}: does not hold the learner state that {record_path(run_dir)} "
-      f"describes ({e}); the checkpoint and the record come from different runs"
-    ) from None
+  restored = restore_checkpoint(checkpoint, made.learner, seed, record_path=run_dir)
   state = restored.tree["learner"]
   return RestoredAgent(
     config=agent,

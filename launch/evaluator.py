@@ -33,9 +33,10 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-from rbve import environments, errors
+from rbve import environments, errors, signals
 from rbve import io as rbve_io
 from rbve.experiments import checkpointing, restore
+from rbve.experiments import evaluation as evaluation_lib
 from rbve.experiments import run as run_lib
 
 EVAL_CSV = "evaluator/eval.csv"
@@ -102,6 +103,8 @@ class Evaluator:
     """Evaluates the complete checkpoints not yet evaluated, oldest first; returns their rows."""
     new_rows = []
     for path in self.list_fn(self.checkpoint_dir):
+      if signals.requested():  # the evaluation in flight is written; the rest waits for the rerun
+        break
       step = checkpoint_step(path)
       if step in self.evaluated:
         continue
@@ -136,10 +139,16 @@ class Evaluator:
     poll_interval: float = 1.0,
     timeout: float | None = None,
   ) -> list[dict[str, Any]]:
-    """Polls until `done()` (then polls once more), `final_step` is evaluated, or `timeout` s."""
+    """Polls until `done()` (then polls once more), `final_step` is evaluated, or `timeout` s. A SIGTERM /
+    SIGINT (rbve.signals) stops it between checkpoints: StopRequested, the rows so far written."""
     start = time.monotonic()
     rows: list[dict[str, Any]] = []
     while True:
+      if signals.requested():
+        raise errors.StopRequested(
+          f"evaluator stopped ({signals.signal_name()}) after {len(self.evaluated)} checkpoints of "
+          f"{self.checkpoint_dir}; the same command continues with the next one"
+        )
       # Read before polling: whatever was complete when done() turned true gets evaluated.
       finished = done()
       rows += self.poll_once()
@@ -148,7 +157,9 @@ class Evaluator:
       if timeout is not None and time.monotonic() - start > timeout:
         self.log(f"[evaluator] timeout after {timeout:.0f}s; {len(self.evaluated)} checkpoints evaluated")
         return rows
-      time.sleep(poll_interval)
+      deadline = time.monotonic() + poll_interval
+      while time.monotonic() < deadline and not signals.requested():
+        time.sleep(min(0.1, poll_interval))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -224,15 +235,15 @@ def checkpoint_evaluate_fn(
   def evaluate(path: Path, step: int) -> dict[str, Any]:
     s = resolve()
     restored = restore.restore_agent(path, run_dir=run_dir)
-    actor = run_lib.evaluation_actor(
+    actor = evaluation_lib.evaluation_actor(
       restored.builder,
       restored.policy,
-      run_lib.task_key(s["task"], {}) if environment_factory is None else ("factory", id(environment_factory)),
+      evaluation_lib.task_key(s["task"], {}) if environment_factory is None else ("factory", id(environment_factory)),
       s["factory"],
       backend=s["backend"],
       task=s["task"],
     )
-    row = run_lib.evaluation_row(
+    row = evaluation_lib.evaluation_row(
       actor,
       restored.policy_params,
       step,

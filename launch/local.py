@@ -25,19 +25,13 @@ import socket
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, NamedTuple, Sequence
+from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import jax
-import jax.numpy as jnp
-import numpy as np
 
-from rbve import errors
+from rbve import errors, locks, signals
 from rbve import io as rbve_io
-from rbve.agents.builders import EnvironmentSpec
-from rbve.agents.learning import default_updates_per_call
-from rbve.experiments import loop, restore
-from rbve.experiments import run as run_lib
-from rbve.experiments.logging import CsvLogger
+from rbve.experiments import plan as plan_lib
 from rbve.experiments.sweeps import RunSpec, group_by_seeds
 
 # run_fn(spec, run_dir) -> metrics (with 'score'); group_fn(specs, run_dirs) -> metrics per spec.
@@ -234,6 +228,11 @@ def run_sweep(
     raise errors.ConfigError(f"workers must be >= 1, got {workers}")
   if pool not in POOLS:
     raise errors.ConfigError(f"pool must be one of {POOLS}, got {pool!r}")
+  with locks.DirectoryLock(out_dir, what="study output"):
+    return _run_sweep(specs, run_fn, out_dir, group_fn, progress, stop_on_error, group_by, workers, pool)
+
+
+def _run_sweep(specs, run_fn, out_dir, group_fn, progress, stop_on_error, group_by, workers, pool) -> SweepResult:
   store = ResultsStore(out_dir)
   pending = store.pending(specs)
   skipped = len(specs) - len(pending)
@@ -247,8 +246,17 @@ def run_sweep(
   else:
     outcomes = _as_finished(units, execute, _unit_pool(execute, min(workers, len(units)), pool))
   try:
+    stopped = None
     for unit, new, error in outcomes:
-      if error is not None:  # a failed run is recorded, the sweep goes on
+      if isinstance(error, errors.StopRequested) or (error is None and signals.requested()):
+        stopped = error or stopped  # a stop: the units in flight checkpoint and stop, none starts
+      if error is not None and not isinstance(error, errors.StopRequested):
+        marked = [store.read_marker(s.run_id) for s in unit]
+        if all(m is not None for m in marked):  # it finished (done markers written) before the error
+          error, new = None, marked  # reached the parent: e.g. another worker's death broke the pool
+      if isinstance(error, errors.StopRequested):
+        pass
+      elif error is not None:  # a failed run is recorded, the sweep goes on
         if stop_on_error:
           raise error
         for s in unit:
@@ -260,25 +268,45 @@ def run_sweep(
         rows.extend(new)
       if bar:
         bar.update(len(unit))
+      if signals.requested():
+        outcomes.send(STOP)  # start no further unit
   finally:
     outcomes.close()
     if bar:
       bar.close()
+  # A unit reported failed because another worker's death broke the pool may have finished meanwhile.
+  late = [rid for rid, _ in failures if store.read_marker(rid) is not None]
+  for rid in late:
+    row = store.read_marker(rid)
+    store.append(row)
+    rows.append(row)
+  failures = [f for f in failures if f[0] not in late]
+  if signals.requested():
+    raise errors.StopRequested(
+      f"stopped ({signals.signal_name()}): {len(rows) + skipped} of {len(specs)} runs are finished and kept, the "
+      "runs in flight checkpointed; the same command runs the rest"
+    )
   return SweepResult(rows, skipped, failures)
+
+
+STOP = "stop"  # sent into an outcomes generator: start no further unit
 
 
 Outcome = tuple[list[RunSpec], list[dict[str, Any]], Exception | None]  # (unit, rows, error)
 
 
 def _in_order(units: list[list[RunSpec]], execute: Callable[[list[RunSpec]], Any]) -> Iterator[Outcome]:
-  """Each unit's outcome, one unit after another in this thread."""
+  """Each unit's outcome, one unit after another in this thread (none after STOP is sent)."""
   for unit in units:
     try:
       new = execute(unit)
     except Exception as e:  # noqa: BLE001 - handed to run_sweep
-      yield unit, [], e
+      outcome = (unit, [], e)
     else:
-      yield unit, new, None
+      outcome = (unit, new, None)
+    if (yield outcome) == STOP:
+      yield None  # the value of send()
+      return
 
 
 def execute_unit(
@@ -308,6 +336,7 @@ def pin_to_one_cpu(slot: Any, cpus: Sequence[int]) -> None:
   with slot.get_lock():
     index = slot.value
     slot.value += 1
+  signals.install()  # a SIGTERM / SIGINT stops the worker's unit gracefully (rbve.signals)
   cpu = {cpus[index % len(cpus)]}
   try:
     threads = [int(t) for t in os.listdir("/proc/self/task")]
@@ -349,237 +378,43 @@ def _as_finished(
 ) -> Iterator[Outcome]:
   """The units on `pool`; their outcomes as they finish, to the consuming thread."""
   futures = {pool.submit(execute, unit): unit for unit in units}
+  processes = getattr(pool, "_processes", None)  # a process pool's workers, to pass a signal on to
+
+  def forward(signum: int) -> None:
+    for p in list((processes or {}).values()):
+      os.kill(p.pid, signum)
+
+  remove = signals.on_signal(forward)
   try:
     for future in concurrent.futures.as_completed(futures):
+      if future.cancelled():
+        continue
       error = future.exception()
       if isinstance(error, concurrent.futures.process.BrokenProcessPool):
         error = errors.RbveError(
           "a worker process died (killed, or out of memory) while this unit ran or waited for one; "
           "the units finished before it are kept: run the same command again to run the rest"
         )
-      yield futures[future], [] if error is not None else future.result(), error
+      if (yield futures[future], [] if error is not None else future.result(), error) == STOP:
+        for f in futures:
+          f.cancel()  # the units not started; running ones stop at their next call and checkpoint
+        yield None  # the value of send()
   except BaseException:
     # Units not started are dropped; running ones finish (a thread cannot be stopped; a worker
     # process gets the terminal's Ctrl-C itself) and leave their done markers, which the next start
     # gathers into runs.csv.
     pool.shutdown(wait=False, cancel_futures=True)
     raise
+  finally:
+    remove()
   pool.shutdown(wait=True)
 
 
 # ------------------------------------------------------------------------------------------------
-# ExperimentConfigs in this process: sequentially (run_experiment), or seeds vmapped in one program.
-
-
-class PaddedStore(NamedTuple):
-  """DeviceStores of several datasets padded to one shape and stacked on a leading seed axis.
-
-  Under vmap each seed sees its own `base` slice and samples uniformly from its first `count`
-  transitions (index = randint(key, [B], 0, count)), as DeviceStore.sample does with its size.
-  """
-
-  base: Any  # DeviceStore with leaves [S, T_max, ...] / frames [S, F_max, ...]
-  count: Any  # int32 [S] (a scalar per seed inside vmap)
-
-  def sample(self, key: Any, batch_size: int) -> Any:
-    index = jax.random.randint(key, (batch_size,), 0, self.count)
-    return self.base.gather(index)
-
-
-def bucket_size(n: int) -> int:
-  """n rounded up to a power of two: the grids of one task (datasets of different sizes) share one
-  compiled program, for at most twice the memory of the largest dataset (padding costs no compute)."""
-  n = max(int(n), 1)
-  return 1 << (n - 1).bit_length()
-
-
-def stack_stores(stores: Sequence[Any], *, bucket: bool = True) -> PaddedStore:
-  """Pads every DeviceStore to the largest transition and frame counts (with `bucket`, rounded up by
-  bucket_size) and stacks them. Padding never changes what a run samples: run s draws its indices from
-  its own first count[s] transitions."""
-  first = stores[0]
-  for s in stores[1:]:
-    if s.observation_spec != first.observation_spec:
-      raise errors.ConfigError(
-        f"vmapped seeds need datasets of one observation shape; found {first.observation_spec} and {s.observation_spec}"
-      )
-  fields = first._fields
-  padded = []
-  for name in fields:
-    leaves = [getattr(s, name) for s in stores]
-    n = max(int(x.shape[0]) for x in leaves)
-    n = bucket_size(n) if bucket else n
-    padded.append(jax.device_put(stack_padded(leaves, n)))
-  base = type(first)(*padded)
-  return PaddedStore(base, jax.device_put(np.array([s.size for s in stores], np.int32)))
-
-
-def stack_padded(arrays: Sequence[Any], n: int) -> np.ndarray:
-  """[len(arrays), n, ...]: each array zero-padded to n rows. Built on the host in numpy: on the
-  device each array shape would compile a pad and a stack program of its own (1-2 s per grid)."""
-  first = np.asarray(arrays[0])
-  out = np.zeros((len(arrays), n) + first.shape[1:], first.dtype)
-  for i, x in enumerate(arrays):
-    x = np.asarray(x)
-    out[i, : x.shape[0]] = x
-  return out
-
-
-def stack_trees(trees: Sequence[Any]) -> Any:
-  """The pytrees stacked leaf by leaf on a new leading axis, on the host (no program compiled)."""
-  return jax.device_put(jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *trees))
-
-
-@dataclasses.dataclass(frozen=True)
-class SeedResult:
-  """What one seed of a vmapped group produced (the fields of ExperimentResult the sweeps use)."""
-
-  config: Any
-  evaluations: tuple[dict[str, float], ...]
-  final_score: float
-  final_overestimation: float
-  wall_time_s: float
-  updates_per_call: int
-
-
-def _group_key(config: Any) -> tuple:
-  d = {
-    f.name: getattr(config, f.name)
-    for f in dataclasses.fields(config)
-    if f.name not in ("seed", "dataset", "workdir", "load_kwargs")
-  }
-  lk = dict(config.load_kwargs)
-  lk.pop("seed", None)
-  return (json.dumps(d, sort_keys=True, default=repr), json.dumps(lk, sort_keys=True, default=repr))
-
-
-def run_seeds_vmapped(configs: Sequence[Any]) -> list[SeedResult]:
-  """Trains configs equal up to seed / dataset / workdir as one vmapped program, evaluating each.
-
-  The loop is rbve.experiments.loop.train with a SeedStoresSource (every seed's dataset, padded and
-  stacked); every seed is initialised from PRNGKey(seed) and evaluated with run.evaluation_row as
-  run_experiment does; its eval rows (and train rows) go to <workdir>/logs/{eval,train}.csv. A group
-  is not checkpointed: a killed group starts again from step 0 (the sweep skips finished groups).
-  """
-  if not configs:
-    return []
-  keys = {_group_key(c) for c in configs}
-  if len(keys) != 1:
-    raise errors.ConfigError(
-      "run_seeds_vmapped: the configs differ in more than seed, dataset and "
-      "workdir; group them with group_configs first"
-    )
-  t0 = time.perf_counter()
-  c0 = configs[0]
-  for c in configs:
-    c.validate()
-  agent = run_lib.resolve_agent(c0)
-  builder = restore.builder_of(agent)
-  k = run_lib.choose_updates_per_call(c0, agent.updates_per_call, default_updates_per_call(agent.network))
-  sources = [str(c.dataset if c.dataset is not None else c.dataset_factory()) for c in configs]
-  stores = [
-    builder.make_dataset_iterator(src, loader=c.loader, **dict(c.load_kwargs)) for src, c in zip(sources, configs)
-  ]
-  env_factory = c0.environment_factory or run_lib.environments.environment_factory(c0.task, **dict(c0.task_kwargs))
-  spec = EnvironmentSpec.from_store(stores[0])
-  env_spec = EnvironmentSpec.from_environment(env_factory(0))
-  spec = spec._replace(num_actions=env_spec.num_actions)
-  made = restore.program(agent, spec, k)
-  learner = made.learner
-  # One actor (one compiled policy) for every seed: each evaluation passes its own seed.
-  env_key = (
-    run_lib.task_key(c0.task, c0.task_kwargs) if c0.environment_factory is None else ("factory", id(env_factory))
-  )
-  actor = run_lib.evaluation_actor(
-    made.builder, made.policy, env_key, env_factory, backend=c0.eval_backend, task=c0.task
-  )
-  states = learner.init_seeds(jnp.stack([jax.random.PRNGKey(c.seed) for c in configs]))
-  has_values = restore.has_values(made.builder)  # BC's policy reports logits: no value errors
-  loggers = []
-  for c in configs:
-    if c.workdir is None:
-      loggers.append(None)
-      continue
-    logs = Path(c.workdir) / "logs"
-    pair = (CsvLogger(logs / "train.csv"), CsvLogger(logs / "eval.csv"))
-    for lg in pair:
-      lg.truncate(-1)
-    loggers.append(pair)
-  evaluations: list[list[dict[str, float]]] = [[] for _ in configs]
-
-  def log(step: int, metrics: dict[str, Any]) -> None:
-    for i, lg in enumerate(loggers):
-      if lg is not None:
-        values = {m: float(np.asarray(v)[i]) for m, v in sorted(metrics.items())}
-        lg[0].write({"step": step, **values})
-
-  def evaluate(step: int, states: Any) -> None:
-    for i, c in enumerate(configs):
-      state_i = jax.tree.map(lambda x, i=i: x[i], states)
-      row = run_lib.evaluation_row(
-        actor,
-        learner.policy_params(state_i),
-        step,
-        seed=c.seed,
-        episodes=c.eval_episodes,
-        envs=c.eval_envs,
-        has_values=has_values,
-      )
-      evaluations[i].append(row)
-      if loggers[i] is not None:
-        loggers[i][1].write(row)
-
-  cadence = loop.Cadence(
-    num_steps=c0.num_steps,
-    updates_per_call=k,
-    log_every=c0.log_interval,
-    eval_every=c0.eval_every,
-    checkpoint_every=c0.num_steps,
-  )
-  loop.train(
-    learner,
-    loop.SeedStoresSource(stack_stores(stores)),
-    states,
-    step=0,
-    cadence=cadence,
-    hooks=loop.Hooks(log=log, evaluate=evaluate),
-  )
-  wall = time.perf_counter() - t0
-  out = []
-  for c, ev in zip(configs, evaluations):
-    out.append(
-      SeedResult(
-        config=c,
-        evaluations=tuple(ev),
-        final_score=run_lib.final_score(ev, c.num_steps, c.score_window),
-        final_overestimation=run_lib.final_score(ev, c.num_steps, c.score_window, key="overestimation_error"),
-        wall_time_s=wall,
-        updates_per_call=k,
-      )
-    )
-  return out
-
-
-def group_configs(configs: Sequence[Any]) -> list[list[int]]:
-  """Indices of configs equal up to seed / dataset / workdir, each group in input order."""
-  groups: dict[tuple, list[int]] = {}
-  for i, c in enumerate(configs):
-    groups.setdefault(_group_key(c), []).append(i)
-  return list(groups.values())
+# ExperimentConfigs in this process.
 
 
 def run_configs(configs: Sequence[Any], *, vmap_seeds: bool = False) -> list[Any]:
-  """Runs ExperimentConfigs in this process, results in input order: run_experiment each
-  (resumable, checkpointed), or with vmap_seeds the configs differing only in seed / dataset as one
-  program."""
-  run_experiment = run_lib.run_experiment
-  if not vmap_seeds:
-    return [run_experiment(c) for c in configs]
-  results: list[Any] = [None] * len(configs)
-  for idx in group_configs(configs):
-    if len(idx) == 1:
-      results[idx[0]] = run_experiment(configs[idx[0]])
-      continue
-    for i, r in zip(idx, run_seeds_vmapped([configs[i] for i in idx])):
-      results[i] = r
-  return results
+  """Runs ExperimentConfigs in this process, results in input order: each as a plan of its own, or
+  with vmap_seeds the configs that form one plan (rbve.experiments.plan.plan_groups) as one program."""
+  return plan_lib.run_all(configs, fuse=vmap_seeds)

@@ -27,8 +27,13 @@ import math
 from pathlib import Path
 from typing import Any, Sequence
 
+import haiku as hk
+import jax
+import jax.numpy as jnp
+import numpy as np
+
 from rbve import errors
-from rbve.agents import appendix_a
+from rbve.agents import appendix_a, heads
 from rbve.agents import config as agent_config_lib
 from rbve.agents.learning import Learner
 from rbve.agents.networks import AgentNetworks, NetworkOutput
@@ -301,8 +306,6 @@ def appendix_a_networks(reparametrized: bool, w0: float = 1.0):
   base = appendix_a.networks(w0)
   if not reparametrized:
     return base
-  import haiku as hk
-  import jax.numpy as jnp
 
   def fn(observation, taus=None):
     del taus
@@ -313,7 +316,7 @@ def appendix_a_networks(reparametrized: bool, w0: float = 1.0):
 
   return AgentNetworks(
     transformed=hk.without_apply_rng(hk.transform(fn)),
-    head="tanh",
+    head=heads.make("tanh"),
     num_actions=appendix_a.NUM_ACTIONS,
     observation_shape=(1,),
     observation_dtype=base.observation_dtype,
@@ -338,9 +341,6 @@ def appendix_a_study(
   optimiser 'adam': the library's Learner (Adam, full batch of D, target = online every update) for
   every method in `methods`, with eq. 8's network (tanh(eq. 8) x alpha for reparametrised agents).
   """
-  import jax
-  import jax.numpy as jnp
-  import numpy as np
 
   if steps % record_every:
     raise errors.ConfigError(f"--steps {steps} must be a multiple of --record-every {record_every}")

@@ -416,7 +416,7 @@ def train_and_evaluate(
     "episodes": int(ev["episodes"]),
     "episode_length": float(ev["episode_length"]),
     "overestimation_error": float(ev["overestimation_error"]),
-    "mean_q": float(ev["mean_q"]),
+    "q_mean": float(ev["q_mean"]),
     "updates_per_call": result.updates_per_call,
     "resumed_from": "" if result.resumed_from is None else int(result.resumed_from),
     "run_wall_s": round(float(result.wall_time_s), 3),  # over every attempt of the run

@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
-import hashlib
 import json
 import os
 import time
@@ -34,12 +33,13 @@ from typing import Any, Sequence
 from rbve import errors
 from rbve import io as rbve_io
 from rbve.datasets import bsuite_generation as gen
-from rbve.experiments import run as run_lib
+from rbve.experiments import evaluation as evaluation_lib
+from rbve.experiments import plan as plan_lib
 from rbve.experiments import sweeps
 from rbve.experiments.config import EVAL_BACKENDS, ExperimentConfig
 from rbve.experiments.run import run_experiment
 from rbve.experiments.sweeps import RunSpec
-from rbve.launch import evaluator, grid, local, ray_sweep
+from rbve.launch import evaluator, local, ray_sweep
 from rbve.studies import figures, fqe_selection, statistics, tables
 
 LAUNCHERS = ("local", "ray", "processes")
@@ -121,7 +121,7 @@ def experiment_config(
 
 
 def _window_mean(evaluations: Sequence[dict[str, Any]], spec: RunSpec, key: str) -> float:
-  return run_lib.final_score(list(evaluations), spec.num_steps, spec.score_window, key=key)
+  return evaluation_lib.final_score(list(evaluations), spec.num_steps, spec.score_window, key=key)
 
 
 def _metrics(spec: RunSpec, evaluations: Sequence[dict[str, Any]], extra: dict[str, Any]) -> dict[str, Any]:
@@ -146,7 +146,7 @@ def _is_number(v: Any) -> bool:
     return False
 
 
-def _train_metrics(run_dir: Path, keys: Sequence[str] = ("action_gap", "mean_q", "alpha")) -> dict[str, float]:
+def _train_metrics(run_dir: Path, keys: Sequence[str] = ("action_gap", "q_mean", "alpha")) -> dict[str, float]:
   """The last logged training metrics of a run (logs/train.csv), for analyses."""
   rows = rbve_io.read_csv(run_dir / "logs" / "train.csv")
   if not rows:
@@ -183,43 +183,9 @@ def run_spec(
   return _metrics(spec, evaluations, extra)
 
 
-def run_group(
-  specs: Sequence[RunSpec],
-  run_dirs: Sequence[Path],
-  *,
-  data_root: str | None = None,
-  progress: bool = False,
-  eval_backend: str = "python",
-) -> list[dict[str, Any]]:
-  """The seeds of one cell (same method, setting, task, epsilon) as one vmapped program."""
-  import_agents_first()
-  configs = [
-    experiment_config(
-      s, Path(d), ensure_study_dataset(dataset_key(s), data_root), progress=progress, eval_backend=eval_backend
-    )
-    for s, d in zip(specs, run_dirs)
-  ]
-  t0 = time.perf_counter()
-  results = local.run_seeds_vmapped(configs)
-  wall = round(time.perf_counter() - t0, 3)
-  return [
-    _metrics(
-      s,
-      list(r.evaluations),
-      {
-        "evaluator": "in-process",
-        "updates_per_call": r.updates_per_call,
-        "train_wall_s": wall,
-        **_train_metrics(Path(d)),
-      },
-    )
-    for s, r, d in zip(specs, results, run_dirs)
-  ]
-
-
 def group_by_grid(specs: Sequence[RunSpec]) -> list[list[RunSpec]]:
   """Runs equal up to seed, learning rate, coefficient and epsilon (one method on one task: one network,
-  and datasets padded to one shape), each group in input order: the units of --fuse."""
+  and datasets padded to one shape), each group in input order: the units of a fused study."""
   groups: dict[RunSpec, list[RunSpec]] = {}
   for s in specs:
     key = dataclasses.replace(
@@ -229,7 +195,7 @@ def group_by_grid(specs: Sequence[RunSpec]) -> list[list[RunSpec]]:
   return list(groups.values())
 
 
-def run_fused(
+def run_members(
   specs: Sequence[RunSpec],
   run_dirs: Sequence[Path],
   *,
@@ -237,8 +203,9 @@ def run_fused(
   progress: bool = False,
   eval_backend: str = "python",
 ) -> list[dict[str, Any]]:
-  """One grid (seeds x settings of a cell group, group_by_grid) as one vmapped program
-  (rbve.launch.grid.run_grid), checkpointed under OUT/grids/<id> so a killed study resumes it."""
+  """Runs of one plan (a grid: seeds x epsilons x settings of one method on one task, group_by_grid; or
+  a cell's seeds) as one vmapped program (rbve.experiments.plan): every run in its own run directory,
+  with its record, logs and checkpoints, so a killed study resumes it and each run can be restored."""
   import_agents_first()
   configs = [
     experiment_config(
@@ -246,9 +213,8 @@ def run_fused(
     )
     for s, d in zip(specs, run_dirs)
   ]
-  name = hashlib.sha1("\n".join(s.run_id for s in specs).encode()).hexdigest()[:16]
   t0 = time.perf_counter()
-  result = grid.run_grid(configs, workdir=Path(run_dirs[0]).parent.parent / "grids" / name)
+  results = plan_lib.run(configs)
   wall = round(time.perf_counter() - t0, 3)
   return [
     _metrics(
@@ -262,12 +228,26 @@ def run_fused(
         **_train_metrics(Path(d)),
       },
     )
-    for s, r, d in zip(specs, result.runs, run_dirs)
+    for s, r, d in zip(specs, results, run_dirs)
   ]
 
 
 # ------------------------------------------------------------------------------------------------
 # The study
+
+
+def fast_path_defaults(
+  launcher: str, vmap_seeds: bool, fuse: bool | None, eval_backend: str | None
+) -> tuple[bool, str]:
+  """(fuse, eval_backend) where the caller left them None: the compiled path (grids as one plan,
+  in-graph evaluation: every bsuite task has a JAX environment, docs/decisions/0118) unless the
+  launcher is 'processes' (one learner and one evaluator process per run) or seeds are vmapped alone."""
+  separate = launcher == "processes" or vmap_seeds
+  if fuse is None:
+    fuse = not separate
+  if eval_backend is None:
+    eval_backend = "python" if launcher == "processes" else "jax"
+  return bool(fuse), eval_backend
 
 
 @dataclasses.dataclass
@@ -339,14 +319,19 @@ def run_study(
   run_progress: bool = False,
   outputs: bool = True,
   vmap_seeds: bool = False,
-  eval_backend: str = "python",
-  fuse: bool = False,
+  eval_backend: str | None = None,
+  fuse: bool | None = None,
   workers: int | None = None,
 ) -> StudyResult:
-  """Datasets, then every unfinished run on `launcher`, then the table and figures. With `fuse` on
-  the local launcher, `workers` grids run at once (default local.default_workers())."""
+  """Datasets, then every unfinished run on `launcher`, then the table and figures.
+
+  The compiled path is the default (fast_path_defaults): each grid as one plan (`fuse`) and the
+  evaluations in-graph (`eval_backend` 'jax'); fuse=False and eval_backend='python' give one run after
+  another in bsuite's Python environments. With `fuse` on the local launcher, `workers` grids run at
+  once (default local.default_workers())."""
   if launcher not in LAUNCHERS:
     raise errors.ConfigError(f"--launcher {launcher!r}: expected one of {LAUNCHERS}")
+  fuse, eval_backend = fast_path_defaults(launcher, vmap_seeds, fuse, eval_backend)
   out = Path(out)
   out.mkdir(parents=True, exist_ok=True)
   t0 = time.perf_counter()
@@ -369,7 +354,7 @@ def run_study(
     try:
       prepare_datasets(pending, launcher=launcher, data_root=data_root, progress=progress)
       fn = functools.partial(run_spec, data_root=data_root, progress=run_progress, eval_backend=eval_backend)
-      fused = functools.partial(run_fused, data_root=data_root, progress=run_progress, eval_backend=eval_backend)
+      fused = functools.partial(run_members, data_root=data_root, progress=run_progress, eval_backend=eval_backend)
       res = ray_sweep.run_sweep(
         specs,
         fn,
@@ -395,13 +380,11 @@ def run_study(
       eval_backend=eval_backend,
     )
     group_fn = group_by = None
-    if fuse:
-      group_fn = functools.partial(run_fused, data_root=data_root, progress=run_progress, eval_backend=eval_backend)
-      group_by = group_by_grid
-    elif vmap_seeds:
+    if fuse or vmap_seeds:
       if launcher == "processes":
         raise errors.ConfigError("--vmap-seeds runs a cell's seeds in one process: use --launcher local")
-      group_fn = functools.partial(run_group, data_root=data_root, progress=run_progress, eval_backend=eval_backend)
+      group_fn = functools.partial(run_members, data_root=data_root, progress=run_progress, eval_backend=eval_backend)
+      group_by = group_by_grid if fuse else None
     concurrent = (workers or local.default_workers()) if fuse else 1
     res = local.run_sweep(specs, fn, out, progress=progress, group_fn=group_fn, group_by=group_by, workers=concurrent)
   table_path, figs = write_outputs(out, select=select) if outputs else (None, [])
@@ -446,10 +429,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--fqe-steps", type=int, default=20_000, help="--select fqe: FQE updates per run (default 20000)")
   parser.add_argument(
     "--fuse",
-    action="store_true",
-    help="train each grid (the runs of one method on one task: seeds x epsilons x "
-    "learning rates x coefficients) as one vmapped program, checkpointed "
-    "(rbve.launch.grid; docs/decisions/0110)",
+    action=argparse.BooleanOptionalAction,
+    default=None,
+    help="train each grid (the runs of one method on one task: seeds x epsilons x learning rates x "
+    "coefficients) as one plan, one vmapped program whose every run keeps its own record and checkpoints "
+    "(rbve.experiments.plan; docs/decisions/0110). The default, except with --launcher processes; "
+    "--no-fuse trains one run after another",
   )
   parser.add_argument(
     "--workers",
@@ -465,10 +450,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument(
     "--eval-backend",
     choices=EVAL_BACKENDS,
-    default="python",
-    help="python: bsuite's own environments (default); jax: the JAX ones, all episodes in one "
-    "compiled call; jax-fused: that call also runs the K updates before each evaluation "
-    "(the same numbers; docs/decisions/0110)",
+    default=None,
+    help="jax (the default, python with --launcher processes): the JAX bsuite environments, all episodes "
+    "in one compiled call; python: bsuite's own environments; jax-fused: the compiled call also runs the "
+    "K updates before each evaluation (the same numbers; docs/decisions/0110)",
   )
   parser.add_argument("--list", action="store_true", help="print the run list and exit")
   parser.add_argument("--run-progress", action="store_true", help="show each run's progress bar")

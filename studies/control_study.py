@@ -43,7 +43,7 @@ from rbve import errors
 from rbve.datasets import bsuite_generation as gen
 from rbve.datasets import control_behaviour, control_generation
 from rbve.environments import control_envs
-from rbve.experiments import run as run_lib
+from rbve.experiments import evaluation as evaluation_lib
 from rbve.experiments import sweeps
 from rbve.experiments.config import ExperimentConfig
 from rbve.experiments.run import run_experiment
@@ -309,7 +309,7 @@ def run_spec(spec: RunSpec, run_dir: Path, *, preset: ControlPreset, data_root: 
     "score": sweeps.protocol_score(history, spec.num_steps, spec.score_window),
     "final_return": evals[-1]["mean_return"],
     "num_evaluations": len(evals),
-    "value_error": run_lib.final_score(evals, spec.num_steps, spec.score_window, key="value_error")
+    "value_error": evaluation_lib.final_score(evals, spec.num_steps, spec.score_window, key="value_error")
     if evals and "value_error" in evals[-1]
     else "",
     "episode_steps": preset.episode_steps,

@@ -27,7 +27,8 @@ from rbve.agents.config import AGENTS, agent_config
 from rbve.datasets import bsuite_generation
 from rbve.errors import ConfigError
 from rbve.experiments.config import ExperimentConfig
-from rbve.experiments.run import evaluation_seed, run_experiment
+from rbve.experiments.evaluation import evaluation_seed
+from rbve.experiments.run import run_experiment
 
 DEFAULT_AGENTS: tuple[str, ...] = ("B", "BR", "BRr", "QRr", "DDQN", "CQL", "BC")
 DEFAULT_STEPS = 5_000

@@ -8,7 +8,9 @@ For every epsilon and seed a dataset of the scripted memory policy run epsilon-g
 (cached), and every agent trains on it with the shared learner on whole-episode sequences (table 6:
 minibatch 8 episodes, n = 5, target period 400, value rescaling; an MLP + LSTM network, the same for
 all agents) and is evaluated in the noise-free environment (evaluation epsilon 0.4**8). A run's score
-is the mean return of its last evaluation. Outputs under DIR:
+is the mean return of its last evaluation. Each run is a run of rbve.experiments.plan (a plan of one
+member) with its run directory under DIR/runs/<agent>_eps<e>_seed<s> (run.json, logs, checkpoints:
+`rbve evaluator`, `restore_agent` and a policy export read it). Outputs under DIR:
   runs.csv     one row per (agent, epsilon, seed): score, final loss, wall time
   curves.csv   one row per evaluation: agent, epsilon, seed, update, mean return
   coverage.png score against epsilon per agent (mean +- standard error over seeds)
@@ -26,12 +28,13 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from rbve.agents import recurrent_agents as ra
-from rbve.agents import recurrent_networks as rn
-from rbve.datasets import memory_generation, sequences
-from rbve.environments import memory_envs
+from rbve.datasets import memory_generation
+from rbve.environments import MEMORY_PREFIX
 from rbve.errors import ConfigError
-from rbve.experiments import loop
+from rbve.experiments import plan as plan_lib
+from rbve.experiments.config import ExperimentConfig
 from rbve.experiments.logging import CsvLogger
+from rbve.io import read_csv
 from rbve.studies.figures import line_figure
 
 DEFAULTS = dict(
@@ -110,8 +113,6 @@ def run_study(
   data_root: str | None = None,
 ) -> dict[str, Path]:
   """Runs the study (see the module docstring); returns the paths it wrote."""
-  import jax
-
   for name in agents:
     if name not in ra.RECURRENT_AGENTS:
       raise ConfigError(
@@ -139,77 +140,61 @@ def run_study(
   runs = CsvLogger(out / "runs.csv")
   curves = CsvLogger(out / "curves.csv")
   done = {(r["agent"], float(r["epsilon"]), int(r["seed"])) for r in runs.read()}
-
-  stores = {}
-
-  def store_for(epsilon: float, seed: int):
-    if (epsilon, seed) not in stores:
-      path = memory_generation.ensure_dataset(
-        epsilon, seed, episodes=episodes, memory_length=memory_length, root=data_root
-      )
-      stores[(epsilon, seed)] = sequences.device_sequence_store(
-        sequences.load_sequences(str(path), n_step=5, discount=discount)
-      )
-    return stores[(epsilon, seed)]
-
-  networks = rn.make_recurrent_networks(
-    rn.network_factory("mlp_lstm", memory_envs.NUM_ACTIONS, hidden_sizes=(hidden,), lstm_size=hidden),
-    memory_envs.NUM_ACTIONS,
-    (memory_envs.DEFAULT_NUM_BITS + 2,),
+  overrides = dict(
+    learning_rate=learning_rate,
+    batch_size=batch_size,
+    discount=discount,
+    network="mlp_lstm",
+    hidden_sizes=(hidden,),
+    lstm_size=hidden,
   )
-  per_call = math.gcd(int(updates), int(eval_every))
   for name in agents:
-    config = ra.recurrent_config(name, learning_rate=learning_rate, batch_size=batch_size, discount=discount)
-    learner = ra.SequenceLearner(networks, config, updates_per_call=per_call)  # compiled once per agent
     for epsilon in epsilons:
       for seed in seeds:
         if (name, float(epsilon), int(seed)) in done:
           continue
         start = time.time()
-        store = store_for(float(epsilon), int(seed))
-        evaluator = ra.RecurrentEvaluator(
-          networks,
-          memory_envs.make_environment(memory_length, seed=10_000 + int(seed)),
-          discount=discount,
-          value_rescaling=True,
+        path = memory_generation.ensure_dataset(
+          float(epsilon), int(seed), episodes=episodes, memory_length=memory_length, root=data_root
+        )
+        # One run is a plan of one member (rbve.experiments.plan), in its own run directory: its record,
+        # logs and checkpoints (a killed study resumes the run it was in).
+        config = ExperimentConfig(
+          agent=name,
+          dataset=str(path),
+          task=f"{MEMORY_PREFIX}{memory_length}",
+          loader="sequences",
+          num_steps=int(updates),
+          agent_overrides=overrides,
+          eval_every=int(eval_every),
+          eval_episodes=int(eval_episodes),
           seed=int(seed),
+          workdir=str(out / "runs" / f"{name}_eps{float(epsilon):g}_seed{int(seed)}"),
+          score_window=1e-9,
+          progress=False,
+          print_evaluations=False,
+          tensorboard=False,
         )
-        last: dict[str, Any] = {"score": float("nan"), "metrics": {}}
-
-        def evaluate(
-          step: int, state: Any, name=name, epsilon=epsilon, seed=seed, evaluator=evaluator, last=last
-        ) -> None:
-          last["score"] = evaluator.run_episodes(learner.policy_params(state), eval_episodes).mean_return
+        result = plan_lib.run(config)[0]
+        for e in result.evaluations:
           curves.write(
-            {"step": step, "agent": name, "epsilon": float(epsilon), "seed": int(seed), "mean_return": last["score"]}
+            {
+              "step": e["step"],
+              "agent": name,
+              "epsilon": float(epsilon),
+              "seed": int(seed),
+              "mean_return": e["mean_return"],
+            }
           )
-
-        def log(step: int, metrics: dict[str, Any], last=last) -> None:
-          last["metrics"] = metrics
-
-        # The one training loop (rbve.experiments.loop): K = per_call updates per call from the store.
-        loop.train(
-          learner,
-          loop.StoreSource(store),
-          learner.init(jax.random.PRNGKey(int(seed))),
-          step=0,
-          cadence=loop.Cadence(
-            num_steps=int(updates),
-            updates_per_call=per_call,
-            log_every=int(updates),
-            eval_every=int(eval_every),
-            checkpoint_every=int(updates),
-          ),
-          hooks=loop.Hooks(log=log, evaluate=evaluate),
-        )
+        train = read_csv(Path(config.workdir) / "logs" / "train.csv")
         runs.write(
           {
             "step": int(updates),
             "agent": name,
             "epsilon": float(epsilon),
             "seed": int(seed),
-            "score": last["score"],
-            "loss": last["metrics"].get("loss"),
+            "score": result.evaluations[-1]["mean_return"],
+            "loss": float(train[-1]["loss"]) if train else None,
             "wall_s": round(time.time() - start, 2),
           }
         )

@@ -82,8 +82,6 @@ def from_config(config) -> Head:
   return HEADS[config.network_head].from_config(config)
 
 
-modules._head_resolver = make
-
 __all__ = [
   "ActorCriticHead",
   "CrrHead",

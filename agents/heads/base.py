@@ -47,6 +47,13 @@ class Head:
   action_dims = 0  # trailing dimensions of a dataset action (1: float action vectors [D])
   backups: tuple[str, ...] = ("sarsa", "max", "double_q", "mc", "none")  # AgentConfig.backup values it takes
   actor_critic = False  # True: an actor and a critic (rbve.agents.heads.actor_critic), mlp torso, no terms
+  reparametrized_head: Optional[str] = None  # the registered head a reparametrised config uses instead
+
+  @classmethod
+  def network_head(cls, reparametrized: bool) -> str:
+    """The registered head a config naming this one builds: `reparametrized_head` for a reparametrised
+    config where the head has one (the plain Q head's is 'tanh'), else this head itself."""
+    return cls.reparametrized_head if reparametrized and cls.reparametrized_head else cls.name
 
   @classmethod
   def from_config(cls, config) -> "Head":

@@ -14,6 +14,7 @@ from rbve.agents.modules import IQN_NUM_COSINES, NetworkOutput, cosine_embedding
 
 class Iqn(Head):
   name = "iqn"
+  backups = ("sarsa", "max", "double_q")  # a bootstrapped backup: the quantile loss needs Z'(s', a')
 
   def __init__(
     self,

@@ -7,4 +7,5 @@ from rbve.agents.heads.base import Head
 
 class PlainQ(Head):
   name = "q"
-  reparametrizable = True  # as the tanh head (AgentConfig.network_head)
+  reparametrizable = True
+  reparametrized_head = "tanh"  # a reparametrised 'q' config builds the tanh x alpha head

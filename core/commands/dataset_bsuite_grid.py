@@ -2,7 +2,8 @@
 
 Each dataset goes to ROOT/<task>/eps<E>/seed<S> (E with one decimal). A dataset whose final
 directory holds its metadata file is finished and skipped; temporaries left by a killed run are
-removed before that dataset is generated again. One process per ROOT at a time.
+removed before that dataset is generated again. One process per ROOT at a time: the command locks ROOT
+(rbve.locks; a second process exits at once naming the first).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import time
 from pathlib import Path
 from typing import Sequence
 
+from rbve import locks
 from rbve.datasets import bsuite_generation as gen
 from rbve.environments import bsuite_envs
 
@@ -53,6 +55,11 @@ def generate_grid(
     bsuite_envs.check_epsilon(e)
   gen.check_fraction(fraction)
   root = Path(root)
+  with locks.DirectoryLock(root, what="dataset root"):
+    return _generate(root, tasks, epsilons, seeds, fraction=fraction, episodes=episodes, progress=progress)
+
+
+def _generate(root, tasks, epsilons, seeds, *, fraction, episodes, progress) -> dict[str, list[str]]:
   jobs = [(t, float(e), int(s)) for t in tasks for e in epsilons for s in seeds]
   done: dict[str, list[str]] = {"generated": [], "skipped": []}
   bar = None

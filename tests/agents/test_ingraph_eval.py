@@ -110,7 +110,7 @@ def test_in_graph_summary_by_hand():
   expected = {
     "mean_return": 0.0,
     "std_return": 1.0,
-    "mean_q": 0.5,
+    "q_mean": 0.5,
     "episodes": 4.0,
     "episode_length": 9.0,
     "value_error": err.mean(),

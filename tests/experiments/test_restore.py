@@ -16,7 +16,7 @@ from rbve import cli
 from rbve import io as rbve_io
 from rbve.commands import evaluator as evaluator_command
 from rbve.errors import ConfigError, RunRecordError
-from rbve.experiments import restore
+from rbve.experiments import plan, restore
 from rbve.experiments import run as run_lib
 from rbve.experiments.config import ExperimentConfig
 
@@ -72,7 +72,7 @@ def test_the_record_holds_the_resolved_agent_and_restore_rebuilds_it(catch_run):
   record = restore.read_record(config.workdir)
   assert record["requested"] == {"agent": "BR", "agent_overrides": {"updates_per_call": 50, "ranking_coef": 0.1}}
   agent = restore.agent_config_from_dict(record["agent"])
-  assert agent == run_lib.resolve_agent(config)  # every field, not differences from a base
+  assert agent == plan.resolve_agent(config)  # every field, not differences from a base
   assert record["evaluation"]["episodes"] == 4 and record["evaluation"]["envs"] == 2
   restored = restore.restore_agent(config.workdir)
   assert restored.step == 200 and restored.config == agent

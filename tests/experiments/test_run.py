@@ -21,7 +21,9 @@ from rbve.errors import ConfigError
 from rbve.experiments import checkpointing
 from rbve.experiments import logging as exp_logging
 from rbve.experiments.config import ExperimentConfig
-from rbve.experiments.run import choose_updates_per_call, final_score, run_experiment
+from rbve.experiments.evaluation import final_score
+from rbve.experiments.plan import choose_updates_per_call
+from rbve.experiments.run import run_experiment
 
 # ------------------------------------------------------------------------------------------------
 # Checkpoints
@@ -346,12 +348,18 @@ def test_a_run_directory_of_an_older_version_is_refused_with_the_file_and_the_fi
   cfg = small_config(catch_dataset, tmp_path / "run", num_steps=200)
   run_experiment(cfg)
   record = json.loads((tmp_path / "run" / "run.json").read_text())
-  assert record["format"] == "rbve.run" and record["version"] == 1
+  assert record["format"] == "rbve.run" and record["version"] == 2
   assert record["agent"]["name"] == "B" and record["agent"]["target_update_period"] == 250
   assert record["agent"]["hidden_sizes"] == [56, 56] and "ranking_margin" in record["agent"]
   assert record["environment_spec"] == {"observation_shape": [50], "observation_dtype": "float32", "num_actions": 3}
   assert record["data"]["loader"] == "rlds" and record["evaluation"]["task"] == "catch"
-  assert record["training"] == {"seed": 0, "num_steps": 200, "updates_per_call": 100}
+  assert record["training"] == {"seed": 0, "num_steps": 200, "updates_per_call": 100, "traced": []}
+  # a version-1 record (before plans: no training.traced) is still read, and the run resumes from it
+  v1 = dict(record, version=1, training={k: v for k, v in record["training"].items() if k != "traced"})
+  (tmp_path / "run" / "run.json").write_text(json.dumps(v1))
+  assert restore.read_record(tmp_path / "run")["training"]["traced"] == []
+  assert restore.restore_agent(tmp_path / "run").step == 200
+  assert run_experiment(cfg.replace(num_steps=300)).resumed_from == 200
   (tmp_path / "run" / "run.json").write_text(json.dumps(dict(record, version=0)))
   with pytest.raises(RunRecordError, match="run.json: run record version 0.*Retrain"):
     run_experiment(cfg)

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from rbve import errors
+from rbve import cli, errors
 from rbve.commands import evaluator as evaluator_command
-from rbve.experiments import sweeps
+from rbve.experiments import restore, sweeps
 from rbve.launch import evaluator as evaluator_lib
 from rbve.launch import local
 from rbve.studies import tables
@@ -228,16 +228,20 @@ def test_a_dead_worker_process_is_reported_and_a_rerun_runs_what_is_left(tmp_pat
   failed = {f[0] for f in res.failures}
   assert {specs[6].run_id, specs[7].run_id} <= failed and len(res.rows) + len(failed) == len(specs)
   assert all("a worker process died" in f[1] and "run the same command again" in f[1] for f in res.failures)
+  kept = {r["run_id"] for r in tables.read_rows(tmp_path / "runs.csv")}
+  assert kept == {r["run_id"] for r in res.rows} and not kept & failed  # every finished row is kept
   again = local.run_sweep(
     specs, CountingRun(str(tmp_path / "log")), tmp_path, group_fn=DyingGroup(""), workers=2, progress=False
   )
-  assert sorted(r["run_id"] for r in again.rows) == sorted(failed) and not again.failures
+  # the rerun runs what is left (a unit whose worker wrote its done markers as the pool broke counts as done)
+  assert {r["run_id"] for r in again.rows} <= failed and again.skipped + len(again.rows) == len(specs)
+  assert not again.failures
   assert sorted(r["run_id"] for r in tables.read_rows(tmp_path / "runs.csv")) == sorted(s.run_id for s in specs)
 
 
 _KILLED_SWEEP = r"""
 import os, signal, sys, time
-from rbve.experiments import sweeps
+from rbve.experiments import restore, sweeps
 from rbve.launch import local
 out, log, kill_after = sys.argv[1], sys.argv[2], int(sys.argv[3])
 preset = sweeps.REDUCED.replace(num_steps=10, epsilons=(0.0, 0.5), seeds=(0, 1))
@@ -419,7 +423,10 @@ def local_study(tmp_path_factory, data_root):
   from rbve.studies import bsuite_study
 
   out = tmp_path_factory.mktemp("local")
-  res = bsuite_study.run_study(_tiny_specs(), out, launcher="local", data_root=data_root, progress=False)
+  # the one-by-one path (no fusing, bsuite's Python environments): the reference the compiled path is checked against
+  res = bsuite_study.run_study(
+    _tiny_specs(), out, launcher="local", data_root=data_root, progress=False, fuse=False, eval_backend="python"
+  )
   return out, res
 
 
@@ -498,7 +505,23 @@ def test_fused_grids_reproduce_the_sequential_runs(tmp_path, data_root, local_st
       want = float(seq[r["run_id"]]["overestimation_error"])
       assert float(r["overestimation_error"]) == pytest.approx(want, rel=1e-3)
   assert compared == 2
-  assert list((tmp_path / "grids").iterdir())  # the grid's checkpoints
+  # every member of the fused grid is a run: its record and checkpoints, restored one by one, and the
+  # separate evaluator, FQE and --select fqe's post-pass read it as a run alone
+  assert not (tmp_path / "grids").exists()
+  member = tmp_path / "runs" / rows[3]["run_id"]
+  assert restore.read_record(member)["training"]["traced"] == ["learning_rate", "ranking_coef"]
+  restored = restore.restore_agent(member)
+  assert restored.step == _TINY.num_steps and restored.config.learning_rate == float(rows[3]["learning_rate"])
+  assert cli.main(["evaluator", "--workdir", str(member), "--once"]) == 0
+  ev = tables.read_rows(member / evaluator_lib.EVAL_CSV)
+  inproc = {int(e["step"]): e for e in _eval_rows(member)}
+  for e in ev:  # the separate evaluator's rows are the in-process ones at the checkpointed steps
+    assert float(e["mean_return"]) == float(inproc[int(e["step"])]["mean_return"])
+  assert cli.main(["evaluate-offline", "--run", str(member), "--dataset", "run", "--steps", "200"]) == 0
+  assert (member / "fqe.json").is_file()
+  from rbve.studies import fqe_selection
+
+  assert fqe_selection.run_estimate(member, num_steps=200) is not None
 
 
 def test_concurrent_fused_grids_give_the_numbers_of_one_grid_at_a_time(tmp_path, data_root):
@@ -531,7 +554,7 @@ def test_concurrent_fused_grids_give_the_numbers_of_one_grid_at_a_time(tmp_path,
     )
     assert _eval_rows(tmp_path / "w2" / "runs" / rid) == _eval_rows(tmp_path / "w1" / "runs" / rid)
   for kwargs, match in (
-    ({"workers": 2}, "needs --fuse and --launcher local"),
+    ({"workers": 2, "fuse": False}, "needs --fuse and --launcher local"),
     ({"workers": 2, "fuse": True, "launcher": "ray"}, "needs --fuse and --launcher local"),
     ({"workers": 0, "fuse": True}, "--workers must be >= 1"),
   ):
@@ -590,7 +613,9 @@ def test_tiny_ray_sweep_with_two_cpus_matches_the_local_sweep(tmp_path, data_roo
 
   out, _ = local_study
   specs = _tiny_specs(("BR",))
-  res = bsuite_study.run_study(specs, tmp_path, launcher="ray", num_cpus=2, data_root=data_root, progress=False)
+  res = bsuite_study.run_study(
+    specs, tmp_path, launcher="ray", num_cpus=2, data_root=data_root, progress=False, fuse=False
+  )
   assert res.ran == 2 and not res.failures
   rows = tables.read_rows(tmp_path / "runs.csv")
   seq = {r["run_id"]: r for r in tables.read_rows(out / "runs.csv")}
@@ -599,7 +624,9 @@ def test_tiny_ray_sweep_with_two_cpus_matches_the_local_sweep(tmp_path, data_roo
     assert r["launcher"] == "ray" and float(r["score"]) == float(seq[r["run_id"]]["score"])
   assert "| BR |" in (tmp_path / "table.md").read_text()
   # A rerun finds everything finished and starts no Ray tasks.
-  again = bsuite_study.run_study(specs, tmp_path, launcher="ray", num_cpus=2, data_root=data_root, progress=False)
+  again = bsuite_study.run_study(
+    specs, tmp_path, launcher="ray", num_cpus=2, data_root=data_root, progress=False, fuse=False
+  )
   assert again.ran == 0 and again.skipped == 2
 
 

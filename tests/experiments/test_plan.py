@@ -1,5 +1,6 @@
-"""Whole grids in one program (rbve.launch.grid): traced hyperparameters in the Learner, a grid of
-seeds x learning rates x ranking coefficients equal to the same runs one by one, exact resume."""
+"""A run is a plan (rbve.experiments.plan): traced hyperparameters in the Learner, a plan of seeds x
+learning rates x ranking coefficients equal to the same runs one by one, every member a run of its own
+(record, checkpoints, restore), exact resume."""
 
 from __future__ import annotations
 
@@ -16,9 +17,9 @@ from rbve.datasets.rlds_writer import episode_from_steps
 from rbve.datasets.store import TransitionStore
 from rbve.environments import bsuite_envs
 from rbve.errors import ConfigError
+from rbve.experiments import checkpointing, data, evaluation, plan, restore
 from rbve.experiments.config import ExperimentConfig
 from rbve.experiments.run import run_experiment
-from rbve.launch import grid, local
 from rbve.types import Transitions
 
 # Grid against one by one: the batched (vmapped) matrix products round differently from single
@@ -135,82 +136,118 @@ def test_traced_hyperparameters_of_a_single_point_change_no_number():
     Learner(nets, cfg, loss=builder.head.make_loss(cfg), traced=("cql_coef",))
 
 
-def test_a_grid_equals_its_runs_one_by_one_and_resumes_exactly(datasets, tmp_path):
-  configs = grid_configs(datasets, tmp_path / "runs")
-  assert grid.grid_groups(configs) == [list(range(8))]
-  whole = grid.run_grid(configs)
-  assert whole.traced == ("learning_rate", "ranking_coef") and whole.step == 300
-  # the hyperparameters live in the stacked state, one per run
+def _stacked_params(results):
+  return jax.tree.map(lambda *xs: np.stack(xs), *[r.state.params for r in results])
+
+
+def test_a_plan_equals_its_runs_one_by_one_and_resumes_exactly(datasets, tmp_path):
+  configs = grid_configs(datasets)
+  assert plan.plan_groups(configs) == [list(range(8))]
+  prepared = plan.prepare(configs)
+  assert prepared.traced == ("learning_rate", "ranking_coef") and prepared.stacked
+  whole = plan.execute(prepared)
+  assert all(r.final_step == 300 and r.completed for r in whole)
+  # the hyperparameters live in every member's state
   np.testing.assert_allclose(
-    np.asarray(whole.states.opt_state.hyperparams["learning_rate"]), [3e-4, 3e-4, 1e-3, 1e-3] * 2, rtol=1e-6
+    [float(r.state.opt_state.hyperparams["learning_rate"]) for r in whole], [3e-4, 3e-4, 1e-3, 1e-3] * 2, rtol=1e-6
   )
   for i in (0, 7):  # two corners of the grid one by one (each its own compile)
-    alone = run_experiment(configs[i].replace(workdir=None))
-    for a, b in zip(
-      jax.tree.leaves(alone.state.params), jax.tree.leaves(jax.tree.map(lambda x, i=i: x[i], whole.states.params))
-    ):
+    alone = run_experiment(configs[i])
+    for a, b in zip(jax.tree.leaves(alone.state.params), jax.tree.leaves(whole[i].state.params)):
       np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=PARAM_ATOL)
-    got, want = whole.runs[i].evaluations[-1], alone.evaluations[-1]
+    got, want = whole[i].evaluations[-1], alone.evaluations[-1]
     assert got["step"] == want["step"] == 300
     assert got["mean_return"] == want["mean_return"]  # catch: the same episodes
     np.testing.assert_allclose(got["value_error"], want["value_error"], atol=1e-3)
   # different hyperparameters trained differently
-  p = np.asarray(jax.tree.leaves(whole.states.params)[0])
+  p = np.asarray(jax.tree.leaves(_stacked_params(whole))[0])
   assert not np.allclose(p[0], p[1]) and not np.allclose(p[0], p[2])
 
-  # checkpointed and resumed: the same stacked state and rows as uninterrupted, bit for bit
-  gdir = tmp_path / "grid"
-  paused = grid.run_grid(configs, workdir=gdir, stop_after=200)
-  assert paused.paused and paused.step == 200
-  resumed = grid.run_grid(configs, workdir=gdir)
-  assert resumed.step == 300 and not resumed.paused
-  for a, b in zip(jax.tree.leaves(whole.states), jax.tree.leaves(resumed.states)):
-    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-  assert [r.evaluations for r in resumed.runs] == [r.evaluations for r in whole.runs]
-  rows = (tmp_path / "runs/s1_lr0.001_c1.0/logs/train.csv").read_text().splitlines()
+  # every member checkpointed in its own workdir and resumed: the same states and rows as uninterrupted
+  runs = grid_configs(datasets, tmp_path / "runs")
+  paused = plan.run(runs, stop_after=200)
+  assert all(not r.completed and r.final_step == 200 for r in paused)
+  resumed = plan.run(runs)
+  assert all(r.final_step == 300 and r.completed and r.resumed_from == 200 for r in resumed)
+  for a, b in zip(whole, resumed):
+    for x, y in zip(jax.tree.leaves(a.state), jax.tree.leaves(b.state)):
+      np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+  assert [r.evaluations for r in resumed] == [r.evaluations for r in whole]
+  member = tmp_path / "runs/s1_lr0.001_c1.0"
+  rows = (member / "logs/train.csv").read_text().splitlines()
   assert [r.split(",")[0] for r in rows[1:]] == ["100", "200", "300"]
-  with pytest.raises(ConfigError, match="another grid"):
-    grid.run_grid(configs[:4], workdir=gdir)
-  with pytest.raises(ConfigError, match="grid_groups"):
-    grid.run_grid([configs[0], configs[1].replace(eval_episodes=3)])
+  assert (member / "experiment.json").is_file()
+  # a member is a run: its record names what its learner traced, restore_agent rebuilds it alone
+  record = restore.read_record(member)
+  assert record["version"] == 2 and record["training"]["traced"] == ["learning_rate", "ranking_coef"]
+  assert record["agent"]["learning_rate"] == 1e-3 and record["agent"]["ranking_coef"] == 1.0
+  restored = restore.restore_agent(member)
+  assert restored.step == 300
+  for x, y in zip(jax.tree.leaves(restored.state), jax.tree.leaves(resumed[7].state)):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+  # its evaluation at the final step, done again from the checkpoint, gives the recorded row
+  actor = evaluation.evaluation_actor(
+    restored.builder, restored.policy, ("catch", "{}"), None, backend="jax", task="catch"
+  )
+  again = evaluation.evaluation_row(actor, restored.policy_params, 300, seed=1, episodes=6, envs=2)
+  assert again["mean_return"] == resumed[7].evaluations[-1]["mean_return"]
+  with pytest.raises(ConfigError, match="plan_groups"):
+    plan.run([configs[0], configs[1].replace(eval_episodes=3)])
+  with pytest.raises(ConfigError, match="different configuration"):
+    plan.run([c.replace(num_steps=300, eval_episodes=4) for c in runs])
+
+
+def test_a_plan_killed_between_members_checkpoints_resumes_from_their_common_step(datasets, tmp_path):
+  runs = [config(datasets, s, 1e-3, 0.5, tmp_path / f"s{s}") for s in (0, 1)]
+  whole = plan.run([c.replace(workdir=None) for c in runs])
+  plan.run(runs, stop_after=200)
+  # as if killed after member 0 wrote step 200 and before member 1 did
+  shutil = __import__("shutil")
+  shutil.rmtree(checkpointing.checkpoint_path(tmp_path / "s1/checkpoints", 200))
+  resumed = plan.run(runs)
+  assert [r.resumed_from for r in resumed] == [100, 100]
+  for a, b in zip(whole, resumed):
+    assert a.evaluations == b.evaluations
+    for x, y in zip(jax.tree.leaves(a.state), jax.tree.leaves(b.state)):
+      np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 def test_a_zero_coefficient_cannot_be_traced(datasets):
   with pytest.raises(ConfigError, match="ranking_coef = 0"):
-    grid.run_grid([config(datasets, 0, 1e-3, 0.5), config(datasets, 0, 1e-3, 0.0)])
+    plan.prepare([config(datasets, 0, 1e-3, 0.5), config(datasets, 0, 1e-3, 0.0)])
 
 
-def test_a_grid_evaluating_in_python_gives_the_in_graph_rows_on_catch(datasets):
+def test_a_plan_evaluating_in_python_gives_the_in_graph_rows_on_catch(datasets):
   configs = [config(datasets, s, 1e-3, 0.5, num_steps=200, eval_every=100) for s in (0, 1)]
-  jax_rows = [r.evaluations for r in grid.run_grid(configs).runs]
-  py_rows = [r.evaluations for r in grid.run_grid([c.replace(eval_backend="python") for c in configs]).runs]
+  jax_rows = [r.evaluations for r in plan.run(configs)]
+  py_rows = [r.evaluations for r in plan.run([c.replace(eval_backend="python") for c in configs])]
   assert [[e["step"] for e in r] for r in py_rows] == [[100, 200]] * 2
   assert py_rows == jax_rows
 
 
-def test_a_fused_grid_gives_the_jax_grids_rows(datasets, tmp_path):
-  """eval_backend 'jax-fused': every run's K updates before an evaluation and the vmapped evaluation in
-  one compiled call; the rows of the grid that dispatches them separately, and an exact resume."""
+def test_a_fused_plan_gives_the_jax_plans_rows(datasets, tmp_path):
+  """eval_backend 'jax-fused': every member's K updates before an evaluation and the vmapped evaluation
+  in one compiled call; the rows of the plan that dispatches them separately, and an exact resume."""
   configs = [config(datasets, s, 1e-3, 0.5, num_steps=300, eval_every=100) for s in (0, 1)]
-  jax_runs = grid.run_grid(configs).runs
+  jax_runs = plan.run(configs)
   fused = [c.replace(eval_backend="jax-fused") for c in configs]
-  fused_runs = grid.run_grid(fused).runs
-  assert any(key[0] == "fused" for key in grid._CACHE.keys())  # the fused program ran
+  fused_runs = plan.run(fused)
+  assert any(key[0] == "fused" for key in evaluation._GRID.keys())  # the fused program ran
   for a, b in zip(jax_runs, fused_runs):
     assert [e["step"] for e in b.evaluations] == [100, 200, 300]
     assert [e["mean_return"] for e in a.evaluations] == [e["mean_return"] for e in b.evaluations]
     for ea, eb in zip(a.evaluations, b.evaluations):
       for k in ea:
         np.testing.assert_allclose(ea[k], eb[k], rtol=1e-5, atol=1e-6, err_msg=k)
-  gdir = tmp_path / "grid"
-  assert grid.run_grid(fused, workdir=gdir, stop_after=200).paused
-  resumed = grid.run_grid(fused, workdir=gdir).runs
+  fused = [c.replace(workdir=str(tmp_path / f"s{c.seed}")) for c in fused]
+  assert not plan.run(fused, stop_after=200)[0].completed
+  resumed = plan.run(fused)
   assert [r.evaluations for r in resumed] == [r.evaluations for r in fused_runs]
 
 
 def test_bucketed_padding_shares_a_program_across_dataset_sizes_and_samples_the_same():
-  assert [local.bucket_size(n) for n in (0, 1, 2, 3, 1024, 1025, 2047)] == [1, 1, 2, 4, 1024, 2048, 2048]
-  assert all(n <= local.bucket_size(n) < 2 * n for n in range(1, 5000))
+  assert [data.bucket_size(n) for n in (0, 1, 2, 3, 1024, 1025, 2047)] == [1, 1, 2, 4, 1024, 2048, 2048]
+  assert all(n <= data.bucket_size(n) < 2 * n for n in range(1, 5000))
   rng = np.random.default_rng(0)
 
   def store(n):  # one episode of n transitions with random observations, rewards and actions
@@ -219,12 +256,12 @@ def test_bucketed_padding_shares_a_program_across_dataset_sizes_and_samples_the_
     return device_store(TransitionStore.from_episodes(Episodes.concatenate("random", [steps]), num_actions=3))
 
   a, b, c = store(1100), store(1500), store(2000)
-  one, two = local.stack_stores([a, b]), local.stack_stores([b, c])
+  one, two = data.stack_stores([a, b]), data.stack_stores([b, c])
   assert jax.tree.map(np.shape, one.base) == jax.tree.map(np.shape, two.base)  # one compiled program for both
-  exact = local.stack_stores([a, b], bucket=False)
+  exact = data.stack_stores([a, b], bucket=False)
   key = jax.random.PRNGKey(3)
   for padded in (one, exact):  # each run samples its own first count transitions, padded or not
     np.testing.assert_array_equal(np.asarray(padded.count), [1100, 1500])
-  sample = lambda s: jax.vmap(lambda base, n: local.PaddedStore(base, n).sample(key, 64))(s.base, s.count)
+  sample = lambda s: jax.vmap(lambda base, n: data.PaddedStore(base, n).sample(key, 64))(s.base, s.count)
   for x, y in zip(jax.tree.leaves(sample(one)), jax.tree.leaves(sample(exact))):
     np.testing.assert_array_equal(np.asarray(x), np.asarray(y))

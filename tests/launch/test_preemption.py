@@ -1,0 +1,178 @@
+"""Shared and preemptible machines: one process per workdir (locks), SIGTERM / SIGINT stop gracefully and
+the same command resumes bitwise, a second signal ends at once without losing anything, a study stopped
+mid-way keeps its finished rows, the separate evaluator stops cleanly."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from rbve import cli, locks, signals
+from rbve.datasets import testing as helpers_rlds
+from rbve.errors import LockedError
+from rbve.experiments import checkpointing
+
+STEPS = 30_000
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+  root = tmp_path_factory.mktemp("preempt")
+  episodes = helpers_rlds.random_episodes(16, seed=4, min_len=3, max_len=9, obs_shape=(50,))
+  return helpers_rlds.write_episodes(root / "ds", episodes, metadata={"num_actions": 3})
+
+
+def _argv(dataset, workdir, steps=STEPS):
+  return [
+    "train",
+    "--agent",
+    "DDQN",
+    "--dataset",
+    str(dataset),
+    "--steps",
+    str(steps),
+    "--eval-every",
+    str(steps // 2),
+    "--checkpoint-every",
+    str(steps // 2),
+    "--updates-per-call",
+    "100",
+    "--log-every",
+    "100",
+    "--eval-episodes",
+    "1",
+    "--set",
+    "batch_size=16",
+    "--no-progress",
+    "--no-tensorboard",
+    "--workdir",
+    str(workdir),
+  ]
+
+
+def _start(argv):
+  env = dict(os.environ, PYTHONUNBUFFERED="1")
+  return subprocess.Popen(
+    [sys.executable, "-m", "rbve.cli", *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
+  )
+
+
+def _wait_for_rows(path: Path, rows: int, proc, timeout: float = 120.0) -> None:
+  deadline = time.time() + timeout
+  while time.time() < deadline and proc.poll() is None:
+    if path.exists() and len(path.read_text().splitlines()) > rows:
+      return
+    time.sleep(0.05)
+  raise AssertionError(f"{path}: no {rows} rows within {timeout}s (exit {proc.poll()})")
+
+
+def _same_state(a: Path, b: Path) -> None:
+  x, y = checkpointing.restore(a / "checkpoints"), checkpointing.restore(b / "checkpoints")
+  assert x.step == y.step == STEPS
+  for u, v in zip(jax.tree_util.tree_leaves(x.tree), jax.tree_util.tree_leaves(y.tree), strict=True):
+    if jax.dtypes.issubdtype(u.dtype, jax.dtypes.prng_key):
+      u, v = jax.random.key_data(u), jax.random.key_data(v)
+    assert np.asarray(u).tobytes() == np.asarray(v).tobytes()
+  for name in ("train.csv", "eval.csv"):
+    assert (a / "logs" / name).read_text() == (b / "logs" / name).read_text(), name
+
+
+@pytest.fixture(scope="module")
+def whole(dataset, tmp_path_factory):
+  out = tmp_path_factory.mktemp("whole") / "run"
+  assert cli.main(_argv(dataset, out)) == 0
+  signals.reset()
+  return out
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_checkpoints_says_so_and_the_same_command_resumes_bitwise(dataset, whole, tmp_path, signum):
+  run = tmp_path / "run"
+  proc = _start(_argv(dataset, run))
+  _wait_for_rows(run / "logs" / "train.csv", 3, proc)
+  proc.send_signal(signum)
+  _, err = proc.communicate(timeout=120)
+  assert proc.returncode == signals.STOPPED_EXIT_CODE, err[-2000:]
+  found = re.search(r"stopped at step (\d+) \((SIGTERM|SIGINT)\); the same command resumes", err)
+  assert found, err[-2000:]
+  step = int(found.group(1))
+  assert 0 < step < STEPS and step % 100 == 0
+  assert checkpointing.restore(run / "checkpoints").step == step  # written at the step reached
+  rows = (run / "logs" / "train.csv").read_text().splitlines()
+  assert int(rows[-1].split(",")[0]) == step  # nothing logged past the checkpoint
+  assert not (run / ".rbve.lock").exists()  # released
+  assert cli.main(_argv(dataset, run)) == 0
+  _same_state(whole, run)
+
+
+def test_a_second_signal_ends_at_once_and_loses_nothing(dataset, whole, tmp_path):
+  run = tmp_path / "run"
+  proc = _start(_argv(dataset, run))
+  _wait_for_rows(run / "logs" / "train.csv", 3, proc)
+  proc.send_signal(signal.SIGTERM)
+  proc.send_signal(signal.SIGTERM)
+  proc.communicate(timeout=120)
+  assert proc.returncode in (-signal.SIGTERM, signals.STOPPED_EXIT_CODE)
+  # whatever it had written: the same command resumes (a stale lock of a dead pid is taken over)
+  with pytest.warns(UserWarning, match="took over") if (run / ".rbve.lock").exists() else contextlib.nullcontext():
+    assert cli.main(_argv(dataset, run)) == 0
+  _same_state(whole, run)
+
+
+def test_two_processes_on_one_workdir_one_runs_the_other_is_refused(dataset, tmp_path):
+  run = tmp_path / "run"
+  procs = [_start(_argv(dataset, run, steps=2000)) for _ in range(2)]
+  outs = [p.communicate(timeout=180) for p in procs]
+  codes = sorted(p.returncode for p in procs)
+  assert codes == [0, 2], [o[1][-1500:] for o in outs]
+  refused = next(o[1] for p, o in zip(procs, outs) if p.returncode == 2)
+  assert "is in use by pid" in refused and socket.gethostname() in refused and "wait for it to finish" in refused
+  assert len(refused.strip().splitlines()[-1]) > 0 and "Traceback" not in refused
+  steps = [r.split(",")[0] for r in (run / "logs" / "train.csv").read_text().splitlines()[1:]]
+  assert steps == sorted(set(steps), key=int)  # one writer: no row twice
+
+
+def test_a_stale_lock_is_taken_over_and_another_hosts_lock_refuses(tmp_path):
+  d = tmp_path / "run"
+  d.mkdir()
+  dead = subprocess.Popen([sys.executable, "-c", "pass"])
+  dead.wait()
+  (d / locks.LOCK_FILE).write_text(json.dumps({"pid": dead.pid, "host": socket.gethostname(), "started": 0}))
+  with pytest.warns(UserWarning, match=f"took over the run lock of pid {dead.pid}"):
+    with locks.DirectoryLock(d, what="run"):
+      assert locks.read_holder(d)["pid"] == os.getpid()
+  assert not (d / locks.LOCK_FILE).exists()
+  (d / locks.LOCK_FILE).write_text(json.dumps({"pid": 1, "host": "elsewhere", "started": 0, "command": "rbve train"}))
+  with pytest.raises(LockedError, match=r"pid 1 on host elsewhere .*remove .*\.rbve\.lock"):
+    locks.DirectoryLock(d, what="run").acquire()
+  assert locks.read_holder(d)["host"] == "elsewhere"  # left alone
+
+
+def test_the_evaluator_stops_cleanly(dataset, tmp_path):
+  run = tmp_path / "run"
+  assert cli.main(_argv(dataset, run, steps=400)[:-2] + ["--checkpoint-every", "100", "--workdir", str(run)]) == 0
+  signals.reset()
+  proc = _start(["evaluator", "--workdir", str(run), "--poll-interval", "0.2", "--timeout", "120"])
+  _wait_for_rows(run / "evaluator" / "eval.csv", 1, proc)
+  proc.send_signal(signal.SIGTERM)
+  _, err = proc.communicate(timeout=60)
+  assert proc.returncode in (0, signals.STOPPED_EXIT_CODE), err[-1500:]
+  rows = (run / "evaluator" / "eval.csv").read_text().splitlines()
+  if proc.returncode == signals.STOPPED_EXIT_CODE:
+    assert "evaluator stopped (SIGTERM)" in err and "the same command continues" in err
+  # the rows it wrote are whole; the same command evaluates the rest, none twice
+  assert cli.main(["evaluator", "--workdir", str(run), "--once"]) == 0
+  steps = [int(r.split(",")[0]) for r in (run / "evaluator" / "eval.csv").read_text().splitlines()[1:]]
+  assert sorted(steps) == sorted(set(steps)) and len(steps) >= len(rows) - 1
