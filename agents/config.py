@@ -184,7 +184,7 @@ class AgentConfig:
     if not isinstance(d, Mapping):
       raise ConfigError(f"AgentConfig.from_dict needs a mapping of fields, found {type(d).__name__}")
     fields = [f.name for f in dataclasses.fields(cls)]
-    missing = [f for f in fields if f not in d and f not in _LATER_FIELDS]
+    missing = [f for f in fields if f not in d and f not in LATER_FIELDS]
     unknown = sorted(set(d) - set(fields))
     if missing or unknown:
       raise ConfigError(
@@ -195,7 +195,7 @@ class AgentConfig:
         + "; a record lists every field of rbve.agents.config.AgentConfig "
         "(write it with config.to_dict())"
       )
-    values = {**_LATER_FIELDS, **d}
+    values = {**LATER_FIELDS, **d}
     values["hidden_sizes"] = tuple(int(h) for h in values["hidden_sizes"])
     values["extra_terms"] = tuple((str(k), float(v)) for k, v in values["extra_terms"])
     return cls(**values)
@@ -374,7 +374,6 @@ LATER_FIELDS: dict[str, Any] = {
   "ranking_values": "q",
   "ranking_weights": "batch_mean",
 }
-_LATER_FIELDS = LATER_FIELDS
 
 
 def for_float_actions(config: AgentConfig) -> AgentConfig:

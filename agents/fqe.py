@@ -29,6 +29,7 @@ from rbve.agents import config as config_lib
 from rbve.agents import heads as heads_lib
 from rbve.agents.learning import Learner
 from rbve.agents.loss_fns import TransitionLoss
+from rbve.agents.modules import TdInput
 from rbve.datasets.iterators import device_store
 from rbve.errors import ConfigError
 
@@ -136,7 +137,8 @@ class FQELoss(TransitionLoss):
     out = networks.apply(online.params, batch.observation, inputs.taus, inputs.head_weights)
     out_t = networks.apply(target.params, batch.next_observation, inputs.taus_t, inputs.head_weights)
     pi_t = self.target_probs(batch.next_observation)
-    td_term = jnp.mean(head.td_loss(self.backup, out, out_t, None, a_tm1, r_t, d_t, pi_t, g, alpha, alpha, inputs, cfg))
+    x = TdInput(out, out_t, None, a_tm1, r_t, d_t, pi_t, g, alpha, alpha, inputs)
+    td_term = jnp.mean(head.td_loss(self.backup, x, cfg))
     q = jax.lax.stop_gradient(head.action_values(out, alpha, inputs))
     metrics = {"td_loss": td_term, "loss": td_term, "q_mean": jnp.mean(q), "alpha": jnp.ones((), jnp.float32)}
     return td_term, metrics

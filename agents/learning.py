@@ -56,10 +56,6 @@ from rbve.agents.config import AgentConfig
 from rbve.agents.loss_fns import LossParams
 from rbve.errors import ConfigError, NonFiniteLossError
 
-# The paper's loss terms (a loss object names those it checks for finiteness: `term_names`).
-LOSS_TERMS = ("loss", "td_loss", "ranking_loss", "cql_loss", "bc_loss", "alpha_loss", "alpha_reg_loss")
-
-
 # Gradient diagnostics (Learner._gradient_diagnostics) run once per compiled call of at least this many
 # updates by default (their cost, a forward and a backward pass per loss part, is then under 1%).
 DIAGNOSTICS_MIN_K = 100
@@ -109,7 +105,8 @@ class Learner:
     update_seeds(states, store, *, stacked_store=False)
         -> (states, metrics: dict[str, np.ndarray [S]])
     stack_stores(stores) -> one store with a leading seed axis (for stacked_store=True)
-    update_seeds_batches(states, batches [S, K, B, ...]) -> (states, metrics [S])
+    update_pure(state, store) / update_batches_pure(state, batches) -> (state, K-means, first
+        non-finite index per term): the traceable bodies the host calls compile and callers vmap
     policy_params(state) -> PolicyParams
     updates_per_call (K), batch_size (B1), sample_batch_size (rows per update: B2 if reparametrised)
   `store` is anything with a jit-safe `.sample(key, batch_size) -> batch` that is a pytree
@@ -188,7 +185,6 @@ class Learner:
     self._update_batches_jit = jax.jit(self._update_batches_many)
     self._update_seeds_jit = jax.jit(jax.vmap(self._update_many, in_axes=(0, None)))
     self._update_seeds_stacked_jit = jax.jit(jax.vmap(self._update_many, in_axes=(0, 0)))
-    self._update_seeds_batches_jit = jax.jit(jax.vmap(self._update_batches_many))
     self._init_seeds_jit = jax.jit(jax.vmap(self.init_pure))
 
   def _alpha_lr(self, learning_rate):
@@ -467,6 +463,14 @@ class Learner:
     term); host_metrics(old_state, means, first_bad) turns the last two into update()'s metrics."""
     return self._update_many(state, store)
 
+  def update_batches_pure(self, state: LearnerState, batches: Any) -> tuple[LearnerState, dict, dict]:
+    """update_batches()'s traceable body (batches [K, sample_batch_size, ...]), as update_pure."""
+    return self._update_batches_many(state, batches)
+
+  def check_batches(self, batches: Any, *, seeds: bool = False) -> None:
+    """ConfigError unless `batches` are the loss's batch kind stacked [K, B, ...] ([S, K, B, ...] with seeds)."""
+    self._check_batches(batches, seeds)
+
   def host_metrics(self, old_state: LearnerState, means, first_bad, *, seeds: bool = False) -> dict[str, Any]:
     """update()'s metrics from update_pure's outputs (raises on a non-finite loss term, as update());
     seeds=True: of update_pure vmapped over stacked states, as update_seeds()."""
@@ -496,12 +500,6 @@ class Learner:
     """
     fn = self._update_seeds_stacked_jit if stacked_store else self._update_seeds_jit
     new_states, means, first_bad = fn(states, store)
-    return new_states, self._host_metrics(states, means, first_bad, seeds=True)
-
-  def update_seeds_batches(self, states: LearnerState, batches: Any) -> tuple[LearnerState, dict[str, np.ndarray]]:
-    """update_batches for S seeds: batches [S, K, sample_batch_size, ...]."""
-    self._check_batches(batches, seeds=True)
-    new_states, means, first_bad = self._update_seeds_batches_jit(states, batches)
     return new_states, self._host_metrics(states, means, first_bad, seeds=True)
 
   @staticmethod

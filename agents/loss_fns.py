@@ -38,6 +38,7 @@ from rbve.agents import actor_critic_losses as ac_losses
 from rbve.agents import backups as backups_lib
 from rbve.agents import losses, sequence_losses
 from rbve.agents import terms as terms_lib
+from rbve.agents.modules import TdInput
 from rbve.agents.recurrent_networks import unroll_sequences
 from rbve.agents.terms.alpha import weighted_mean
 from rbve.errors import ConfigError
@@ -136,24 +137,20 @@ class TransitionLoss:
       td_term = jnp.zeros((), jnp.float32)
     else:
       first = lambda o: None if o is None else jax.tree.map(lambda x: x[rows], o)  # noqa: E731
-      td_term = weighted_mean(
-        head.td_loss(
-          backup,
-          out,
-          first(out_t_all),
-          first(out_t_online_all),
-          a_tm1[rows],
-          r_t[rows],
-          d_t[rows],
-          a_t[rows],
-          g[rows],
-          alpha_fixed,
-          alpha_target,
-          inputs,
-          cfg,
-        ),
-        None if has_target is None else has_target[rows],
+      x = TdInput(
+        out=out,
+        out_t=first(out_t_all),
+        out_t_online=first(out_t_online_all),
+        a_tm1=a_tm1[rows],
+        r_t=r_t[rows],
+        d_t=d_t[rows],
+        a_t=a_t[rows],
+        g=g[rows],
+        alpha=alpha_fixed,
+        alpha_target=alpha_target,
+        inputs=inputs,
       )
+      td_term = weighted_mean(head.td_loss(backup, x, cfg), None if has_target is None else has_target[rows])
     metrics["td_loss"] = td_term
     total = td_term
     ctx = terms_lib.LossContext(

@@ -192,6 +192,28 @@ def cosine_embedding(taus: jax.Array, num_cosines: int = IQN_NUM_COSINES) -> jax
 # A transformed network with its head.
 
 
+class TdInput(NamedTuple):
+  """What a head's TD error reads, for the rows it is given.
+
+  out, out_t, out_t_online: the network outputs at s (online), at s' (target) and at s' (online, the
+  double-Q selector; None where the backup needs none); a_tm1 the dataset actions, r_t, d_t the rewards
+  and discounts (gamma^n x the dataset's), a_t the dataset's next actions (FQE: pi(.|s') [B, A]), g the
+  returns-to-go G^B; alpha, alpha_target the scale of Q = alpha Qhat (1 without one); inputs the
+  update's HeadInputs."""
+
+  out: NetworkOutput
+  out_t: Optional[NetworkOutput]
+  out_t_online: Optional[NetworkOutput]
+  a_tm1: jax.Array
+  r_t: jax.Array
+  d_t: jax.Array
+  a_t: jax.Array
+  g: jax.Array
+  alpha: Any
+  alpha_target: Any
+  inputs: Any  # rbve.agents.heads.HeadInputs
+
+
 @dataclasses.dataclass(frozen=True)
 class AgentNetworks:
   """A transformed agent network with its head object and input spec.

@@ -144,8 +144,9 @@ def main(argv=None) -> int:
     )
 
     store = device_store(load_store(path))
-    it = store.iterator(args.batch, seed=0)
-    rate_it = batches_per_second(lambda: jax.block_until_ready(next(it)), 1000)
+    sample = jax.jit(lambda s, key: s.sample(key, args.batch))
+    keys = iter(jax.random.split(jax.random.PRNGKey(0), 100_000))
+    rate_it = batches_per_second(lambda: jax.block_until_ready(sample(store, next(keys))), 1000)
     rows.append(("DeviceStore: one jitted sample per batch (batches/s)", rate_it, base_batches))
 
     k = 1000

@@ -4,7 +4,6 @@ TensorFlow and JAX are imported only when a function needs them.
 """
 
 from rbve.datasets.iterators import (
-  DeviceIterator,
   DeviceStore,
   ShuffleBufferIterator,
   StreamPart,
@@ -20,7 +19,6 @@ from rbve.datasets.transforms import build_transitions, episode_returns
 from rbve.types import Transitions
 
 __all__ = [
-  "DeviceIterator",
   "DeviceStore",
   "Episodes",
   "ObservationSpec",

@@ -88,9 +88,6 @@ class DeviceStore(NamedTuple):
     index = jax.random.randint(key, (batch_size,), 0, self.size)
     return self.gather(index)
 
-  def iterator(self, batch_size: int, seed: int = 0) -> "DeviceIterator":
-    return DeviceIterator(self, batch_size, seed)
-
 
 # typing.NamedTuple's _make checks len() against the field count; keep _replace working with __len__.
 DeviceStore._make = classmethod(lambda cls, items: tuple.__new__(cls, items))  # type: ignore[assignment]
@@ -113,36 +110,6 @@ def device_store(store: TransitionStore, device: Any = None) -> DeviceStore:
     store.next_action_valid,
   )
   return jax.device_put(host, device)
-
-
-class DeviceIterator:
-  """Python iterator over `DeviceStore.sample` batches (one jitted call per batch), seeded."""
-
-  def __init__(self, store: DeviceStore, batch_size: int, seed: int = 0):
-    import jax
-
-    self._store = store
-    self._key = jax.random.PRNGKey(seed)
-    self._next = _next_batch(int(batch_size))
-
-  def __iter__(self) -> "DeviceIterator":
-    return self
-
-  def __next__(self) -> Transitions:
-    self._key, batch = self._next(self._store, self._key)
-    return batch
-
-
-@functools.lru_cache(maxsize=None)
-def _next_batch(batch_size: int):
-  """One jitted (key -> next key, batch) step per batch size, shared by all iterators."""
-  import jax
-
-  def step(store: DeviceStore, key):
-    key, sub = jax.random.split(key)
-    return key, store.sample(sub, batch_size)
-
-  return jax.jit(step)
 
 
 # --------------------------------------------------------------------------------------------- streaming

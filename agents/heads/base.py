@@ -12,7 +12,7 @@ import numpy as np
 
 from rbve.agents import actors, losses
 from rbve.agents.loss_fns import TransitionLoss
-from rbve.agents.modules import AgentNetworks, NetworkOutput, make_torso
+from rbve.agents.modules import AgentNetworks, NetworkOutput, TdInput, make_torso  # noqa: F401 (TdInput re-exported)
 
 
 class HeadInputs(NamedTuple):
@@ -35,7 +35,8 @@ class Head:
   action_values(out, alpha, inputs) -> Q(s, .) [B, A]: the one map from network output to action
       values (the regularisers, the metrics and the policy use it)
   greedy_actions(out) -> a [B] or None (None: argmax of action_values)
-  td_loss(backup, ...) -> per-row TD loss [B] for `backup` (rbve.agents.backups)
+  td_error(backup, x: TdInput) -> td [B]; td_loss(backup, x, config) -> per-row TD loss [B] for `backup`
+      (rbve.agents.backups)
   sample_inputs(key, rows) / policy_inputs(key) -> HeadInputs
   make_loss(config) -> the loss object the Learner is given
   """
@@ -136,23 +137,18 @@ class Head:
     """values[b, a[b]] [B] (Q(s, a) from a head's values)."""
     return losses.select(values, a)
 
-  def td_error(
-    self, backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha, alpha_target, inputs: HeadInputs
-  ) -> jax.Array:
+  def td_error(self, backup, x: TdInput) -> jax.Array:
     """td [B] from the backup's losses.py function on action values."""
-    q_tm1 = self.action_values(out, alpha, inputs)
+    q_tm1 = self.action_values(x.out, x.alpha, x.inputs)
     if not backup.bootstraps:
-      return backup.td_error(q_tm1, a_tm1, r_t, d_t, None, None, a_t, g)
-    q_t = self.action_values(out_t, alpha_target, inputs)
-    q_t_online = self.action_values(out_t_online, alpha, inputs) if backup.online_next else None
-    return backup.td_error(q_tm1, a_tm1, r_t, d_t, q_t, q_t_online, a_t, g)
+      return backup.td_error(q_tm1, x.a_tm1, x.r_t, x.d_t, None, None, x.a_t, x.g)
+    q_t = self.action_values(x.out_t, x.alpha_target, x.inputs)
+    q_t_online = self.action_values(x.out_t_online, x.alpha, x.inputs) if backup.online_next else None
+    return backup.td_error(q_tm1, x.a_tm1, x.r_t, x.d_t, q_t, q_t_online, x.a_t, x.g)
 
-  def td_loss(
-    self, backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha, alpha_target, inputs: HeadInputs, config
-  ) -> jax.Array:
-    """td_loss(td) [B] with td = self.td_error(...)."""
-    td = self.td_error(backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha, alpha_target, inputs)
-    return losses.td_loss(td, config.td_loss, config.huber_delta)
+  def td_loss(self, backup, x: TdInput, config) -> jax.Array:
+    """td_loss(td) [B] with td = self.td_error(backup, x)."""
+    return losses.td_loss(self.td_error(backup, x), config.td_loss, config.huber_delta)
 
   # -- the loss ------------------------------------------------------------------------------------
 

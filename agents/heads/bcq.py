@@ -33,16 +33,14 @@ class Bcq(Head):
   def greedy_actions(self, out):
     return losses.bcq_greedy_actions(out.values, out.logits, self.threshold)
 
-  def td_loss(self, backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha, alpha_target, inputs, config):
+  def td_error(self, backup, x):
     """SARSA's error on a' = a_t, or on the filtered argmax of the backup's selector at s'."""
-    q_tm1 = self.action_values(out, alpha, inputs)
+    q_tm1 = self.action_values(x.out, x.alpha, x.inputs)
     if not backup.bootstraps:
-      td = backup.td_error(q_tm1, a_tm1, r_t, d_t, None, None, a_t, g)
-    else:
-      q_t = self.action_values(out_t, alpha_target, inputs)
-      a_star = a_t if backup.on_dataset else self.greedy_actions(backup.selector(out_t, out_t_online))
-      td = losses.sarsa_td_error(q_tm1, a_tm1, r_t, d_t, q_t, a_star)
-    return losses.td_loss(td, config.td_loss, config.huber_delta)
+      return backup.td_error(q_tm1, x.a_tm1, x.r_t, x.d_t, None, None, x.a_t, x.g)
+    q_t = self.action_values(x.out_t, x.alpha_target, x.inputs)
+    a_star = x.a_t if backup.on_dataset else self.greedy_actions(backup.selector(x.out_t, x.out_t_online))
+    return losses.sarsa_td_error(q_tm1, x.a_tm1, x.r_t, x.d_t, q_t, a_star)
 
   def __repr__(self):
     return f"Bcq(threshold={self.threshold})"

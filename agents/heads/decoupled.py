@@ -156,25 +156,21 @@ class DecoupledQ(Head):
       None if a_t is None else _rows(a_t),
     )
 
-  def td_error(self, backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha, alpha_target, inputs):
+  def td_error(self, backup, x):
     """td = mean_d td_d: the inner head's error on each dimension's row, [B]."""
-    d = a_tm1.shape[-1]
+    d = x.a_tm1.shape[-1]
     view = lambda o: None if o is None else _view_out(o)  # noqa: E731
-    td = self.inner.td_error(
-      backup,
-      view(out),
-      view(out_t),
-      view(out_t_online),
-      _rows(a_tm1),
-      _repeat(r_t, d),
-      _repeat(d_t, d),
-      _rows(a_t),
-      _repeat(g, d),
-      alpha,
-      alpha_target,
-      inputs,
+    rows = x._replace(
+      out=view(x.out),
+      out_t=view(x.out_t),
+      out_t_online=view(x.out_t_online),
+      a_tm1=_rows(x.a_tm1),
+      r_t=_repeat(x.r_t, d),
+      d_t=_repeat(x.d_t, d),
+      a_t=_rows(x.a_t),
+      g=_repeat(x.g, d),
     )
-    return jnp.mean(td.reshape((-1, d)), axis=-1)
+    return jnp.mean(self.inner.td_error(backup, rows).reshape((-1, d)), axis=-1)
 
   # -- acting --------------------------------------------------------------------------------------
 

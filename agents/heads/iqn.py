@@ -66,18 +66,19 @@ class Iqn(Head):
     del alpha, inputs
     return jnp.mean(out.values, axis=1)
 
-  def td_loss(self, backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha, alpha_target, inputs, config):
+  def td_loss(self, backup, x, config):
     """The quantile Huber loss against r + d Z'(s', a'), a' = a_t (SARSA) or the argmax of the
     backup's selector's mean quantiles."""
-    dist_tm1 = jnp.take_along_axis(out.values, a_tm1[:, None, None], axis=-1)[..., 0]  # [B, N]
-    dist_t = out_t.values  # [B, N', A]
+    del config
+    dist_tm1 = jnp.take_along_axis(x.out.values, x.a_tm1[:, None, None], axis=-1)[..., 0]  # [B, N]
+    dist_t = x.out_t.values  # [B, N', A]
     if backup.on_dataset:
-      z = jnp.take_along_axis(dist_t, a_t[:, None, None], axis=-1)[..., 0]
-      target = jax.lax.stop_gradient(r_t[:, None] + d_t[:, None] * z)
+      z = jnp.take_along_axis(dist_t, x.a_t[:, None, None], axis=-1)[..., 0]
+      target = jax.lax.stop_gradient(x.r_t[:, None] + x.d_t[:, None] * z)
     else:
-      selector = jnp.mean(backup.selector(out_t, out_t_online).values, axis=1)
-      target = losses.quantile_double_q_target(r_t, d_t, dist_t, selector)
-    return losses.quantile_huber_loss(dist_tm1, inputs.taus, target, self.kappa)
+      selector = jnp.mean(backup.selector(x.out_t, x.out_t_online).values, axis=1)
+      target = losses.quantile_double_q_target(x.r_t, x.d_t, dist_t, selector)
+    return losses.quantile_huber_loss(dist_tm1, x.inputs.taus, target, self.kappa)
 
   def __repr__(self):
     return (

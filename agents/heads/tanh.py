@@ -55,20 +55,20 @@ class TanhQ(Head):
       return None
     return jnp.argmax(selector.values, axis=-1).astype(jnp.int32)
 
-  def td_error(self, backup, out, out_t, out_t_online, a_tm1, r_t, d_t, a_t, g, alpha, alpha_target, inputs):
+  def td_error(self, backup, x):
     """Eq. 6's td on Qhat (MC: G - alpha Qhat(s, a))."""
-    qhat_tm1 = out.values
+    qhat_tm1 = x.out.values
     if not backup.bootstraps:
-      return backup.td_error(alpha * qhat_tm1, a_tm1, r_t, d_t, None, None, a_t, g)
+      return backup.td_error(x.alpha * qhat_tm1, x.a_tm1, x.r_t, x.d_t, None, None, x.a_t, x.g)
     return losses.reparametrized_td_error(
       qhat_tm1,
-      a_tm1,
-      r_t,
-      d_t,
-      out_t.values,
-      alpha,
-      alpha_target,
-      self.bootstrap_action(backup, out_t, out_t_online, a_t),
+      x.a_tm1,
+      x.r_t,
+      x.d_t,
+      x.out_t.values,
+      x.alpha,
+      x.alpha_target,
+      self.bootstrap_action(backup, x.out_t, x.out_t_online, x.a_t),
     )
 
   def __repr__(self):

@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from rbve.agents import losses
+from rbve.agents.modules import TdInput
 from rbve.agents.terms.base import Term
 
 
@@ -39,17 +40,19 @@ def alpha_terms(ctx):
   out_t = None if ctx.out_t is None else ctx.out_t._replace(values=sg(ctx.out_t.values))
   td = head.td_error(
     backup,
-    ctx.out._replace(values=qhat),
-    out_t,
-    ctx.out_t_online,
-    a_tm1,
-    batch.reward.astype(jnp.float32),
-    batch.discount.astype(jnp.float32),
-    head.dataset_actions(ctx.networks, batch.next_action),
-    g,
-    alpha,
-    jnp.exp(ctx.target.log_alpha),
-    ctx.inputs,
+    TdInput(
+      out=ctx.out._replace(values=qhat),
+      out_t=out_t,
+      out_t_online=ctx.out_t_online,
+      a_tm1=a_tm1,
+      r_t=batch.reward.astype(jnp.float32),
+      d_t=batch.discount.astype(jnp.float32),
+      a_t=head.dataset_actions(ctx.networks, batch.next_action),
+      g=g,
+      alpha=alpha,
+      alpha_target=jnp.exp(ctx.target.log_alpha),
+      inputs=ctx.inputs,
+    ),
   )
   alpha_td = weighted_mean(losses.td_loss(td, cfg.td_loss, cfg.huber_delta), ctx.has_target)
   alpha_reg = jnp.mean(losses.alpha_regularizer(alpha * head.q_of_action(qhat, a_tm1), g))

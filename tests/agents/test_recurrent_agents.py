@@ -65,13 +65,17 @@ def test_streamed_batches_and_seeds(memory_data):
   # Streamed batches [S, K, B, T]: two seeds, two updates each, one program.
   one = [store.gather(np.arange(4) + 4 * i) for i in range(2)]
   batches = jax.tree.map(lambda *x: np.stack(x), *[jax.tree.map(lambda *y: np.stack(y), *one)] * 2)
-  states, metrics = learner.update_seeds_batches(states, batches)
+  learner.check_batches(batches, seeds=True)
+  update = jax.jit(jax.vmap(learner.update_batches_pure))  # the one pure update, vmapped by the caller
+  new_states, means, first_bad = update(states, batches)
+  metrics = learner.host_metrics(states, means, first_bad, seeds=True)
+  states = new_states
   assert metrics["loss"].shape == (2,) and np.all(np.isfinite(metrics["loss"]))
   assert np.asarray(states.step).tolist() == [2, 2]
   w = states.params["mlp_lstm_network/~/lstm/linear"]["w"]
   assert float(np.abs(w[0] - w[1]).max()) > 0  # different seeds, different parameters
   with pytest.raises(ConfigError, match=r"\[S, K, B, T\]"):
-    learner.update_seeds_batches(states, one[0])
+    learner.check_batches(one[0], seeds=True)
 
 
 def test_recurrent_br_beats_feed_forward_b_on_the_memory_testbed(memory_data):

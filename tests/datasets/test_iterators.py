@@ -65,12 +65,11 @@ def test_sample_under_vmap_and_pytree(standard_device):
   assert len(jax.tree.leaves(standard_device)) == 10
 
 
-def test_device_iterator_is_seeded(standard_device):
-  a = [next(standard_device.iterator(32, seed=1)).action for _ in range(1)]
-  it1, it2 = standard_device.iterator(32, seed=1), standard_device.iterator(32, seed=1)
-  for _ in range(3):
-    jax.tree.map(np.testing.assert_array_equal, next(it1), next(it2))
-  assert np.array_equal(a[0], next(standard_device.iterator(32, seed=1)).action)
+def test_device_store_samples_are_seeded(standard_device):
+  one, two = standard_device.sample(jax.random.PRNGKey(1), 32), standard_device.sample(jax.random.PRNGKey(1), 32)
+  jax.tree.map(np.testing.assert_array_equal, one, two)
+  other = standard_device.sample(jax.random.PRNGKey(2), 32)
+  assert not np.array_equal(np.asarray(one.action), np.asarray(other.action))
 
 
 def _rows(t: Transitions) -> np.ndarray:
