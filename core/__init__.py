@@ -13,3 +13,22 @@ Layers, each importing only those before it (checked by `.ci/layers`; docs/archi
 """
 
 __version__ = "0.1.0"
+
+
+def load_policy(run, step=None):
+  """The policy of a trained run (rbve.experiments.policy.load_policy): act, values, and with
+  rbve.rollout a dm_env or gymnasium environment played; docs/policies.md."""
+  return _policy_module().load_policy(run, step)
+
+
+def rollout(policy, environment, episodes=1, **kwargs):
+  """rbve.experiments.policy.rollout: `episodes` episodes of a loaded policy in a dm_env or gymnasium env."""
+  return _policy_module().rollout(policy, environment, episodes, **kwargs)
+
+
+def _policy_module():
+  # A facade resolved when called: the top package is imported by every layer (for __version__), so it
+  # names the policy module by string and no layer comes to depend on the runtime through it.
+  import importlib
+
+  return importlib.import_module("rbve.experiments.policy")

@@ -44,6 +44,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     "rbve.commands.evaluate_offline",
     "estimate a run's policy value from a dataset (fitted Q evaluation)",
   ),
+  ("export",): ("rbve.commands.export", "export a run's greedy policy (StableHLO or a TF SavedModel)"),
 }
 
 

@@ -107,6 +107,12 @@ class ActorCriticHead(Head):
   def make_loss(self, config):
     return self.loss_class(config, self)
 
+  def policy_values(self, networks, policy_params, key, observation):
+    """Q_1(s, pi(s)) of one observation: the critic's value of the actor's action (the Gaussian's mean)."""
+    del key
+    obs = jnp.asarray(observation)[None]
+    return networks.q(policy_params.params, obs, networks.act(policy_params.params, obs).mean)[0, 0]
+
   def make_policy(self, networks, config, epsilon: float):
     """policy(params, key, observation) -> (action float32 [D], Q_1(s, action)): the actor's
     action (the Gaussian's mean), or with probability epsilon a uniform action in the bounds."""

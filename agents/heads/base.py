@@ -180,6 +180,13 @@ class Head:
 
     return policy
 
+  def policy_values(self, networks, policy_params, key: jax.Array, observation) -> jax.Array:
+    """Q(s, .) of one observation as the policy sees it (its network inputs from policy_inputs(key)):
+    [A], or the head's per-observation value array (the decoupled heads' [D, K])."""
+    inputs = self.policy_inputs(key)
+    out = networks.apply(policy_params.params, jnp.asarray(observation)[None], inputs.taus, inputs.head_weights)
+    return self.action_values(out, jnp.exp(policy_params.log_alpha), inputs)[0]
+
   def make_actor(self, policy, environment, *, discount: float, seed: int):
     """An EvaluatorActor playing `policy` (a dm_env environment or a seed -> environment factory)."""
     return actors.EvaluatorActor(policy, environment, discount=discount, seed=seed)
