@@ -218,6 +218,46 @@ def bootstrap_interval(
   return float(values.mean()), float(low), float(high)
 
 
+# Below this share of the dataset's states with the policy's own action logged, an FQE estimate rests
+# mostly on Q values of pairs the data never shows (docs/decisions/0119-fqe-coverage.md).
+COVERAGE_WARNING = 0.5
+FLOAT_TOLERANCE = 0.1  # float actions: within this share of the half-range in every dimension
+
+
+def action_coverage(policy_actions, logged_actions, num_actions: int) -> dict[str, Any]:
+  """How much of a discrete dataset supports a policy: coverage = the share of states whose logged action
+  is the policy's; coverage_per_action[a] = among the states where the policy plays a, the share logged
+  with a (nan where it never plays a); policy_action_share / data_action_share: how often each action is
+  the policy's / the data's.  policy_actions, logged_actions [N] int."""
+  pi, logged = np.asarray(policy_actions).reshape(-1), np.asarray(logged_actions).reshape(-1)
+  if pi.shape != logged.shape or pi.size == 0:
+    raise ConfigError(f"action_coverage: {pi.shape} policy actions against {logged.shape} logged ones")
+  same = pi == logged
+  per_action = [float(np.mean(same[pi == a])) if np.any(pi == a) else float("nan") for a in range(num_actions)]
+  return {
+    "coverage": float(np.mean(same)),
+    "coverage_per_action": per_action,
+    "policy_action_share": [float(np.mean(pi == a)) for a in range(num_actions)],
+    "data_action_share": [float(np.mean(logged == a)) for a in range(num_actions)],
+    "coverage_states": int(pi.size),
+  }
+
+
+def float_action_coverage(policy_actions, logged_actions, minimum, maximum, tolerance: float = FLOAT_TOLERANCE):
+  """The float-action analogue: coverage = the share of states whose logged action lies within
+  `tolerance` x the half-range of the policy's in every dimension; coverage_per_dimension likewise one
+  dimension at a time.  policy_actions, logged_actions [N, D]; minimum, maximum [D]."""
+  pi, logged = np.asarray(policy_actions, np.float64), np.asarray(logged_actions, np.float64)
+  half = 0.5 * (np.asarray(maximum, np.float64) - np.asarray(minimum, np.float64))
+  close = np.abs(pi - logged) <= tolerance * half
+  return {
+    "coverage": float(np.mean(np.all(close, axis=-1))),
+    "coverage_per_dimension": [float(x) for x in np.mean(close, axis=0)],
+    "coverage_tolerance": float(tolerance),
+    "coverage_states": int(pi.shape[0]),
+  }
+
+
 def initial_observations(store) -> np.ndarray:
   """The first observation of each episode of a TransitionStore (rows with step_index 0)."""
   index = np.nonzero(np.asarray(store.step_index) == 0)[0]

@@ -7,6 +7,12 @@ values; epsilon = its evaluation epsilon 0.4**8 unless given), loads DATASET as 
 run's discount (n_step 1, the run's frame stack), and runs rbve.agents.fqe.fitted_q_evaluation: V^pi
 is the mean over the dataset's episode starts of sum_a pi(a|s_0) Q(s_0, a), with a bootstrap interval
 over episodes (and FQE seeds). See docs/offline_evaluation.md.
+
+Coverage: the estimate is trustworthy where the dataset shows the policy's actions. `policy_coverage`
+plays the policy's greedy action in every state of the dataset and compares it with the logged one
+(rbve.agents.fqe.action_coverage; float actions: fqe.float_action_coverage); the share goes into
+fqe.json / fqe.csv and --select fqe's table, and below fqe.COVERAGE_WARNING a warning says that the
+estimate extrapolates beyond the data (docs/decisions/0119-fqe-coverage.md).
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import warnings
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
@@ -23,7 +30,10 @@ from rbve import io as rbve_io
 from rbve.agents import fqe
 from rbve.datasets import loaders
 from rbve.errors import ConfigError
+from rbve.experiments.policy import Policy
 from rbve.experiments.restore import restore_agent
+
+COVERAGE_CHUNK = 4096  # dataset states per greedy-action call
 
 RUN_DATASET = "run"  # --dataset run: the dataset the run trained on (its record's data.dataset)
 RESULT_JSON = "fqe.json"
@@ -40,6 +50,12 @@ class OfflineEvaluation:
   dataset: str
   epsilon: float
   result: fqe.FQEResult
+  coverage: dict = dataclasses.field(default_factory=dict)
+
+  @property
+  def extrapolates(self) -> bool:
+    """Whether the dataset shows the policy's action in fewer than fqe.COVERAGE_WARNING of its states."""
+    return bool(self.coverage) and self.coverage["coverage"] < fqe.COVERAGE_WARNING
 
   def to_dict(self) -> dict[str, Any]:
     return {
@@ -49,7 +65,21 @@ class OfflineEvaluation:
       "dataset": self.dataset,
       "epsilon": self.epsilon,
       **self.result.to_dict(),
+      **self.coverage,
+      "extrapolates": self.extrapolates,
     }
+
+  def coverage_note(self) -> str:
+    if not self.coverage:
+      return ""
+    share = self.coverage["coverage"]
+    note = f"coverage {share:.3f} (the policy's greedy action is the logged one in {100 * share:.1f}% of the states)"
+    if self.extrapolates:
+      note += (
+        f"; below {fqe.COVERAGE_WARNING:g}: the estimate extrapolates beyond the data (it rests on Q values of "
+        "actions the dataset does not show)"
+      )
+    return note
 
   def summary(self) -> str:
     r = self.result
@@ -58,7 +88,22 @@ class OfflineEvaluation:
       f"{self.dataset}: V^pi = {r.estimate:.4f}, {100 * r.confidence:g}% bootstrap interval "
       f"[{r.low:.4f}, {r.high:.4f}] ({r.num_episodes} initial states, {r.num_seeds} FQE "
       f"seed{'s' if r.num_seeds != 1 else ''}, {r.num_steps} updates, epsilon {self.epsilon:g})"
+      + (f"; {self.coverage_note()}" if self.coverage else "")
     )
+
+
+def policy_coverage(policy: Policy, store: Any) -> dict[str, Any]:
+  """How much of `store` (a TransitionStore) supports `policy`: its greedy action in every state against
+  the logged action (module docstring)."""
+  greedy, logged = [], []
+  for start in range(0, len(store), COVERAGE_CHUNK):
+    batch = store.gather(np.arange(start, min(start + COVERAGE_CHUNK, len(store))))
+    greedy.append(np.asarray(policy.act(np.asarray(batch.observation))))
+    logged.append(np.asarray(batch.action))
+  greedy, logged = np.concatenate(greedy), np.concatenate(logged)
+  if policy.continuous:
+    return fqe.float_action_coverage(greedy, logged, policy.spec.action_minimum, policy.spec.action_maximum)
+  return fqe.action_coverage(greedy, logged, int(policy.spec.num_actions))
 
 
 def evaluate_run(
@@ -92,10 +137,7 @@ def evaluate_run(
       f"--loader {loader!r} yields sequences; offline evaluation reads transitions "
       f"(rlds, rlu_atari, rlu_control, minari)"
     )
-  kwargs: dict[str, Any] = {"discount": float(agent.discount), "n_step": 1}
-  frame_stack = (record_data.get("load_kwargs") or {}).get("frame_stack")
-  if frame_stack:
-    kwargs["frame_stack"] = int(frame_stack)
+  kwargs: dict[str, Any] = {"discount": float(agent.discount), "n_step": 1, "frame_stack": int(agent.frame_stack)}
   kwargs = {k: v for k, v in kwargs.items() if k in loaders.kwargs_of(loader)}
   store = loaders.get(loader).load(source, **kwargs)
   spec = restored.spec
@@ -128,14 +170,18 @@ def evaluate_run(
     bootstrap=bootstrap,
     confidence=confidence,
   )
-  return OfflineEvaluation(
+  evaluation = OfflineEvaluation(
     run_dir=Path(restored.run_dir),
     checkpoint_step=int(restored.step),
     agent=agent.name,
     dataset=source,
     epsilon=eps,
     result=result,
+    coverage=policy_coverage(Policy(restored), store),
   )
+  if evaluation.extrapolates:
+    warnings.warn(f"FQE of {evaluation.run_dir}: {evaluation.coverage_note()}", stacklevel=2)
+  return evaluation
 
 
 def write_result(evaluation: OfflineEvaluation, path: str | Path) -> tuple[Path, Path]:

@@ -213,3 +213,81 @@ def test_target_probabilities_match_the_agents_own_greedy_policy(agent):
   greedy = [int(policy(params, jax.random.PRNGKey(i), o)[0]) for i, o in enumerate(obs)]
   np.testing.assert_allclose(probs.sum(axis=1), 1.0, rtol=1e-6)
   np.testing.assert_allclose(probs[np.arange(16), greedy], 0.7 + 0.1, rtol=1e-6)
+
+
+def test_action_coverage_by_hand():
+  pi = np.array([0, 0, 1, 2, 2, 2])
+  logged = np.array([0, 1, 1, 2, 0, 0])
+  c = fqe.action_coverage(pi, logged, 4)
+  assert c["coverage"] == pytest.approx(3 / 6)  # states 0, 2 and 3 agree
+  assert c["coverage_per_action"][:3] == [0.5, 1.0, pytest.approx(1 / 3)] and np.isnan(c["coverage_per_action"][3])
+  assert c["policy_action_share"] == [2 / 6, 1 / 6, 3 / 6, 0.0]
+  assert c["data_action_share"] == [3 / 6, 2 / 6, 1 / 6, 0.0]
+  f = fqe.float_action_coverage(
+    np.array([[0.0, 0.0], [0.5, -0.5], [1.0, 1.0]]), np.array([[0.05, 0.0], [0.5, -0.2], [0.9, 0.95]]), [-1, -1], [1, 1]
+  )
+  # tolerance 0.1 x half-range 1: rows 0 and 2 lie within it in both dimensions, row 1 not in the second
+  assert f["coverage"] == pytest.approx(2 / 3) and f["coverage_per_dimension"] == [1.0, pytest.approx(2 / 3)]
+  with pytest.raises(ConfigError, match="policy actions against"):
+    fqe.action_coverage(pi, logged[:3], 3)
+
+
+def _one_action_catch(path, action, episodes=12, seed=0):
+  """bsuite catch played with `action` always (None: uniformly random actions), as RLDS."""
+  from rbve.environments import bsuite_envs
+
+  env, rng, out = bsuite_envs.make_environment("catch", seed=seed), np.random.default_rng(seed), []
+  for _ in range(episodes):
+    ts = env.reset()
+    obs, acts, rews, discs = [ts.observation], [], [], []
+    while not ts.last():
+      a = int(rng.integers(3)) if action is None else action
+      ts = env.step(a)
+      obs.append(ts.observation)
+      acts.append(a)
+      rews.append(float(ts.reward))
+      discs.append(float(ts.discount))
+    out.append(episode_from_steps(obs, acts, rews, discs))
+  write_rlds(path, out, observation=((50,), np.float32), episode_metadata={"episode_return": np.float32})
+  return path
+
+
+def test_fqe_reports_coverage_and_warns_where_the_policy_leaves_the_data(tmp_path):
+  from rbve.experiments import offline_evaluation as ope
+  from rbve.experiments import policy as policy_lib
+  from rbve.experiments.config import ExperimentConfig
+  from rbve.experiments.run import run_experiment
+
+  one = _one_action_catch(tmp_path / "one", action=1)
+  spread = _one_action_catch(tmp_path / "spread", action=None)
+  config = ExperimentConfig(
+    agent="BC",
+    dataset=str(one),
+    task="catch",
+    num_steps=200,
+    eval_every=200,
+    eval_episodes=1,
+    workdir=str(tmp_path / "bc"),
+    progress=False,
+    tensorboard=False,
+    print_evaluations=False,
+    agent_overrides={"updates_per_call": 100, "learning_rate": 1e-2},
+  )
+  run_experiment(config)
+  # BC on data of one action plays it everywhere: the data cover the policy completely
+  result = ope.evaluate_run(tmp_path / "bc", num_steps=20)
+  assert result.coverage["coverage"] == 1.0 and not result.extrapolates
+  assert result.coverage["policy_action_share"] == [0.0, 1.0, 0.0]
+  assert "coverage 1.000" in result.summary()
+  # on uniformly random actions the same deterministic policy's action is logged in about a third of the
+  # states (counted here from its own greedy actions): a warning, and fqe.json says so
+  store = load_store(str(spread))
+  greedy = policy_lib.load_policy(tmp_path / "bc").act(store.materialize().observation)
+  want = float(np.mean(greedy == store.action))
+  with pytest.warns(UserWarning, match="extrapolates beyond the data"):
+    far = ope.evaluate_run(tmp_path / "bc", str(spread), num_steps=20)
+  assert far.coverage["coverage"] == pytest.approx(want) and want < fqe.COVERAGE_WARNING
+  json_path, csv_path = ope.write_result(far, tmp_path / "fqe.json")
+  saved = ope.read_result(json_path)
+  assert saved["coverage"] == pytest.approx(want) and saved["extrapolates"] is True
+  assert "coverage" in csv_path.read_text().splitlines()[0].split(",")
