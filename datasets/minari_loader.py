@@ -76,6 +76,16 @@ def open_dataset(source: str | os.PathLike):
   return minari.load_dataset(str(source))
 
 
+def action_space_of(dataset, name: str) -> tuple[int, int]:
+  """(num_actions, 0) for Discrete(n), (0, action_size) for a 1-D float Box (DatasetError otherwise)."""
+  return _action_space(dataset, name)
+
+
+def episode_steps(name: str, ep, action_size: int = 0) -> dict[str, Any]:
+  """One Minari episode in the RLDS layout the loaders read (float actions as vectors)."""
+  return _episode(name, ep, action_size)
+
+
 def _action_space(dataset, name: str) -> tuple[int, int]:
   """(num_actions, 0) for Discrete(n), (0, action_size) for a 1-D float Box."""
   space = dataset.action_space

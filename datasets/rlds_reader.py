@@ -261,8 +261,11 @@ def _feature_spec(feature) -> tuple[tuple, np.dtype | None]:
   return shape, (None if dtype is None else np.dtype(dtype))
 
 
-def check_features(opened: OpenedSource, required: Sequence[str] = REQUIRED_STEP_FIELDS) -> None:
-  """Checks the declared step features before anything is read: presence, dtypes, ranks."""
+def check_features(
+  opened: OpenedSource, required: Sequence[str] = REQUIRED_STEP_FIELDS, *, float_actions: bool = False
+) -> None:
+  """Checks the declared step features before anything is read: presence, dtypes, ranks (with
+  float_actions, an action may also be a float vector per step: the control suite's, Minari's Box)."""
   steps = opened.step_features
   found = sorted(steps.keys())
   for field in required:
@@ -288,7 +291,7 @@ def check_features(opened: OpenedSource, required: Sequence[str] = REQUIRED_STEP
         f"expected one tensor. Fix: store a single array (flatten the dict)"
       )
     shape, dtype = _feature_spec(feature)
-    _check_spec(opened.name, field, shape, dtype)
+    _check_spec(opened.name, field, shape, dtype, float_actions=float_actions)
 
 
 def _check_observation_entry(name: str, key: str, shape: tuple, dtype: np.dtype | None) -> None:
@@ -299,11 +302,21 @@ def _check_observation_entry(name: str, key: str, shape: tuple, dtype: np.dtype 
     )
 
 
-def _check_spec(name: str, field: str, shape: tuple, dtype: np.dtype | None, where: str = "step field") -> None:
-  """Raises if one step field's per-step shape or dtype does not fit the RLDS transforms."""
+def _check_spec(
+  name: str, field: str, shape: tuple, dtype: np.dtype | None, where: str = "step field", *, float_actions: bool = False
+) -> None:
+  """Raises if one step field's per-step shape or dtype does not fit the RLDS transforms (float_actions:
+  an action may be a float vector [D])."""
   if dtype is None:
     return
   kind = dtype.kind
+  if field == "action" and float_actions and kind == "f":
+    if len(shape) != 1:
+      raise DatasetError(
+        f"{name}: {where} 'action' has per-step shape {shape}; expected a scalar (discrete) or a float vector "
+        f"[D] (float actions). Fix: store one action (vector) per step"
+      )
+    return
   if field == "observation":
     if len(shape) < 1:
       raise DatasetError(
@@ -332,8 +345,11 @@ def _check_spec(name: str, field: str, shape: tuple, dtype: np.dtype | None, whe
     raise DatasetError(f"{name}: {where} {field!r} has dtype {dtype}; expected bool. Fix: store booleans")
 
 
-def validate_episodes(episodes: Episodes, required: Sequence[str] = REQUIRED_STEP_FIELDS) -> None:
-  """Vectorised checks of the data itself; raises one DatasetError for the first problem found."""
+def validate_episodes(
+  episodes: Episodes, required: Sequence[str] = REQUIRED_STEP_FIELDS, *, float_actions: bool = False
+) -> None:
+  """Vectorised checks of the data itself; raises one DatasetError for the first problem found
+  (float_actions: float action vectors are accepted, finite on every step an action was taken)."""
   src = episodes.source
   for field in required:
     if field not in episodes.steps:
@@ -346,7 +362,7 @@ def validate_episodes(episodes: Episodes, required: Sequence[str] = REQUIRED_STE
           value = np.asarray(value)
           _check_observation_entry(src, key, value.shape[1:], value.dtype)
         continue
-      _check_spec(src, field, arr.shape[1:], arr.dtype)
+      _check_spec(src, field, arr.shape[1:], arr.dtype, float_actions=float_actions)
   lengths = episodes.lengths
   empty = np.flatnonzero(lengths == 0)
   if empty.size:
@@ -382,10 +398,16 @@ def validate_episodes(episodes: Episodes, required: Sequence[str] = REQUIRED_STE
   mid[last] = False  # the final step's action/reward/discount are padding
   _check_observations(episodes, starts)
   _check_actions(episodes, mid, starts)
-  for field, lo, hi in (("reward", None, None), ("discount", 0.0, 1.0)):
+  fields = [("reward", None, None), ("discount", 0.0, 1.0)]
+  action = episodes.steps.get("action")
+  if isinstance(action, np.ndarray) and action.dtype.kind == "f":
+    fields.append(("action", None, None))
+  for field, lo, hi in fields:
     if field not in episodes.steps:
       continue
     values = episodes.steps[field].astype(np.float64)
+    if values.ndim > 1:  # a float action vector per step: finite in every dimension
+      values = np.where(np.isfinite(values).all(axis=tuple(range(1, values.ndim))), 0.0, np.nan)
     bad_value = mid & ~np.isfinite(values)
     if lo is not None:
       bad_value |= mid & np.isfinite(values) & ((values < lo) | (values > hi))

@@ -7,6 +7,11 @@ is_terminal only there, finite rewards, discounts in [0, 1]). For the dataset: d
 metadata beside it can be read, the declared step features fit (`check_features`), each split's
 num_examples equals the sum of its shard lengths, and the episode count in rbve_metadata.json (if any)
 equals the episodes found. A shard is read one chunk of episodes at a time, so memory holds a chunk.
+
+Every layout the loaders read is accepted: vector, image and dict observations (the control suite's dict
+of vectors, DMLab's nested pixels), discrete actions and float action vectors, the RL Unplugged Atari,
+DMLab and control-suite schemas, and Minari datasets (a dataset directory or an id in the local Minari
+store: every episode read through the minari loader's conversion and checked by the same rules).
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from rbve.datasets import rlds_reader
+from rbve.datasets import minari_loader, rlds_reader
 from rbve.datasets.rlds_reader import REQUIRED_STEP_FIELDS, Episodes, Shard
 from rbve.datasets.rlds_writer import METADATA_FILE
 from rbve.errors import DatasetError
@@ -92,16 +97,21 @@ class VerifyReport:
 
 
 def verify_dataset(path: str | os.PathLike, *, data_dir: str | os.PathLike | None = None) -> VerifyReport:
-  """Reads every record of every split of the dataset at `path` (or a TFDS name with data_dir)."""
+  """Reads every record of every split of the dataset at `path` (or a TFDS name with data_dir), or every
+  episode of a Minari dataset (its directory or its id in the local store)."""
   source = os.fspath(path)
+  if _is_minari(source):
+    return _verify_minari(source)
   try:
     opened = rlds_reader.open_source(path, data_dir=data_dir, split=None)
   except DatasetError as e:
+    if _minari_id(source):
+      return _verify_minari(source)
     return VerifyReport(source, (), (), (str(e),))
   problems: list[str] = []
   required = REQUIRED_STEP_FIELDS
   try:
-    rlds_reader.check_features(opened)
+    rlds_reader.check_features(opened, float_actions=True)
   except DatasetError as e:
     if _nested_observation(opened):  # e.g. rlu_dmlab's observation dict: checked by its own loader
       required = tuple(f for f in REQUIRED_STEP_FIELDS if f != "observation")
@@ -132,6 +142,51 @@ def verify_dataset(path: str | os.PathLike, *, data_dir: str | os.PathLike | Non
   except (TypeError, ValueError) as e:
     problems.append(f"{meta_dir / METADATA_FILE}: 'episodes' is not a count ({e})")
   return VerifyReport(opened.name, splits, tuple(reports), tuple(problems))
+
+
+def _is_minari(source: str) -> bool:
+  """A Minari dataset directory (or its data/): metadata.json beside main_data, no dataset_info.json."""
+  path = Path(os.path.expanduser(source))
+  data = path / "data" if (path / "data").is_dir() else path
+  return (data / "metadata.json").is_file() and not (path / "dataset_info.json").exists()
+
+
+def _minari_id(source: str) -> bool:
+  """An id in the local Minari store (False when minari is not installed)."""
+  try:
+    import minari  # lazy: the optional `minari` extra
+  except ImportError:
+    return False
+  return source in set(minari.list_local_datasets())
+
+
+def _verify_minari(source: str) -> VerifyReport:
+  """Every episode of a Minari dataset through minari_loader's conversion and validate_episodes."""
+  try:
+    dataset = minari_loader.open_dataset(source)
+    name = str(getattr(dataset.spec, "dataset_id", None) or source)
+    num_actions, action_size = minari_loader.action_space_of(dataset, name)
+  except DatasetError as e:
+    return VerifyReport(source, (), (), (str(e),))
+  indices = [int(i) for i in dataset.episode_indices]
+  data_file = str(getattr(dataset.spec, "data_path", source))
+  read, chunk, problem = 0, [], None
+  metadata = {"num_actions": num_actions} if not action_size else {}
+  try:
+    for ep in dataset.iterate_episodes(episode_indices=indices):
+      chunk.append(minari_loader.episode_steps(name, ep, action_size))
+      if len(chunk) == _CHUNK:
+        rlds_reader.validate_episodes(Episodes.concatenate(name, chunk, metadata=metadata), float_actions=True)
+        read, chunk = read + len(chunk), []
+    if chunk:
+      rlds_reader.validate_episodes(Episodes.concatenate(name, chunk, metadata=metadata), float_actions=True)
+      read += len(chunk)
+  except DatasetError as e:
+    problem = str(e)
+  except Exception as e:  # noqa: BLE001 - h5py / minari read errors of damaged files
+    problem = f"{name}: an episode cannot be read ({type(e).__name__}: {e}). Fix: recreate or fetch the dataset again"
+  shard = ShardReport(data_file, "train", 0, len(indices), read, problem)
+  return VerifyReport(name, ("train",), (shard,), ())
 
 
 def _nested_observation(opened) -> bool:
@@ -182,4 +237,4 @@ def _check_records(opened, shard: Shard, required) -> None:
 
 def _validate(name: str, chunk, first: int, required) -> None:
   episodes = Episodes.concatenate(name, chunk, np.arange(first, first + len(chunk)))
-  rlds_reader.validate_episodes(episodes, required)
+  rlds_reader.validate_episodes(episodes, required, float_actions=True)
