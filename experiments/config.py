@@ -67,6 +67,10 @@ class ExperimentConfig:
       only; the same numbers, see docs/decisions/0090 and 0110) or 'jax-fused' (as 'jax', compiled
       together with the K updates before each evaluation: ingraph_eval.UpdateAndEvaluate; in-memory
       stores only). Recorded in run.json.
+    final_episodes: when the run completes, its final policy plays this many more episodes (seeded by
+      rbve.experiments.evaluation.final_seed, apart from the training-time evaluations) and their returns
+      go to <workdir>/final_returns.npy (0: none). Not part of the run record: a finished run evaluated
+      again with another count keeps its training; a rerun reads the file instead of playing again.
   """
 
   agent: str
@@ -95,6 +99,7 @@ class ExperimentConfig:
   streaming: bool = False
   shuffle_buffer: int = 20_000
   eval_backend: str = "python"
+  final_episodes: int = 0
 
   @property
   def checkpoint_interval(self) -> int:
@@ -133,6 +138,8 @@ class ExperimentConfig:
       value = getattr(self, name)
       if not isinstance(value, int) or value < 1:
         raise ConfigError(f"{name} must be a positive integer, got {value!r}")
+    if not isinstance(self.final_episodes, int) or self.final_episodes < 0:
+      raise ConfigError(f"final_episodes must be an integer >= 0, got {self.final_episodes!r}")
     for name in ("eval_every", "checkpoint_every", "log_every"):
       value = getattr(self, name)
       if value is not None and (not isinstance(value, int) or value < 0):

@@ -29,6 +29,7 @@ from rbve.experiments import recurrent
 from rbve.experiments.config import IN_GRAPH_BACKENDS
 
 EVAL_STREAM = 1  # np.random.SeedSequence([seed, step, EVAL_STREAM]) seeds evaluation `step`
+FINAL_STREAM = 2  # np.random.SeedSequence([seed, FINAL_STREAM]) seeds the final policy's long evaluation
 NO_VALUE_ERRORS = {
   "overestimation_error": float("nan"),
   "value_error": float("nan"),
@@ -39,6 +40,12 @@ NO_VALUE_ERRORS = {
 def evaluation_seed(seed: int, step: int) -> int:
   """The seed of the evaluation at learner step `step` of a run seeded `seed`."""
   return int(np.random.SeedSequence([int(seed), int(step), EVAL_STREAM]).generate_state(1)[0] >> 1)
+
+
+def final_seed(seed: int) -> int:
+  """The seed of a run's final evaluation (ExperimentConfig.final_episodes): a stream of its own, apart
+  from every training-time evaluation."""
+  return int(np.random.SeedSequence([int(seed), FINAL_STREAM]).generate_state(1)[0] >> 1)
 
 
 def final_score(
@@ -221,6 +228,7 @@ class Evaluation:
     self.stacked = len(self.seeds) > 1
     self.update_and_evaluate = None
     discount = builder.config.discount
+    self._policy, self._task, self._discount, self._final = policy, task, discount, {}
     if not self.stacked:
       self.actor = evaluation_actor(builder, policy, env_key, env_factory, backend=backend, task=task)
       if backend == "jax-fused":
@@ -259,6 +267,27 @@ class Evaluation:
 
   def _seeds_at(self, step: int) -> list[int]:
     return [evaluation_seed(s, step) for s in self.seeds]
+
+  def final_returns(self, policy_params: Any, episodes: int) -> list[np.ndarray]:
+    """Every member's final policy over `episodes` episodes (seeded by final_seed): their returns [E]."""
+    seeds = [final_seed(s) for s in self.seeds]
+    if not self.stacked:
+      lockstep = {} if self.envs == 1 else {"num_envs": self.envs}
+      return [
+        np.asarray(self.actor.run_episodes(policy_params, int(episodes), seed=seeds[0], **lockstep).episode_returns)
+      ]
+    if self.backend in IN_GRAPH_BACKENDS:
+      key = (episodes, self.envs)
+      if key not in self._final:
+        self._final[key] = members_evaluate_fn(self._policy, self._task, self._discount, int(episodes), self.envs)
+      results = self._final[key](policy_params, seeds)
+    else:
+      lockstep = {} if self.envs == 1 else {"num_envs": self.envs}
+      results = [
+        self.actor.run_episodes(jax.tree.map(lambda x, i=i: x[i], policy_params), int(episodes), seed=s, **lockstep)
+        for i, s in enumerate(seeds)
+      ]
+    return [np.asarray(r.episode_returns) for r in results]
 
   def evaluate(self, step: int, policy_params: Any) -> list[dict[str, Any]]:
     """One eval.csv row per member at `step`."""

@@ -30,6 +30,7 @@ batched matrix products round differently; tests/experiments/test_plan.py bounds
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import math
 import time
@@ -57,6 +58,7 @@ from rbve.experiments.logging import ExperimentLogger, ProgressBar
 GRID_FIELDS: tuple[str, ...] = ("learning_rate", "ranking_coef", "cql_coef", "bc_coef")
 CSV_LABELS = ("train", "eval", "timing")
 RESULT_FILE = "experiment.json"
+FINAL_RETURNS = "final_returns.npy"  # a finished run's final policy over final_episodes episodes
 STREAM_STATE = "stream"  # a checkpoint's subdirectory holding the streaming iterator's position
 
 Callback = Callable[[int, Any], None]  # (step after the call, learner state) -> None
@@ -83,6 +85,8 @@ class ExperimentResult:
   dataset: str
   state: Any = dataclasses.field(repr=False, default=None)  # final LearnerState
   policy_params: Any = dataclasses.field(repr=False, default=None)
+  final_returns: Any = dataclasses.field(repr=False, default=None)  # [final_episodes] or None
+  final_eval_s: float = 0.0  # seconds the final evaluation took in this call (0: read from disk)
 
   def summary(self) -> dict[str, Any]:
     """JSON-able summary (what experiment.json holds)."""
@@ -621,6 +625,11 @@ def _execute(plan: RunPlan, *, stop_after: int | None, callbacks: Sequence[Callb
       if logger is not None:
         logger.close()
   completed = end.step >= c0.num_steps and not end.paused
+  finals, final_s = (
+    _final_returns(plan, end.state)
+    if completed and c0.final_episodes and plan.evaluation
+    else ([None] * len(members), 0.0)
+  )
   wall = wall_before + time.perf_counter() - t_start
   host = jax.device_get(end.state) if plan.stacked else None
   results = []
@@ -642,11 +651,39 @@ def _execute(plan: RunPlan, *, stop_after: int | None, callbacks: Sequence[Callb
       dataset=m.dataset,
       state=member_state,
       policy_params=learner.policy_params(member_state),
+      final_returns=finals[i],
+      final_eval_s=final_s,
     )
     if m.workdir is not None and completed:
       rbve_io.atomic_write_json(m.workdir / RESULT_FILE, result.summary())
     results.append(result)
   return results
+
+
+def _final_returns(plan: RunPlan, state: Any) -> tuple[list[np.ndarray], float]:
+  """Every member's final returns (ExperimentConfig.final_episodes): read from <workdir>/final_returns.npy
+  where a finished run wrote them, else played now (one call for every member) and written atomically."""
+  episodes = int(plan.members[0].config.final_episodes)
+  found: list[np.ndarray | None] = []
+  for m in plan.members:
+    path = None if m.workdir is None else m.workdir / FINAL_RETURNS
+    saved = np.load(path) if path is not None and path.is_file() else None
+    found.append(saved if saved is not None and saved.shape == (episodes,) else None)
+  if all(f is not None for f in found):
+    return found, 0.0
+  t0 = time.perf_counter()
+  played = plan.evaluation.final_returns(plan.learner.policy_params(state), episodes)
+  seconds = time.perf_counter() - t0
+  print(
+    f"rbve: final evaluation of {len(plan.members)} run(s) x {episodes} episodes in {seconds:.1f}s",
+    flush=True,
+  )
+  for m, returns in zip(plan.members, played):
+    if m.workdir is not None:
+      buffer = io.BytesIO()
+      np.save(buffer, np.asarray(returns, np.float64))
+      rbve_io.atomic_write(m.workdir / FINAL_RETURNS, buffer.getvalue())
+  return [np.asarray(r, np.float64) for r in played], seconds
 
 
 def run(configs: ExperimentConfig | Sequence[ExperimentConfig], **kwargs: Any) -> list[ExperimentResult]:

@@ -30,19 +30,22 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
+import numpy as np
+
 from rbve import errors
 from rbve import io as rbve_io
 from rbve.datasets import bsuite_generation as gen
 from rbve.experiments import evaluation as evaluation_lib
 from rbve.experiments import plan as plan_lib
 from rbve.experiments import sweeps
-from rbve.experiments.config import EVAL_BACKENDS, ExperimentConfig
+from rbve.experiments.config import EVAL_BACKENDS, IN_GRAPH_BACKENDS, ExperimentConfig
 from rbve.experiments.run import run_experiment
 from rbve.experiments.sweeps import RunSpec
 from rbve.launch import evaluator, local, ray_sweep
-from rbve.studies import figures, fqe_selection, statistics, tables
+from rbve.studies import figures, fqe_selection, selection, statistics, tables
 
 LAUNCHERS = ("local", "ray", "processes")
+DEFAULT_FINAL_EPISODES = 100  # --final-episodes with in-graph evaluation (rbve.studies.selection)
 DatasetKey = tuple[str, float, int, float, int | None]  # task, epsilon, seed, fraction, episodes
 
 
@@ -96,7 +99,13 @@ def ensure_study_dataset(key: DatasetKey, data_root: str | None = None, progress
 
 
 def experiment_config(
-  spec: RunSpec, run_dir: Path, dataset: str, *, progress: bool = False, eval_backend: str = "python"
+  spec: RunSpec,
+  run_dir: Path,
+  dataset: str,
+  *,
+  progress: bool = False,
+  eval_backend: str = "python",
+  final_episodes: int = 0,
 ) -> Any:
   load_kwargs: dict[str, Any] = {}
   if spec.load_fraction != 1.0:
@@ -117,7 +126,21 @@ def experiment_config(
     load_kwargs=load_kwargs,
     keep_checkpoints=2,
     eval_backend=eval_backend,
+    final_episodes=final_episodes,
   )
+
+
+def _final_metrics(result: Any) -> dict[str, Any]:
+  """runs.csv's columns of a run's final evaluation (--final-episodes; none without one)."""
+  returns = getattr(result, "final_returns", None)
+  if returns is None:
+    return {}
+  return {
+    "final_return_mean": float(np.mean(returns)),
+    "final_return_se": float(np.std(returns, ddof=1) / np.sqrt(len(returns))) if len(returns) > 1 else 0.0,
+    "final_episodes": int(len(returns)),
+    "final_eval_s": round(float(result.final_eval_s), 3),
+  }
 
 
 def _window_mean(evaluations: Sequence[dict[str, Any]], spec: RunSpec, key: str) -> float:
@@ -163,11 +186,14 @@ def run_spec(
   progress: bool = False,
   evaluator_process: bool = False,
   eval_backend: str = "python",
+  final_episodes: int = 0,
 ) -> dict[str, Any]:
   """Trains and evaluates one run; returns its metrics (score: D.1.1's final-window mean return)."""
   import_agents_first()
   dataset = ensure_study_dataset(dataset_key(spec), data_root)
-  config = experiment_config(spec, Path(run_dir), dataset, progress=progress, eval_backend=eval_backend)
+  config = experiment_config(
+    spec, Path(run_dir), dataset, progress=progress, eval_backend=eval_backend, final_episodes=final_episodes
+  )
   t0 = time.perf_counter()
   if evaluator_process:
     evaluations = evaluator.run_learner_and_evaluator(config)
@@ -177,7 +203,7 @@ def run_spec(
   else:
     result = run_experiment(config)
     evaluations = list(result.evaluations)
-    extra = {"evaluator": "in-process", "updates_per_call": result.updates_per_call}
+    extra = {"evaluator": "in-process", "updates_per_call": result.updates_per_call, **_final_metrics(result)}
   extra["train_wall_s"] = round(time.perf_counter() - t0, 3)
   extra.update(_train_metrics(Path(run_dir)))
   return _metrics(spec, evaluations, extra)
@@ -202,6 +228,7 @@ def run_members(
   data_root: str | None = None,
   progress: bool = False,
   eval_backend: str = "python",
+  final_episodes: int = 0,
 ) -> list[dict[str, Any]]:
   """Runs of one plan (a grid: seeds x epsilons x settings of one method on one task, group_by_grid; or
   a cell's seeds) as one vmapped program (rbve.experiments.plan): every run in its own run directory,
@@ -209,7 +236,12 @@ def run_members(
   import_agents_first()
   configs = [
     experiment_config(
-      s, Path(d), ensure_study_dataset(dataset_key(s), data_root), progress=progress, eval_backend=eval_backend
+      s,
+      Path(d),
+      ensure_study_dataset(dataset_key(s), data_root),
+      progress=progress,
+      eval_backend=eval_backend,
+      final_episodes=final_episodes,
     )
     for s, d in zip(specs, run_dirs)
   ]
@@ -226,6 +258,7 @@ def run_members(
         "train_wall_s": wall,
         "grid_size": len(specs),
         **_train_metrics(Path(d)),
+        **_final_metrics(r),
       },
     )
     for s, r, d in zip(specs, results, run_dirs)
@@ -303,6 +336,8 @@ def write_outputs(
     figure_dir=out / "figures",
   )
   figs += [report["profile_png"]] if report else []
+  written = selection.write_selection(out)  # selection under an evaluation budget (docs/statistics.md)
+  figs += [written["figure"]] if written.get("figure") else []
   return table_path, figs
 
 
@@ -322,6 +357,7 @@ def run_study(
   eval_backend: str | None = None,
   fuse: bool | None = None,
   workers: int | None = None,
+  final_episodes: int | None = None,
 ) -> StudyResult:
   """Datasets, then every unfinished run on `launcher`, then the table and figures.
 
@@ -332,6 +368,8 @@ def run_study(
   if launcher not in LAUNCHERS:
     raise errors.ConfigError(f"--launcher {launcher!r}: expected one of {LAUNCHERS}")
   fuse, eval_backend = fast_path_defaults(launcher, vmap_seeds, fuse, eval_backend)
+  if final_episodes is None:  # a long final evaluation where it is cheap: in-graph
+    final_episodes = DEFAULT_FINAL_EPISODES if eval_backend in IN_GRAPH_BACKENDS else 0
   out = Path(out)
   out.mkdir(parents=True, exist_ok=True)
   t0 = time.perf_counter()
@@ -353,8 +391,16 @@ def run_study(
     started = ray_sweep.init_ray(ray_address, num_cpus)
     try:
       prepare_datasets(pending, launcher=launcher, data_root=data_root, progress=progress)
-      fn = functools.partial(run_spec, data_root=data_root, progress=run_progress, eval_backend=eval_backend)
-      fused = functools.partial(run_members, data_root=data_root, progress=run_progress, eval_backend=eval_backend)
+      fn = functools.partial(
+        run_spec, data_root=data_root, progress=run_progress, eval_backend=eval_backend, final_episodes=final_episodes
+      )
+      fused = functools.partial(
+        run_members,
+        data_root=data_root,
+        progress=run_progress,
+        eval_backend=eval_backend,
+        final_episodes=final_episodes,
+      )
       res = ray_sweep.run_sweep(
         specs,
         fn,
@@ -378,12 +424,19 @@ def run_study(
       progress=run_progress,
       evaluator_process=launcher == "processes",
       eval_backend=eval_backend,
+      final_episodes=final_episodes,
     )
     group_fn = group_by = None
     if fuse or vmap_seeds:
       if launcher == "processes":
         raise errors.ConfigError("--vmap-seeds runs a cell's seeds in one process: use --launcher local")
-      group_fn = functools.partial(run_members, data_root=data_root, progress=run_progress, eval_backend=eval_backend)
+      group_fn = functools.partial(
+        run_members,
+        data_root=data_root,
+        progress=run_progress,
+        eval_backend=eval_backend,
+        final_episodes=final_episodes,
+      )
       group_by = group_by_grid if fuse else None
     concurrent = (workers or local.default_workers()) if fuse else 1
     res = local.run_sweep(specs, fn, out, progress=progress, group_fn=group_fn, group_by=group_by, workers=concurrent)
@@ -455,6 +508,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     "in one compiled call; python: bsuite's own environments; jax-fused: the compiled call also runs the "
     "K updates before each evaluation (the same numbers; docs/decisions/0110)",
   )
+  parser.add_argument(
+    "--final-episodes",
+    type=int,
+    default=None,
+    help="episodes each finished run's final policy plays more, recorded in RUN/final_returns.npy for the "
+    f"selection curves (rbve.studies.selection; default {DEFAULT_FINAL_EPISODES} with in-graph evaluation, "
+    "0 otherwise; their cost is runs.csv's final_eval_s)",
+  )
   parser.add_argument("--list", action="store_true", help="print the run list and exit")
   parser.add_argument("--run-progress", action="store_true", help="show each run's progress bar")
   parser.add_argument("--no-progress", action="store_true")
@@ -511,6 +572,7 @@ def run(args: argparse.Namespace) -> int:
     fuse=args.fuse,
     workers=args.workers,
     eval_backend=args.eval_backend,
+    final_episodes=args.final_episodes,
   )
   if res.table_path is not None:
     print(res.table_path.read_text())
@@ -518,6 +580,9 @@ def run(args: argparse.Namespace) -> int:
       print((out / "aggregates.md").read_text())
   if args.select == "fqe":  # a post-pass over the finished runs' directories
     print(fqe_selection.fqe_selection(out, num_steps=args.fqe_steps)["md"].read_text())
+    selection.write_selection(out)  # again, now with FQE's pick at 0 episodes
+  if (out / selection.SELECTION_DIR / "selection.md").exists():
+    print((out / selection.SELECTION_DIR / "selection.md").read_text())
   print(
     f"{res.ran} runs ran, {res.skipped} already finished, {len(res.failures)} failed; "
     f"{res.wall_time_s:.0f} s. CSV {res.csv_path}, table {res.table_path}, "

@@ -42,7 +42,7 @@ def read_rows(path: str | Path) -> list[dict[str, str]]:
   return rbve_io.read_csv(path)
 
 
-def _setting(row: dict[str, Any]) -> str:
+def setting_of(row: dict[str, Any]) -> str:
   if row.get("setting"):
     return str(row["setting"])
   text = f"lr={float(row['learning_rate']):g}" if row.get("learning_rate") not in (None, "") else ""
@@ -72,7 +72,7 @@ def cell_stats(rows: Iterable[dict[str, Any]], score_key: str = "score") -> list
       raise errors.ConfigError(f"results row {i}: missing columns {missing}; found {sorted(row)}")
     if row[score_key] in (None, ""):
       continue
-    key = (str(row["method"]), _setting(row), str(row["task"]), float(row["epsilon"]))
+    key = (str(row["method"]), setting_of(row), str(row["task"]), float(row["epsilon"]))
     seeds = groups.setdefault(key, {})
     seeds[int(float(row["seed"]))] = float(row[score_key])  # a rerun row of the same seed replaces
   stats = []
