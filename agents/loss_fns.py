@@ -247,9 +247,13 @@ class SequenceLoss:
   trains_alpha = False
   coefficients = ()
 
-  def __init__(self, config):
+  def __init__(self, config, *, has_values: bool = True, recurrent_ready: bool = True):
+    """has_values / recurrent_ready: what the config's output head says of itself (RecurrentCore passes
+    them: BC's outputs are logits; only the plain Q head and BC unroll over sequences)."""
     self.config = config
-    self.loss_config = sequence_losses.from_agent_config(config, config.value_rescaling)
+    self.loss_config = sequence_losses.from_agent_config(
+      config, config.value_rescaling, recurrent_ready=recurrent_ready, has_values=has_values
+    )
     self.backup = backups_lib.get(config.backup)
     self.burn_in = int(config.burn_in)
 

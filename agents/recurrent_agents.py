@@ -19,10 +19,10 @@ from __future__ import annotations
 
 from typing import Any, Optional
 
+from rbve.agents import heads as heads_lib
 from rbve.agents.actors import RecurrentEvaluator, make_recurrent_policy  # noqa: F401 (re-exported)
 from rbve.agents.config import AgentConfig, agent_config
 from rbve.agents.learning import Learner
-from rbve.agents.loss_fns import SequenceLoss
 from rbve.agents.recurrent_networks import RecurrentNetworks
 from rbve.errors import ConfigError
 
@@ -51,4 +51,6 @@ def SequenceLearner(
   DeviceSequenceStore, update_batches' batches Sequences [K, B, T, ...]. value_rescaling and
   burn_in are written into the config, whose other fields define the loss and optimiser."""
   config = config.replace(value_rescaling=bool(value_rescaling), burn_in=int(burn_in))
-  return Learner(networks, config, loss=SequenceLoss(config), updates_per_call=updates_per_call)
+  return Learner(
+    networks, config, loss=heads_lib.from_config(config).make_loss(config), updates_per_call=updates_per_call
+  )

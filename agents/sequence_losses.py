@@ -137,9 +137,12 @@ class SequenceLossConfig:
       )
 
 
-def from_agent_config(config: Any, value_rescaling: bool = True) -> SequenceLossConfig:
-  """The sequence-loss fields of an AgentConfig (agents whose head is 'q' or 'bc', not reparametrised)."""
-  if getattr(config, "reparametrized", False) or getattr(config, "head", "q") not in ("q", "bc"):
+def from_agent_config(
+  config: Any, value_rescaling: bool = True, *, recurrent_ready: bool = True, has_values: bool = True
+) -> SequenceLossConfig:
+  """The sequence-loss fields of an AgentConfig; recurrent_ready and has_values: what the config's head
+  says of itself (rbve.agents.heads: the plain Q head and BC's logits unroll over sequences)."""
+  if getattr(config, "reparametrized", False) or not recurrent_ready:
     raise ConfigError(
       f"recurrent agents support the plain 'q' head and 'bc' (found {config.name}: "
       f"head={config.head!r}, reparametrized={config.reparametrized}); the sequence "
@@ -147,7 +150,7 @@ def from_agent_config(config: Any, value_rescaling: bool = True) -> SequenceLoss
     )
   return SequenceLossConfig(
     backup=config.backup,
-    bc=config.head == "bc",
+    bc=not has_values,
     ranking_coef=float(config.ranking_coef),
     ranking_margin=float(config.ranking_margin),
     ranking_beta=float(config.ranking_beta),

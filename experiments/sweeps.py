@@ -110,10 +110,26 @@ MEDIUM = Preset(
   coefficients=(0.05,),
 )
 
+# Hyperparameter selection under an evaluation budget (rbve.studies.selection; docs/decisions/0121): each
+# method's paper grid (appendix D: learning rates x its coefficients), 3 seeds, the three tasks at one noise
+# level (0.2), the paper's datasets, every run's final policy over 100 episodes. The horizon fits about
+# three hours on 2 CPU cores with the compiled path (measured: docs/reproducing.md#selection-preset).
+SELECTION = Preset(
+  name="selection",
+  num_steps=20_000,
+  batch_size=128,
+  eval_every=5_000,
+  eval_episodes=10,
+  score_window=0.25,
+  epsilons=(0.2,),
+  seeds=(0, 1, 2),
+  methods=("DDQN", "BCQ", "REM", "CQL", "BRr", "QRr", "B", "BR"),
+)
+
 # Coefficient per method where a preset fixes a single one (the paper's tuned values, appendix D).
 SINGLE_COEFFICIENT: dict[str, float] = {"CQL": 0.01, "BCQ": 0.3}
 
-PRESETS: dict[str, Preset] = {"paper": PAPER, "medium": MEDIUM, "reduced": REDUCED}
+PRESETS: dict[str, Preset] = {"paper": PAPER, "medium": MEDIUM, "reduced": REDUCED, "selection": SELECTION}
 
 
 def get_preset(name: str) -> Preset:

@@ -49,6 +49,7 @@ class Head:
   backups: tuple[str, ...] = ("sarsa", "max", "double_q", "mc", "none")  # AgentConfig.backup values it takes
   actor_critic = False  # True: an actor and a critic (rbve.agents.heads.actor_critic), mlp torso, no terms
   reparametrized_head: Optional[str] = None  # the registered head a reparametrised config uses instead
+  recurrent_ready = False  # True: a recurrent core can end in this head (its outputs unrolled over sequences)
 
   @classmethod
   def network_head(cls, reparametrized: bool) -> str:

@@ -12,6 +12,7 @@ from rbve.agents.modules import NetworkOutput, make_torso
 class BehaviourCloningHead(Head):
   name = "bc"
   has_values = False
+  recurrent_ready = True
 
   def network_fn(self, num_actions, network, hidden_sizes):
     def fn(observation, taus=None, head_weights=None):

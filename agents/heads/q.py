@@ -8,4 +8,5 @@ from rbve.agents.heads.base import Head
 class PlainQ(Head):
   name = "q"
   reparametrizable = True
+  recurrent_ready = True
   reparametrized_head = "tanh"  # a reparametrised 'q' config builds the tanh x alpha head

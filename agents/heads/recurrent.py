@@ -31,15 +31,16 @@ def _core_kwargs(config) -> tuple[str, dict]:
 class RecurrentCore(Head):
   name = "recurrent"
 
-  def __init__(self, has_values: bool = True, value_rescaling: bool = True):
+  def __init__(self, has_values: bool = True, value_rescaling: bool = True, recurrent_ready: bool = True):
     self.has_values = bool(has_values)
     self.value_rescaling = bool(value_rescaling)
+    self.output_recurrent_ready = bool(recurrent_ready)
 
   @classmethod
   def from_config(cls, config, output_head: type[Head] = Head):
     """output_head: the registered head class of config.head; its has_values says whether the
     core's outputs are action values (False for BC's logits)."""
-    return cls(output_head.has_values, config.value_rescaling)
+    return cls(output_head.has_values, config.value_rescaling, output_head.recurrent_ready)
 
   def make_networks(self, config, spec) -> rn.RecurrentNetworks:
     kind, kwargs = _core_kwargs(config)
@@ -52,7 +53,7 @@ class RecurrentCore(Head):
     return nets._replace(head=self)
 
   def make_loss(self, config):
-    return SequenceLoss(config)
+    return SequenceLoss(config, has_values=self.has_values, recurrent_ready=self.output_recurrent_ready)
 
   def make_policy(self, networks, config, epsilon: float):
     """policy(params, key, observation, prev_action, prev_reward, is_first, state)

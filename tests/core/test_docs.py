@@ -1,0 +1,109 @@
+"""The documentation runs: every fenced Python example of the README and docs/ (those not marked
+`<!-- not run: reason -->` on the line before), page by page in a fresh interpreter, in a working directory
+holding the names the examples use (data/catch: a small catch dataset; runs/br: BR trained on it); and the
+README's demo table is `rbve demo`'s output where the CPU is the one the README names."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+PAGES = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
+FENCE = re.compile(r"^```python\n(.*?)^```", re.M | re.S)
+NOT_RUN = "<!-- not run:"
+
+
+def examples(page: Path) -> list[str]:
+  """The page's runnable Python examples, in order."""
+  text = page.read_text()
+  out = []
+  for m in FENCE.finditer(text):
+    before = text[: m.start()].rstrip().splitlines()
+    if before and before[-1].strip().startswith(NOT_RUN):
+      continue
+    out.append(m.group(1))
+  return out
+
+
+def test_every_page_with_python_shows_a_runnable_example():
+  for page in PAGES:
+    blocks = FENCE.findall(page.read_text())
+    if blocks:
+      assert examples(page), f"{page.relative_to(REPO)}: every Python example is marked not run; keep one runnable"
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory):
+  """A directory with data/catch (catch, 30 episodes of the online DQN's data) and runs/br (BR on it)."""
+  from rbve.datasets import bsuite_generation
+  from rbve.experiments.config import ExperimentConfig
+  from rbve.experiments.run import run_experiment
+
+  root = tmp_path_factory.mktemp("docs")
+  data = bsuite_generation.generate_dataset("catch", 0.1, 0, root / "data" / "catch", episodes=30, fraction=1.0, progress=False)
+  run_experiment(
+    ExperimentConfig(
+      agent="BR",
+      dataset=str(data),
+      task="catch",
+      num_steps=400,
+      eval_every=200,
+      eval_episodes=4,
+      workdir=str(root / "runs" / "br"),
+      progress=False,
+      print_evaluations=False,
+      tensorboard=False,
+      agent_overrides={"updates_per_call": 100},
+    )
+  )
+  return root
+
+
+@pytest.mark.parametrize("page", [p for p in PAGES if FENCE.search(p.read_text())], ids=lambda p: p.name)
+def test_the_pages_examples_run(page, workspace):
+  code = "\n\n".join(examples(page))
+  env = dict(os.environ, PYTHONUNBUFFERED="1", MPLBACKEND="Agg")
+  proc = subprocess.run([sys.executable, "-c", code], cwd=workspace, capture_output=True, text=True, timeout=600, env=env)
+  assert proc.returncode == 0, f"{page.name}:\n{proc.stdout[-1500:]}\n{proc.stderr[-3000:]}"
+
+
+def _cpu() -> str:
+  """The CPU the README's demo numbers were measured on names itself as this ('model name', AVX-512)."""
+  try:
+    info = Path("/proc/cpuinfo").read_text()
+  except OSError:
+    return "unknown"
+  model = re.search(r"^model name\s*:\s*(.+)$", info, re.M)
+  flags = re.search(r"^flags\s*:\s*(.+)$", info, re.M)
+  avx512 = bool(flags and "avx512f" in flags.group(1).split())
+  return f"{model.group(1).strip() if model else 'unknown'}, {'AVX-512' if avx512 else 'no AVX-512'}"
+
+
+def _table(text: str) -> dict[str, list[str]]:
+  rows = {}
+  for line in text.splitlines():
+    cells = [c.strip() for c in line.strip().strip("|").split("|")]
+    if len(cells) >= 6 and cells[0] not in ("agent", "") and not set(cells[0]) <= {"-"}:
+      rows[cells[0]] = cells[1:6]
+  return rows
+
+
+def test_the_readmes_demo_table_is_the_demos_output(tmp_path):
+  readme = (REPO / "README.md").read_text()
+  measured = re.search(r"<!-- demo-cpu: (.+?) -->", readme)
+  assert measured, "README.md: the demo table names the CPU it was measured on (<!-- demo-cpu: ... -->)"
+  want = _table(readme[measured.end() : readme.index("```", readme.index("```", measured.end()) + 3)])
+  assert list(want) == ["B", "BR", "BRr", "QRr", "DDQN", "CQL", "BC", "random"]
+  if measured.group(1) != _cpu():
+    pytest.skip(f"the README's demo numbers are {measured.group(1)}'s; this CPU is {_cpu()} (digits differ)")
+  from rbve import cli
+
+  assert cli.main(["demo", "--workdir", str(tmp_path / "demo"), "--no-progress"]) == 0
+  got = _table((tmp_path / "demo" / "demo_results.md").read_text())
+  assert got == want
