@@ -23,8 +23,9 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from rbve import io as rbve_io
 from rbve.datasets.tensorflow_import import tfds_module
-from rbve.errors import DatasetError
+from rbve.errors import DatasetError, DiskFullError
 
 METADATA_FILE = "rbve_metadata.json"
 
@@ -127,6 +128,11 @@ def write_rlds(
     if path.exists() and overwrite:
       shutil.rmtree(path)
     os.replace(written, path)
+  except Exception as e:  # TensorFlow reports a full disk as ResourceExhaustedError / OpError
+    if rbve_io.is_disk_full(e) and not isinstance(e, DiskFullError):
+      kept = "the dataset there before is kept" if path.exists() else "nothing of it was kept"
+      raise rbve_io.disk_full(e, path, kept) from None
+    raise
   finally:
     shutil.rmtree(tmp_root, ignore_errors=True)
   return path

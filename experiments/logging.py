@@ -44,6 +44,12 @@ def _format(value: Any) -> str:
   return str(value)
 
 
+def _line(cells: list[Any]) -> str:
+  buffer = io.StringIO()
+  csv.writer(buffer, lineterminator="\n").writerow(cells)
+  return buffer.getvalue()
+
+
 class CsvLogger:
   """Appends rows (dicts with a `step` key) to one CSV file; append-safe across resumes.
 
@@ -99,16 +105,13 @@ class CsvLogger:
     keys = [STEP] + [k for k in row if k != STEP]
     if self._fields is None:
       self._fields = keys
-      with open(self._path, "w", newline="") as f:
-        csv.writer(f, lineterminator="\n").writerow(self._fields)
+      rbve_io.atomic_write(self._path, _line(self._fields))
     elif any(k not in self._fields for k in keys):
       header, rows = self._read()
       header = list(self._fields) + [k for k in keys if k not in self._fields]
       self._rewrite(header, rows)
       self._fields = header
-    with open(self._path, "a", newline="") as f:
-      csv.writer(f, lineterminator="\n").writerow([_format(row.get(k)) for k in self._fields])
-      f.flush()
+    rbve_io.append_line(self._path, _line([_format(row.get(k)) for k in self._fields]))
     self._rows += 1
 
   def read(self) -> list[dict[str, str]]:
@@ -131,8 +134,17 @@ class TensorBoardLogger:
       plugin_data=summary_pb2.SummaryMetadata.PluginData(plugin_name="scalars")
     )
     self._writer = tf.summary.create_file_writer(str(logdir))
+    self._logdir = Path(logdir)
 
   def write(self, label: str, row: Mapping[str, Any]) -> None:
+    try:
+      self._write(label, row)
+    except Exception as e:  # a full disk under the event files: one line naming them
+      if rbve_io.is_disk_full(e):
+        raise rbve_io.disk_full(e, self._logdir, "the events written before are kept, readable") from None
+      raise
+
+  def _write(self, label: str, row: Mapping[str, Any]) -> None:
     step = int(row[STEP])
     with self._writer.as_default():
       for key, value in row.items():
@@ -146,11 +158,18 @@ class TensorBoardLogger:
         self._tf.summary.write(f"{label}/{key}", tensor, step=step, metadata=self._metadata)
 
   def flush(self) -> None:
-    self._writer.flush()
+    try:
+      self._writer.flush()
+    except Exception as e:
+      if rbve_io.is_disk_full(e):
+        raise rbve_io.disk_full(e, self._logdir, "the events written before are kept, readable") from None
+      raise
 
   def close(self) -> None:
-    self._writer.flush()
-    self._writer.close()
+    try:
+      self.flush()
+    finally:
+      self._writer.close()
 
 
 class ProgressBar:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
 import warnings
 from pathlib import Path
@@ -192,10 +193,11 @@ def write_result(evaluation: OfflineEvaluation, path: str | Path) -> tuple[Path,
   json_path = rbve_io.atomic_write_json(path, values)
   csv_path = path.with_suffix(".csv")
   row = {k: v for k, v in values.items() if not isinstance(v, (list, dict))}
-  with open(csv_path, "w", newline="") as f:
-    writer = csv.DictWriter(f, fieldnames=list(row))
-    writer.writeheader()
-    writer.writerow(row)
+  buffer = io.StringIO()
+  writer = csv.DictWriter(buffer, fieldnames=list(row))
+  writer.writeheader()
+  writer.writerow(row)
+  rbve_io.atomic_write(csv_path, buffer.getvalue())
   return Path(json_path), csv_path
 
 

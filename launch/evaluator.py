@@ -87,9 +87,9 @@ class Evaluator:
     self.csv_path.parent.mkdir(parents=True, exist_ok=True)
     header = rbve_io.read_csv_header(self.csv_path)
     if header and set(row) <= set(header):
-      with self.csv_path.open("a", newline="") as f:
-        csv.DictWriter(f, header).writerow(row)
-        f.flush()
+      line = io.StringIO()
+      csv.DictWriter(line, header).writerow(row)
+      rbve_io.append_line(self.csv_path, line.getvalue())
       return
     old = self.rows()
     keys = header + [k for k in row if k not in header]

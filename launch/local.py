@@ -88,8 +88,9 @@ class ResultsStore:
     header = rbve_io.read_csv_header(self.csv_path)
     new = [k for k in row if k not in header]
     if header and not new:
-      with self.csv_path.open("a", newline="") as f:
-        csv.DictWriter(f, header).writerow({k: _cell(row.get(k)) for k in header})
+      line = io.StringIO()
+      csv.DictWriter(line, header).writerow({k: _cell(row.get(k)) for k in header})
+      rbve_io.append_line(self.csv_path, line.getvalue())
       return
     old = self.rows()
     keys = list(header) + new

@@ -5,6 +5,7 @@ Every figure is drawn from rows of a CSV the same command wrote: each point trac
 
 from __future__ import annotations
 
+import io
 import math
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
@@ -14,9 +15,21 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from rbve import io as rbve_io  # noqa: E402
 from rbve.studies import tables  # noqa: E402
 
 Series = Mapping[str, tuple[Sequence[float], Sequence[float], Sequence[float] | None]]
+
+
+def save(fig: Any, path: str | Path, *, dpi: int = 120) -> Path:
+  """Renders `fig` to PNG in memory and writes it atomically (a full disk leaves the old file, or none),
+  then closes it."""
+  buffer = io.BytesIO()
+  try:
+    fig.savefig(buffer, dpi=dpi, format="png")
+  finally:
+    plt.close(fig)
+  return rbve_io.atomic_write(path, buffer.getvalue())
 
 
 def line_figure(
@@ -54,8 +67,7 @@ def line_figure(
   ax.grid(alpha=0.3)
   ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)
   fig.tight_layout()
-  fig.savefig(path, dpi=120)
-  plt.close(fig)
+  save(fig, path, dpi=120)
   return path
 
 
@@ -114,8 +126,7 @@ def panels_figure(
   if title:
     fig.suptitle(title)
   fig.tight_layout()
-  fig.savefig(path, dpi=120)
-  plt.close(fig)
+  save(fig, path, dpi=120)
   return path
 
 

@@ -41,7 +41,7 @@ import numpy as np
 
 from rbve import io as rbve_io
 from rbve.errors import ConfigError
-from rbve.studies import statistics, tables
+from rbve.studies import figures, statistics, tables
 
 FINAL_RETURNS = "final_returns.npy"
 SELECTION_DIR = "selection"
@@ -401,6 +401,4 @@ def _figure(path: Path, eop: Sequence[dict], summary: Mapping, picks: Mapping) -
   right.set_title("UCB bandit; square: FQE's pick (0 episodes); dotted: the pool's best")
   left.legend(fontsize=8)
   fig.tight_layout()
-  fig.savefig(path, dpi=90)
-  plt.close(fig)
-  return path
+  return figures.save(fig, path, dpi=90)

@@ -36,7 +36,7 @@ import numpy as np
 
 from rbve import errors
 from rbve import io as rbve_io
-from rbve.studies import tables
+from rbve.studies import figures, tables
 
 METRICS = ("IQM", "median", "mean", "optimality_gap")
 # Pairs (X, Y) whose P(X > Y) the studies report when both methods ran.
@@ -507,8 +507,7 @@ def performance_profile_figure(
   ax.grid(alpha=0.3)
   ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)
   fig.tight_layout()
-  fig.savefig(path, dpi=120)
-  plt.close(fig)
+  figures.save(fig, path, dpi=120)
   return path
 
 

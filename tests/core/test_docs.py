@@ -46,7 +46,9 @@ def workspace(tmp_path_factory):
   from rbve.experiments.run import run_experiment
 
   root = tmp_path_factory.mktemp("docs")
-  data = bsuite_generation.generate_dataset("catch", 0.1, 0, root / "data" / "catch", episodes=30, fraction=1.0, progress=False)
+  data = bsuite_generation.generate_dataset(
+    "catch", 0.1, 0, root / "data" / "catch", episodes=30, fraction=1.0, progress=False
+  )
   run_experiment(
     ExperimentConfig(
       agent="BR",
@@ -69,7 +71,9 @@ def workspace(tmp_path_factory):
 def test_the_pages_examples_run(page, workspace):
   code = "\n\n".join(examples(page))
   env = dict(os.environ, PYTHONUNBUFFERED="1", MPLBACKEND="Agg")
-  proc = subprocess.run([sys.executable, "-c", code], cwd=workspace, capture_output=True, text=True, timeout=600, env=env)
+  proc = subprocess.run(
+    [sys.executable, "-c", code], cwd=workspace, capture_output=True, text=True, timeout=600, env=env
+  )
   assert proc.returncode == 0, f"{page.name}:\n{proc.stdout[-1500:]}\n{proc.stderr[-3000:]}"
 
 
