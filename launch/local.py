@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import concurrent.futures.process
+import contextlib
 import csv
 import dataclasses
 import functools
@@ -23,6 +24,7 @@ import os
 import pickle
 import socket
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Sequence
@@ -348,6 +350,56 @@ def pin_to_one_cpu(slot: Any, cpus: Sequence[int]) -> None:
       os.sched_setaffinity(tid, cpu)
     except (AttributeError, OSError):
       return
+
+
+def _pin_threads(cpus: set[int]) -> bool:
+  """Every thread of this process onto `cpus` (False where affinity cannot be set)."""
+  try:
+    threads = [int(t) for t in os.listdir("/proc/self/task")]
+  except OSError:
+    threads = [0]
+  for tid in threads:
+    try:
+      os.sched_setaffinity(tid, cpus)
+    except (AttributeError, OSError):
+      return False
+  return True
+
+
+CPU_SLOTS = "rbve-cpu-slots"  # under the node's temp directory: one lock file per CPU
+
+
+@contextlib.contextmanager
+def pinned_to_a_free_cpu(cpus: Sequence[int] | None = None) -> Iterator[int | None]:
+  """Pins this process to a CPU no other process of this node holds (an flock on
+  <tmp>/rbve-cpu-slots/<cpu>.lock), for the duration; yields the CPU (None where every CPU is held or
+  affinity cannot be set: the unit then runs unpinned). A Ray worker runs a grid task in it: its programs
+  then run on a core of their own, as the local launcher's pinned worker processes do (0117)."""
+  import fcntl  # lazy: POSIX only
+
+  cpus = list(usable_cpus() if cpus is None else cpus)
+  before = set(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else set(cpus)
+  root = Path(tempfile.gettempdir()) / CPU_SLOTS
+  root.mkdir(parents=True, exist_ok=True)
+  held = None
+  for cpu in cpus:
+    f = open(root / f"{cpu}.lock", "a")
+    try:
+      fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+      f.close()
+      continue
+    held = (cpu, f)
+    break
+  try:
+    if held is None or not _pin_threads({held[0]}):
+      yield None
+    else:
+      yield held[0]
+  finally:
+    if held is not None:
+      _pin_threads(before)
+      held[1].close()  # releases the flock
 
 
 def _unit_pool(execute: Callable[..., Any], workers: int, pool: str) -> concurrent.futures.Executor:

@@ -23,7 +23,7 @@ import sys
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from rbve import errors
+from rbve import errors, locks
 from rbve.experiments.sweeps import RunSpec, group_by_seeds
 from rbve.launch import local
 
@@ -56,9 +56,11 @@ def init_ray(
 
 
 def _ray_execute(unit: list[RunSpec], run_fn: Any, out_dir: str, grouped: bool) -> list[dict[str, Any]]:
-  """One Ray task: a single run (run_fn), or a group of runs as one program (run_fn a GroupRunFn)."""
+  """One Ray task: a single run (run_fn), or a group of runs as one program (run_fn a GroupRunFn) pinned to
+  a CPU of its node that no other task holds (local.pinned_to_a_free_cpu; XLA runs one thread per task)."""
   if grouped and len(unit) > 1:
-    return local.execute_group(unit, run_fn, out_dir, launcher="ray-group")
+    with local.pinned_to_a_free_cpu():
+      return local.execute_group(unit, run_fn, out_dir, launcher="ray-group")
   return [local.execute_run(unit[0], run_fn, out_dir, launcher="ray")]
 
 
@@ -137,6 +139,39 @@ def run_sweep(
   """
   if worker_retries < 0:
     raise errors.ConfigError(f"worker_retries={worker_retries}: expected >= 0")
+  with locks.DirectoryLock(out_dir, what="study output"):
+    return _run_sweep(
+      specs,
+      run_fn,
+      out_dir,
+      address,
+      num_cpus,
+      cpus_per_run,
+      gpus_per_run,
+      progress,
+      shutdown,
+      worker_env,
+      worker_retries,
+      group_fn,
+      group_by,
+    )
+
+
+def _run_sweep(
+  specs,
+  run_fn,
+  out_dir,
+  address,
+  num_cpus,
+  cpus_per_run,
+  gpus_per_run,
+  progress,
+  shutdown,
+  worker_env,
+  worker_retries,
+  group_fn,
+  group_by,
+) -> local.SweepResult:
   store = local.ResultsStore(out_dir)
   pending = store.pending(specs)
   skipped = len(specs) - len(pending)
