@@ -119,7 +119,10 @@ DIAGNOSTICS = (
 
 def reading_changes(name: str, method: str) -> tuple[dict[str, Any], dict[str, Any]] | None:
   """(AgentConfig overrides, RunSpec changes) of a '+'-joined reading for `method`, or None where a part
-  does not apply to the method (e.g. 'qhat' to DDQN)."""
+  does not apply to the method (e.g. 'qhat' to DDQN). 'reading@M1,M2' applies it to those methods only."""
+  name, _, only = name.partition("@")
+  if only and method not in only.split(","):
+    return None
   overrides: dict[str, Any] = {}
   changes: dict[str, Any] = {}
   for part in name.split("+"):
@@ -140,6 +143,7 @@ def make_specs(args: argparse.Namespace) -> list[tuple[str, sweeps.RunSpec]]:
   )
   out = []
   for reading in args.readings:
+    label = reading.partition("@")[0]
     for method in args.methods:
       found = reading_changes(reading, method)
       if found is None:
@@ -149,7 +153,7 @@ def make_specs(args: argparse.Namespace) -> list[tuple[str, sweeps.RunSpec]]:
         preset, tasks=args.tasks, methods=[method], epsilons=args.epsilons, seeds=args.seeds, study=STUDY
       ):
         spec = dataclasses.replace(spec, extra=tuple(sorted(overrides.items())), **changes)
-        out.append((reading, spec))
+        out.append((label, spec))
   return out
 
 
@@ -347,7 +351,12 @@ def main(argv: Sequence[str] | None = None) -> int:
   p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
   p.add_argument("--tasks", nargs="+", default=["cartpole"], choices=sweeps.TASKS)
   p.add_argument("--epsilons", nargs="+", type=float, default=[0.0])
-  p.add_argument("--readings", nargs="+", default=["as-coded"], help="names of READINGS, '+' joins several")
+  p.add_argument(
+    "--readings",
+    nargs="+",
+    default=["as-coded"],
+    help="names of READINGS, '+' joins several, '@M1,M2' restricts one to those methods",
+  )
   p.add_argument("--num-steps", type=int, default=2_000_000)
   p.add_argument("--eval-every", type=int, default=25_000)
   p.add_argument("--eval-episodes", type=int, default=20)

@@ -176,3 +176,66 @@ def test_the_evaluator_stops_cleanly(dataset, tmp_path):
   assert cli.main(["evaluator", "--workdir", str(run), "--once"]) == 0
   steps = [int(r.split(",")[0]) for r in (run / "evaluator" / "eval.csv").read_text().splitlines()[1:]]
   assert sorted(steps) == sorted(set(steps)) and len(steps) >= len(rows) - 1
+
+
+def _study_argv(out, data_root):
+  return [
+    "experiment",
+    "bsuite",
+    "--preset",
+    "reduced",
+    "--tasks",
+    "catch",
+    "--methods",
+    "DDQN",
+    "BR",
+    "BRr",
+    "B",
+    "--epsilons",
+    "0",
+    "--num-steps",
+    "20000",
+    "--eval-every",
+    "5000",
+    "--eval-episodes",
+    "2",
+    "--data-root",
+    str(data_root),
+    "--workers",
+    "2",
+    "--final-episodes",
+    "0",
+    "--no-progress",
+    "--out",
+    str(out),
+  ]
+
+
+def test_a_stopped_study_keeps_its_rows_and_the_same_command_completes_it(tmp_path):
+  """SIGTERM to `rbve experiment bsuite` (three grids, two at a time in pinned worker processes) once the first
+  grid's rows are in: exit 75, the finished rows kept, the grids in flight checkpointed; the same command
+  completes the study with the scores of a study never stopped, run for run."""
+  data = tmp_path / "data"
+  assert cli.main(_study_argv(tmp_path / "whole", data)) == 0
+  signals.reset()
+  proc = _start(_study_argv(tmp_path / "stopped", data))
+  runs_csv = tmp_path / "stopped" / "runs.csv"
+  _wait_for_rows(runs_csv, 2, proc, timeout=300)  # header + the first grid's rows
+  proc.send_signal(signal.SIGTERM)
+  _, err = proc.communicate(timeout=300)
+  assert proc.returncode == signals.STOPPED_EXIT_CODE, err[-3000:]
+  assert "the same command runs the rest" in err
+  kept = [r.split(",")[0] for r in runs_csv.read_text().splitlines()[1:]]
+  assert 2 <= len(kept) < 6
+  stopped_grids = [d for d in (tmp_path / "stopped" / "runs").iterdir() if (d / "checkpoints").is_dir()]
+  assert stopped_grids  # the runs in flight wrote a checkpoint at the step they reached
+  assert cli.main(_study_argv(tmp_path / "stopped", data)) == 0
+  from rbve.studies import tables
+
+  whole = {r["run_id"]: r for r in tables.read_rows(tmp_path / "whole" / "runs.csv")}
+  done = {r["run_id"]: r for r in tables.read_rows(runs_csv)}
+  assert sorted(done) == sorted(whole) and len(tables.read_rows(runs_csv)) == 6  # each row once
+  for rid, row in whole.items():
+    assert done[rid]["score"] == row["score"], rid
+    evals = (tmp_path / "stopped" / "runs" / rid / "logs" / "eval.csv").read_text()
+    assert evals == (tmp_path / "whole" / "runs" / rid / "logs" / "eval.csv").read_text(), rid
