@@ -189,7 +189,6 @@ def _study_argv(out, data_root):
     "--methods",
     "DDQN",
     "BR",
-    "BRr",
     "B",
     "--epsilons",
     "0",
