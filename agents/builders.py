@@ -17,15 +17,13 @@ Final public API (stable; rbve.experiments builds on it):
            -> (action int32[], q float32[])
     .make_actor(policy, environment, *, discount: float | None = None, seed: int = 0)
         -> rbve.agents.actors.EvaluatorActor (RecurrentEvaluator for recurrent cores)
-    .make_dataset_iterator(source, *, streaming: bool = False, loader: str = 'rlds', **load_kwargs)
-        -> rbve.datasets.DeviceStore (default; DeviceSequenceStore for a sequence loader) or,
-           streaming=True, an iterator of batches [K, sample_batch_size, ...] for update_batches
-    .load_kwargs(**load_kwargs) -> dict   (discount, n_step, frame_stack from the config, then yours)
-  stacked_batches(iterator, k) -> iterator of k consecutive batches stacked on a new leading axis
   builder_for(name: str, *, atari: bool = False, recurrent: bool = False, **overrides)
       -> AgentBuilder (recurrent=True: rbve.agents.recurrent_agents.recurrent_config, table 6)
   builder_from_config(config: AgentConfig) -> AgentBuilder (any agent, recurrent ones included)
   EnvironmentSpec.to_dict() / EnvironmentSpec.from_dict(d)
+
+The data a learner reads comes from rbve.datasets (learner_data.device_data / batch_stream, with the
+loader's options from options.options_for(loader, config, load_kwargs)), not from the builder.
 
 The builder asks the config's head (rbve.agents.heads.from_config) for networks, loss, policy and
 actor, so one builder serves every agent. For a recurrent core the policy carries the LSTM state
@@ -41,18 +39,16 @@ q_of_action is the action value of the chosen action (the logit for BC).
 
 from __future__ import annotations
 
-from typing import Any, Callable, Iterator, NamedTuple, Optional
+from typing import Any, Callable, NamedTuple, Optional
 
 import jax
 import numpy as np
 
-from rbve import datasets
 from rbve.agents import heads as heads_lib
 from rbve.agents.config import AgentConfig, agent_config, atari_config
-from rbve.agents.learning import Learner, PolicyParams, default_updates_per_call
+from rbve.agents.learning import Learner, PolicyParams
 from rbve.agents.modules import AgentNetworks
 from rbve.agents.recurrent_agents import recurrent_config
-from rbve.datasets import loaders, sequences
 from rbve.errors import ConfigError
 
 Policy = Callable[[PolicyParams, jax.Array, Any], tuple[jax.Array, jax.Array]]
@@ -235,69 +231,6 @@ class AgentBuilder:
     return self._head.make_actor(
       policy, environment, discount=self._config.discount if discount is None else discount, seed=seed
     )
-
-  def load_kwargs(self, **load_kwargs: Any) -> dict[str, Any]:
-    """load_store keyword arguments: discount, n_step, frame_stack from the config, then yours."""
-    cfg = self._config
-    return {"discount": cfg.discount, "n_step": cfg.n_step, "frame_stack": cfg.frame_stack, **load_kwargs}
-
-  def make_dataset_iterator(
-    self,
-    source,
-    *,
-    streaming: bool = False,
-    updates_per_call: Optional[int] = None,
-    loader: str = "rlds",
-    **load_kwargs: Any,
-  ):
-    """DeviceStore of `source` (default), or with streaming=True an iterator of batches stacked
-    [K, sample_batch_size, ...] (K = updates_per_call, default the learner's) for update_batches.
-    `loader` names how the source is read (rbve.datasets.loaders: 'rlds', 'rlu_atari', ...); a
-    sequence loader ('sequences', 'rlu_dmlab') gives a DeviceSequenceStore (recurrent agents).
-    The config's discount, n_step and frame_stack are passed where the loader takes them."""
-
-    read = loaders.get(loader)
-    accepted = loaders.kwargs_of(loader)
-    kwargs = {k: v for k, v in self.load_kwargs().items() if k in accepted}
-    kwargs.update(load_kwargs)
-    if not streaming:
-      store = read.load(source, **kwargs)
-      if loaders.batches_of(loader) == "sequences":
-        return sequences.device_sequence_store(store)
-      return datasets.device_store(store)
-    k = updates_per_call or self._config.updates_per_call
-    if k is None:
-      k = default_updates_per_call(self._config.network)
-    stream = read.stream(source, self._config.sample_batch_size, **kwargs)
-    return stacked_batches(stream, int(k))
-
-
-class StackedBatches:
-  """Groups K consecutive batches of an iterator into one pytree stacked on a new leading axis.
-
-  A group is formed whole inside `__next__`, so between calls the position is the inner iterator's:
-  `save_state` / `restore_state` pass through to it (the streaming iterator's checkpoint)."""
-
-  def __init__(self, iterator: Iterator, k: int):
-    self.inner, self.k = iterator, int(k)
-
-  def __iter__(self) -> "StackedBatches":
-    return self
-
-  def __next__(self):
-    group = [next(self.inner) for _ in range(self.k)]  # StopIteration ends the stream
-    return jax.tree.map(lambda *xs: np.stack(xs), *group)
-
-  def save_state(self, directory) -> None:
-    self.inner.save_state(directory)
-
-  def restore_state(self, directory) -> None:
-    self.inner.restore_state(directory)
-
-
-def stacked_batches(iterator: Iterator, k: int) -> StackedBatches:
-  """`StackedBatches(iterator, k)`."""
-  return StackedBatches(iterator, k)
 
 
 def builder_for(name: str, *, atari: bool = False, recurrent: bool = False, **overrides: Any) -> AgentBuilder:

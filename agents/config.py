@@ -1,5 +1,9 @@
 """Agent configurations: one frozen dataclass, one line per agent, the paper's defaults.
 
+The fields are flat (one record, one `--set field=value`), but each belongs to one part, which checks it:
+the learner (LEARNER_FIELDS), a head (`Head.config_fields`: e.g. rem_heads, iqn_*, crr_*) or a loss term
+(`Term.config_fields`: ranking_*, cql_coef, bc_coef, the alpha step's alpha_*); field_owners() maps them.
+
 Agents differ only in loss composition (one TD backup x regularisers x head), so an agent is a set
 of `AgentConfig` fields. The paper's family is parsed from its acronym: ^[BQ]R?r?$, where B is
 behaviour value estimation (SARSA backup on the dataset's next action, eq. 3), Q is Q-learning (max
@@ -23,11 +27,11 @@ import dataclasses
 import re
 from typing import Any, Mapping, Optional
 
+from rbve.agents import config_checks
 from rbve.agents import heads as heads_lib
 from rbve.agents import terms as terms_lib
 from rbve.agents.backups import BACKUP_NAMES as BACKUPS
 from rbve.agents.constants import EVALUATION_EPSILON
-from rbve.agents.terms.ranking import RANKING_VALUES, RANKING_WEIGHTS
 from rbve.errors import ConfigError
 
 
@@ -40,8 +44,6 @@ def config_heads() -> tuple[str, ...]:
 HEADS = config_heads()
 TD_LOSSES = ("squared", "huber")
 NETWORKS = heads_lib.NETWORKS  # feed-forward torsos, then recurrent cores
-ALPHA_FACTOR_MODES = ("step_size", "gradient")
-CRR_WEIGHTS = ("exp", "binary")
 FAMILY_PATTERN = re.compile(r"^[BQ]R?r?$")
 
 PAPER_RANKING_COEF = 0.05  # Appendix D: best ranking coefficient of the Atari grid.
@@ -228,135 +230,96 @@ class AgentConfig:
   # -- checks -----------------------------------------------------------------------------------
 
   def validate(self) -> None:
-    def choice(field, options):
-      value = getattr(self, field)
-      if value not in options:
-        raise ConfigError(f"AgentConfig {self.name}: {field} must be one of {options}, found {value!r}")
+    """Each field checked by the part that owns it (LEARNER_FIELDS here, a head's or a term's
+    config_fields), then the combinations by the head the config names (Head.check_config)."""
+    config_checks.check_fields(self, LEARNER_FIELDS)
+    for part in field_parts():
+      config_checks.check_fields(self, config_checks.own_fields(part))
+    heads_lib.HEADS[self.head].check_config(self)
 
-    choice("backup", BACKUPS)
-    choice("head", config_heads())
-    choice("td_loss", TD_LOSSES)
-    choice("network", NETWORKS)
-    choice("alpha_factor_mode", ALPHA_FACTOR_MODES)
-    choice("crr_weight", CRR_WEIGHTS)
-    choice("ranking_values", RANKING_VALUES)
-    choice("ranking_weights", RANKING_WEIGHTS)
 
-    def positive_int(field):
-      value = getattr(self, field)
-      if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ConfigError(f"AgentConfig {self.name}: {field} must be a positive integer, found {value!r}")
+def _head_name(value: Any) -> str | None:
+  return config_checks.one_of(config_heads())(value)  # the registry at check time (heads may be registered later)
 
-    for field in (
-      "batch_size",
-      "target_update_period",
-      "alpha_batch_multiplier",
-      "rem_heads",
-      "iqn_num_online",
-      "iqn_num_target",
-      "iqn_num_policy",
-      "iqn_num_cosines",
-      "n_step",
-      "frame_stack",
-      "action_bins",
-      "policy_update_period",
-      "crr_samples",
+
+def _name(value: Any) -> str | None:
+  return None if isinstance(value, str) and value else f"must be a non-empty string, found {value!r}"
+
+
+def _max_grad_norm(value: Any) -> str | None:
+  ok = value is None or (isinstance(value, (int, float)) and not isinstance(value, bool) and value > 0)
+  return None if ok else f"must be > 0 or None, found {value!r}"
+
+
+def _hidden_sizes(value: Any) -> str | None:
+  ok = bool(value) and all(isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in value)
+  return None if ok else f"must be positive layer widths, found {value!r}"
+
+
+def _target_tau(value: Any) -> str | None:
+  ok = isinstance(value, (int, float)) and not isinstance(value, bool) and 0.0 < value <= 1.0
+  return None if ok else f"must lie in (0, 1], found {value!r}"
+
+
+def _extra_terms(value: Any) -> str | None:
+  for entry in value:
+    if (
+      not isinstance(entry, tuple)
+      or len(entry) != 2
+      or entry[0] not in terms_lib.TERMS
+      or not isinstance(entry[1], (int, float))
+      or isinstance(entry[1], bool)
     ):
-      positive_int(field)
-    if self.action_bins < 2:
-      raise ConfigError(
-        f"AgentConfig {self.name}: action_bins must be >= 2 (bins per action dimension), found {self.action_bins!r}"
-      )
-    if self.updates_per_call is not None:
-      positive_int("updates_per_call")
+      return f"must be (key, coefficient) pairs with a registered key ({', '.join(terms_lib.TERMS)}), found {entry!r}"
+  return None
 
-    def non_negative(field):
-      value = getattr(self, field)
-      if not isinstance(value, (int, float)) or isinstance(value, bool) or not value >= 0:
-        raise ConfigError(f"AgentConfig {self.name}: {field} must be a number >= 0, found {value!r}")
 
-    for field in (
-      "ranking_coef",
-      "ranking_margin",
-      "alpha_reg_coef",
-      "cql_coef",
-      "bc_coef",
-      "iqn_kappa",
-      "adam_eps",
-      "td3_alpha",
-      "td3_policy_noise",
-      "td3_noise_clip",
-    ):
-      non_negative(field)
-    if self.lstm_size is not None:
-      positive_int("lstm_size")
-    if isinstance(self.burn_in, bool) or not isinstance(self.burn_in, int) or self.burn_in < 0:
-      raise ConfigError(f"AgentConfig {self.name}: burn_in must be an integer >= 0, found {self.burn_in!r}")
-    for entry in self.extra_terms:
-      if (
-        not isinstance(entry, tuple)
-        or len(entry) != 2
-        or entry[0] not in terms_lib.TERMS
-        or not isinstance(entry[1], (int, float))
-        or isinstance(entry[1], bool)
-      ):
-        raise ConfigError(
-          f"AgentConfig {self.name}: extra_terms must be (key, coefficient) pairs "
-          f"with a registered key ({', '.join(terms_lib.TERMS)}), found {entry!r}"
-        )
-    if not (isinstance(self.target_tau, (int, float)) and 0.0 < self.target_tau <= 1.0):
-      raise ConfigError(f"AgentConfig {self.name}: target_tau must lie in (0, 1], found {self.target_tau!r}")
-    for field in ("learning_rate", "ranking_beta", "alpha_lr_factor", "huber_delta", "crr_beta", "crr_max_weight"):
-      non_negative(field)
-      if getattr(self, field) == 0:
-        raise ConfigError(f"AgentConfig {self.name}: {field} must be > 0, found 0")
-    if not 0.0 <= self.discount <= 1.0:
-      raise ConfigError(f"AgentConfig {self.name}: discount must lie in [0, 1], found {self.discount!r}")
-    if not 0.0 <= self.bcq_threshold <= 1.0:
-      raise ConfigError(f"AgentConfig {self.name}: bcq_threshold must lie in [0, 1], found {self.bcq_threshold!r}")
-    if not 0.0 <= self.evaluation_epsilon <= 1.0:
-      raise ConfigError(
-        f"AgentConfig {self.name}: evaluation_epsilon must lie in [0, 1], found {self.evaluation_epsilon!r}"
-      )
-    if self.max_grad_norm is not None and not self.max_grad_norm > 0:
-      raise ConfigError(f"AgentConfig {self.name}: max_grad_norm must be > 0 or None, found {self.max_grad_norm!r}")
-    if not self.hidden_sizes or any(int(h) < 1 for h in self.hidden_sizes):
-      raise ConfigError(
-        f"AgentConfig {self.name}: hidden_sizes must be positive layer widths, found {self.hidden_sizes!r}"
-      )
-    # Combinations.
-    head_cls = heads_lib.HEADS[self.head]
-    if self.reparametrized and not head_cls.reparametrizable:
-      raise ConfigError(
-        f"AgentConfig {self.name}: reparametrized=True needs head='q' (the tanh x "
-        f"alpha head) or 'decoupled', found head={self.head!r}"
-      )
-    if not head_cls.has_values and (self.backup != "none" or self.ranking_coef or self.cql_coef):
-      raise ConfigError(
-        f"AgentConfig {self.name}: head='bc' has no action values: use "
-        f"backup='none' and ranking_coef=cql_coef=0 (found backup={self.backup!r})"
-      )
-    if not head_cls.has_values and self.bc_coef <= 0:
-      raise ConfigError(
-        f"AgentConfig {self.name}: head='bc' trains only the BC loss; bc_coef must be > 0, found {self.bc_coef}"
-      )
-    if self.backup == "none" and head_cls.has_values:
-      raise ConfigError(f"AgentConfig {self.name}: backup='none' (no TD term) is only for head='bc'")
-    if self.backup not in head_cls.backups:
-      raise ConfigError(
-        f"AgentConfig {self.name}: head {self.head!r} takes the backups {head_cls.backups}, found {self.backup!r}"
-      )
-    if head_cls.actor_critic:
-      if self.network != "mlp":
-        raise ConfigError(
-          f"AgentConfig {self.name}: head {self.head!r} (an actor and a critic on float actions) "
-          f"takes network='mlp', found {self.network!r}"
-        )
-      if terms_lib.from_config(self):
-        raise ConfigError(
-          f"AgentConfig {self.name}: head {self.head!r} composes no loss terms (ranking, CQL, BC, "
-          f"extra_terms): set their coefficients to 0"
-        )
+# The learner's fields: the TD backup and loss, the data's n-step discounting, the network, the optimiser,
+# the targets and the evaluation policy. The other fields belong to a head or a term (field_parts()).
+LEARNER_FIELDS: dict[str, config_checks.Check] = {
+  "name": _name,
+  "backup": config_checks.one_of(BACKUPS),
+  "head": _head_name,
+  "reparametrized": config_checks.boolean,
+  "td_loss": config_checks.one_of(TD_LOSSES),
+  "huber_delta": config_checks.positive,
+  "n_step": config_checks.positive_int,
+  "discount": config_checks.unit_interval,
+  "frame_stack": config_checks.positive_int,
+  "learning_rate": config_checks.positive,
+  "adam_eps": config_checks.non_negative,
+  "max_grad_norm": _max_grad_norm,
+  "batch_size": config_checks.positive_int,
+  "target_update_period": config_checks.positive_int,
+  "target_tau": _target_tau,
+  "network": config_checks.one_of(NETWORKS),
+  "hidden_sizes": _hidden_sizes,
+  "updates_per_call": config_checks.optional(config_checks.positive_int),
+  "evaluation_epsilon": config_checks.unit_interval,
+  "extra_terms": _extra_terms,
+}
+
+
+def field_parts() -> tuple[type, ...]:
+  """The head and loss-term classes that own AgentConfig fields: the registered ones, the recurrent core,
+  and the classes they inherit fields from (the actor-critic heads' base)."""
+  parts: list[type] = []
+  for cls in (*heads_lib.HEADS.values(), heads_lib.RecurrentCore, *terms_lib.TERMS.values()):
+    for k in cls.__mro__:
+      if config_checks.own_fields(k) and k not in parts:
+        parts.append(k)
+  return tuple(parts)
+
+
+def field_owners() -> dict[str, str]:
+  """field -> the part that owns and checks it ('learner', a head's or a term's class name)."""
+  owners = {name: "learner" for name in LEARNER_FIELDS}
+  for part in field_parts():
+    for name in config_checks.own_fields(part):
+      if name in owners:
+        raise ValueError(f"AgentConfig field {name!r} has two owners: {owners[name]} and {part.__name__}")
+      owners[name] = part.__name__
+  return owners
 
 
 # Fields added after records were first written: a record without one gets this value.

@@ -93,7 +93,7 @@ READINGS: dict[str, tuple[str, dict[str, Any], dict[str, Any], tuple[str, ...] |
     None,
   ),
   "target-100": (
-    "the target network copied every 100 updates (the online DQN's period)",
+    "the target network copied every 100 updates (25x as often as table 4's 2500; the data's online DQN: 250)",
     {"target_update_period": 100},
     {},
     None,
@@ -290,8 +290,18 @@ def _curves(out: Path, specs: Sequence[sweeps.RunSpec], label: str, key: str) ->
   return np.asarray(steps), np.asarray([[s[t] for t in steps] for s in series]).mean(axis=0)
 
 
+def _color(method: str) -> Any:
+  """One colour per method in every figure (tab10, in the study's method order)."""
+  import matplotlib
+
+  order = list(sweeps.METHODS) + [m for m in ("QR", "Q") if m not in sweeps.METHODS]
+  index = order.index(method) if method in order else len(order) + sum(map(ord, method))
+  return matplotlib.colormaps["tab10"](index % 10)
+
+
 def figures(out: Path, pairs: Sequence[tuple[str, sweeps.RunSpec]]) -> list[Path]:
-  """Score, over-estimation and diagnostics against the update step, one line per method."""
+  """Score, over-estimation and diagnostics against the update step, one line per method; and for a
+  method run under several readings, its score under each."""
   import matplotlib
 
   matplotlib.use("Agg")
@@ -313,7 +323,7 @@ def figures(out: Path, pairs: Sequence[tuple[str, sweeps.RunSpec]]) -> list[Path
       for method, specs in sorted(by_method.items()):
         c = _curves(out, specs, label, key)
         if c is not None:
-          ax.plot(c[0], c[1], label=f"{method} ({len(specs)} seeds)")
+          ax.plot(c[0], c[1], label=f"{method} ({len(specs)} seeds)", color=_color(method))
       ax.set_xlabel("learner updates")
       ax.set_ylabel(key.replace("_", " "))
       if log:
@@ -328,17 +338,42 @@ def figures(out: Path, pairs: Sequence[tuple[str, sweeps.RunSpec]]) -> list[Path
     fig, axes = plt.subplots(2, 5, figsize=(18, 6.5))
     for ax, key in zip(axes.ravel(), DIAGNOSTICS):
       for method, specs in sorted(by_method.items()):
+        if key == "alpha" and not method.endswith("r"):
+          continue  # alpha is 1 without the reparametrisation
         c = _curves(out, specs, "train", key)
         if c is not None and not np.all(np.isnan(c[1])):
-          ax.plot(c[0], c[1], label=method)
+          ax.plot(c[0], c[1], label=method, color=_color(method))
       ax.set_title(key, fontsize=9)
       if key in ("q_mean", "behaviour_value_error", "behaviour_td_error", "alpha"):
         ax.set_yscale("symlog", linthresh=1.0)
-    axes[0, 0].legend(fontsize=7)
+      else:
+        ax.ticklabel_format(axis="y", useOffset=False, style="plain")
+      if ax.lines:
+        ax.legend(fontsize=6)
     fig.suptitle(f"training diagnostics: {task}, epsilon {eps:g}, reading {reading}")
     fig.tight_layout()
     path = fig_dir / f"{stem}_diagnostics.png"
     fig.savefig(path, dpi=80)
+    plt.close(fig)
+    written.append(path)
+  by_reading: dict[tuple, dict[str, list[sweeps.RunSpec]]] = {}
+  for reading, spec in pairs:
+    by_reading.setdefault((spec.task, spec.epsilon, spec.method), {}).setdefault(reading, []).append(spec)
+  for (task, eps, method), readings in sorted(by_reading.items()):
+    if len(readings) < 2:
+      continue
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for reading, specs in sorted(readings.items()):
+      c = _curves(out, specs, "eval", "mean_return")
+      if c is not None:
+        ax.plot(c[0], c[1], label=f"{reading} ({len(specs)} seeds)")
+    ax.set_xlabel("learner updates")
+    ax.set_ylabel("mean return")
+    ax.set_title(f"{method} on {task}, epsilon {eps:g}: the readings")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = fig_dir / f"{task}_eps{eps:g}_{method}_readings_score.png"
+    fig.savefig(path, dpi=90)
     plt.close(fig)
     written.append(path)
   return written

@@ -47,10 +47,12 @@ def update_throughput(method: str, dataset: str, seeds: int, calls: int = 3) -> 
   import jax.numpy as jnp
 
   from rbve.agents import builders
+  from rbve.datasets import learner_data
+  from rbve.datasets import options as options_lib
   from rbve.experiments import data
 
   builder = builders.builder_for(method, batch_size=128)
-  store = builder.make_dataset_iterator(dataset)
+  store = learner_data.device_data(dataset, "rlds", options_lib.options_for("rlds", builder.config))
   spec = builders.EnvironmentSpec.from_store(store)
   learner = builder.make_learner(builder.make_networks(spec), spec, updates_per_call=1000)
   state = learner.init(jax.random.PRNGKey(0))

@@ -126,28 +126,14 @@ def chunk_transitions(
   steps: dict[str, np.ndarray],
   offsets: np.ndarray,
   episode_ids: np.ndarray,
+  settings: transforms.TransitionSettings,
   *,
-  discount: float,
-  n_step: int,
-  frame_stack: int,
-  fraction: float,
-  subsample: str,
-  seed: int,
   metadata: dict | None = None,
 ) -> Transitions:
   """Transitions of a chunk of whole episodes, through the in-memory path's validation, transforms, gather."""
   episodes = Episodes(source, dict(steps), offsets, {}, episode_ids, dict(metadata or {}))
   validate_episodes(episodes)
-  store = TransitionStore.from_episodes(
-    episodes,
-    discount=discount,
-    n_step=n_step,
-    frame_stack=frame_stack,
-    fraction=fraction,
-    subsample=subsample,
-    seed=seed,
-    num_actions=0,
-  )
+  store = TransitionStore.from_episodes(episodes, settings, num_actions=0)
   return store.materialize()
 
 
@@ -434,9 +420,9 @@ def streaming_iterator(
   One pass (repeat=False, drop_remainder=False) yields exactly the transitions of `load_transitions`
   with the same arguments, in another order.
   """
-  transforms.check_options(discount, n_step, frame_stack, fraction, subsample)
+  settings = transforms.TransitionSettings(discount, n_step, frame_stack, fraction, subsample, seed).checked()
   opened = open_source(source, data_dir=data_dir, split=split)
-  selection = select_episodes(opened.num_episodes, fraction if subsample == "episodes" else 1.0, seed)
+  selection = select_episodes(opened.num_episodes, settings.episode_fraction, seed)
   return stream_parts(
     [StreamPart(opened, selection)],
     batch_size,
@@ -445,11 +431,7 @@ def streaming_iterator(
     seed=seed,
     repeat=repeat,
     drop_remainder=drop_remainder,
-    discount=discount,
-    n_step=n_step,
-    frame_stack=frame_stack,
-    fraction=fraction,
-    subsample=subsample,
+    settings=settings,
     shuffle_files=shuffle_files,
     episodes_per_chunk=episodes_per_chunk,
   )
@@ -464,15 +446,13 @@ def stream_parts(
   seed: int = 0,
   repeat: bool = True,
   drop_remainder: bool = True,
-  discount: float = 0.99,
-  n_step: int = 1,
-  frame_stack: int = 1,
-  fraction: float = 1.0,
-  subsample: str = "episodes",
+  settings: transforms.TransitionSettings | None = None,
   shuffle_files: bool | None = None,
   episodes_per_chunk: int | None = None,
 ) -> ShuffleBufferIterator:
-  """`streaming_iterator` over the selected episodes of one or several splits (e.g. checkpoints).
+  """`streaming_iterator` over the selected episodes of one or several splits (e.g. checkpoints), each
+  chunk of episodes turned into transitions by `settings` (transforms.TransitionSettings; its seed is
+  `seed`'s, which also orders the stream).
 
   Several parts are read as one seeded random mixture of their episodes, each part drawn with
   probability proportional to the episodes it has left at the start (so the shuffle buffer mixes the
@@ -481,7 +461,7 @@ def stream_parts(
   the caller's (`parts[i].selection`); `fraction` with subsample='transitions' applies per episode.
   """
   tf = tf_module()
-  transforms.check_options(discount, n_step, frame_stack, fraction, subsample)
+  settings = transforms.settings_of(settings, {"seed": seed})
   if batch_size < 1:
     raise ConfigError(f"batch_size={batch_size}: expected >= 1")
   if not parts:
@@ -499,7 +479,7 @@ def stream_parts(
   sizes = [part.opened.num_episodes if part.selection is None else len(part.selection) for part in parts]
   if not sum(sizes):
     raise DatasetError(f"{first.name}: has no episodes; expected at least one")
-  spec = stream_spec(first, frame_stack)
+  spec = stream_spec(first, settings.frame_stack)
   if episodes_per_chunk is None:
     frame_bytes = int(np.prod([d or 1 for d in shape])) * np.dtype(dtype).itemsize
     episodes_per_chunk = 8 if frame_bytes <= 1024 else 1
@@ -517,14 +497,11 @@ def stream_parts(
     return f"{part.opened.name} (split {part.opened.split!r})"
 
   errors: list[RbveError] = []
-  options = dict(
-    discount=discount, n_step=n_step, frame_stack=frame_stack, fraction=fraction, subsample=subsample, seed=seed
-  )
 
   def transform(index, row_splits, *arrays):
     try:
       out = chunk_transitions(
-        name_of(index), dict(zip(_STREAM_STEPS, arrays)), row_splits, index, metadata=first.metadata, **options
+        name_of(index), dict(zip(_STREAM_STEPS, arrays)), row_splits, index, settings, metadata=first.metadata
       )
       return tuple(np.asarray(getattr(out, f)) for f in _FIELDS)
     except RbveError as e:

@@ -16,7 +16,11 @@
 `BATCHES[name]` says what a loader's store holds: 'transitions' (TransitionStore) or 'sequences'
 (SequenceStore, for the recurrent agents).
 
-`ExperimentConfig.loader` names one; its `load_kwargs` are checked against the loader's `kwargs`.
+`ExperimentConfig.loader` names one; its `load_kwargs` become the loader's options
+(rbve.datasets.options: one frozen dataclass per kind of loader), and every reader gets them as one object:
+
+  read = loaders.get('rlds'); options = options_lib.options_for('rlds', agent_config, {'fraction': 0.1})
+  read.load(source, options); read.stream(source, batch_size, options, shuffle_buffer=...); read.spec(source, options)
 """
 
 from __future__ import annotations
@@ -27,32 +31,13 @@ from typing import Any, Callable
 import numpy as np
 
 from rbve.datasets import minari_loader, rlu_atari, rlu_control, rlu_dmlab, sequences
+from rbve.datasets import options as options_lib
 from rbve.datasets.iterators import stream_spec, streaming_iterator
 from rbve.datasets.rlds_reader import open_source
 from rbve.datasets.store import ObservationSpec, load_store
 from rbve.errors import ConfigError
 
-# Keyword arguments every loader takes besides the source (`load_store`'s), and each loader's.
-COMMON_KWARGS: tuple[str, ...] = (
-  "discount",
-  "n_step",
-  "frame_stack",
-  "fraction",
-  "subsample",
-  "seed",
-  "data_dir",
-  "split",
-)
-SEQUENCE_KWARGS: tuple[str, ...] = ("discount", "n_step", "data_dir", "split", "sequence_length", "burn_in", "period")
-_KWARGS: dict[str, tuple[str, ...]] = {
-  "rlds": COMMON_KWARGS,
-  "rlu_atari": COMMON_KWARGS + ("run", "variant", "checkpoints", "return_bin"),
-  "sequences": SEQUENCE_KWARGS + ("fraction", "seed", "pad_to"),
-  "rlu_dmlab": SEQUENCE_KWARGS + ("previous_inputs", "max_episodes", "seed"),
-  "rlu_control": COMMON_KWARGS,
-  "minari": COMMON_KWARGS,
-}
-LOADERS: tuple[str, ...] = tuple(_KWARGS)
+LOADERS: tuple[str, ...] = tuple(options_lib.OPTIONS)
 BATCHES: dict[str, str] = {
   "rlds": "transitions",
   "rlu_atari": "transitions",
@@ -65,13 +50,39 @@ BATCHES: dict[str, str] = {
 
 @dataclasses.dataclass(frozen=True)
 class Loader:
-  """load(source, **kwargs) -> TransitionStore; stream(source, batch_size, *, shuffle_buffer,
-  prefetch, repeat, drop_remainder, **kwargs) -> ShuffleBufferIterator (save_state / restore_state);
-  spec(source, **kwargs) -> the stream's ObservationSpec, from the dataset's features alone."""
+  """A dataset reader with its options (rbve.datasets.options):
 
-  load: Callable[..., Any]
-  stream: Callable[..., Any]
-  spec: Callable[..., Any]
+  load(source, options) -> TransitionStore (SequenceStore for a sequence loader)
+  stream(source, batch_size, options, *, shuffle_buffer, prefetch, repeat, ...) -> an iterator of
+      batches with save_state / restore_state (ShuffleBufferIterator for transitions)
+  spec(source, options) -> the ObservationSpec, from the dataset's features alone.
+  """
+
+  name: str
+  read: Callable[..., Any]
+  read_stream: Callable[..., Any]
+  read_spec: Callable[..., Any]
+
+  @property
+  def options(self) -> type:
+    return options_lib.options_class(self.name)
+
+  def _checked(self, options: Any) -> dict[str, Any]:
+    if not isinstance(options, self.options):
+      raise ConfigError(
+        f"loader {self.name!r} takes {self.options.__name__}, found {type(options).__name__} "
+        f"(build it with rbve.datasets.options.options_for({self.name!r}, ...))"
+      )
+    return options.kwargs()
+
+  def load(self, source: Any, options: Any) -> Any:
+    return self.read(source, **self._checked(options))
+
+  def stream(self, source: Any, batch_size: int, options: Any, **stream_kwargs: Any) -> Any:
+    return self.read_stream(source, batch_size, **self._checked(options), **stream_kwargs)
+
+  def spec(self, source: Any, options: Any) -> Any:
+    return self.read_spec(source, **self._checked(options))
 
 
 def _rlds_spec(source, *, frame_stack: int = 1, data_dir=None, split: str = "train", **unused: Any):
@@ -81,12 +92,12 @@ def _rlds_spec(source, *, frame_stack: int = 1, data_dir=None, split: str = "tra
 
 def _rlds() -> Loader:
 
-  return Loader(load_store, streaming_iterator, _rlds_spec)
+  return Loader("rlds", load_store, streaming_iterator, _rlds_spec)
 
 
 def _rlu_atari() -> Loader:
 
-  return Loader(rlu_atari.load_rlu_atari, rlu_atari.stream_rlu_atari, rlu_atari.observation_spec)
+  return Loader("rlu_atari", rlu_atari.load_rlu_atari, rlu_atari.stream_rlu_atari, rlu_atari.observation_spec)
 
 
 def _sequences() -> Loader:
@@ -111,7 +122,7 @@ def _sequences() -> Loader:
     config = sequences.SequenceConfig(sequence_length, burn_in, period, pad_to, n_step, discount)
     return sequences.sequence_iterator(source, batch_size, config=config, shuffle_buffer=shuffle_buffer, **kwargs)
 
-  return Loader(load, stream, _rlds_spec)
+  return Loader("sequences", load, stream, _rlds_spec)
 
 
 def _rlu_dmlab() -> Loader:
@@ -123,17 +134,23 @@ def _rlu_dmlab() -> Loader:
     del max_episodes  # streams read every episode
     return rlu_dmlab.rlu_dmlab_iterator(source, batch_size, **kwargs)
 
-  return Loader(rlu_dmlab.load_rlu_dmlab, stream, spec)
+  def load(source, *, seed: int = 0, **kwargs: Any):
+    del seed  # the store holds every episode read (max_episodes); the seed orders a stream's batches
+    return rlu_dmlab.load_rlu_dmlab(source, **kwargs)
+
+  return Loader("rlu_dmlab", load, stream, spec)
 
 
 def _rlu_control() -> Loader:
 
-  return Loader(rlu_control.load_rlu_control, rlu_control.stream_rlu_control, rlu_control.observation_spec)
+  return Loader(
+    "rlu_control", rlu_control.load_rlu_control, rlu_control.stream_rlu_control, rlu_control.observation_spec
+  )
 
 
 def _minari() -> Loader:
 
-  return Loader(minari_loader.load_minari, minari_loader.stream_minari, minari_loader.observation_spec)
+  return Loader("minari", minari_loader.load_minari, minari_loader.stream_minari, minari_loader.observation_spec)
 
 
 _FACTORIES: dict[str, Callable[[], Loader]] = {
@@ -146,20 +163,13 @@ _FACTORIES: dict[str, Callable[[], Loader]] = {
 }
 
 
-def kwargs_of(name: str) -> tuple[str, ...]:
-  """The load keyword arguments of loader `name`, without importing its reader."""
-  if name not in _KWARGS:
-    raise ConfigError(f"loader {name!r}: expected one of {', '.join(LOADERS)}")
-  return _KWARGS[name]
-
-
 def batches_of(name: str) -> str:
   """'transitions' or 'sequences': what loader `name` yields."""
-  kwargs_of(name)
+  options_lib.options_class(name)
   return BATCHES[name]
 
 
 def get(name: str) -> Loader:
   """The loader called `name` (ConfigError naming the choices otherwise)."""
-  kwargs_of(name)
+  options_lib.options_class(name)
   return _FACTORIES[name]()

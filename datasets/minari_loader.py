@@ -219,24 +219,13 @@ def load_minari(
   data_dir, when given, is the Minari store to look ids up in (MINARI_DATASETS_PATH); Minari datasets
   have one split, so `split` must be 'train'.
   """
-  transforms.check_options(discount, n_step, frame_stack, fraction, subsample)
+  settings = transforms.TransitionSettings(discount, n_step, frame_stack, fraction, subsample, seed).checked()
   if split != "train":
     raise ConfigError(f"loader 'minari': split={split!r}; a Minari dataset has one split, 'train'")
   if data_dir is not None:
     os.environ["MINARI_DATASETS_PATH"] = str(data_dir)
-  episodes, float_actions = read_minari_episodes(
-    source, fraction=fraction if subsample == "episodes" else 1.0, seed=seed
-  )
-  store = TransitionStore.from_episodes(
-    episodes,
-    discount=discount,
-    n_step=n_step,
-    frame_stack=frame_stack,
-    fraction=fraction,
-    subsample=subsample,
-    seed=seed,
-    num_actions=0 if float_actions is not None else None,
-  )
+  episodes, float_actions = read_minari_episodes(source, fraction=settings.episode_fraction, seed=seed)
+  store = TransitionStore.from_episodes(episodes, settings, num_actions=0 if float_actions is not None else None)
   if len(store) == 0:
     raise DatasetError(
       f"{episodes.source}: has no transitions (episodes of one step, or fraction={fraction} "

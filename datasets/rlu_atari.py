@@ -424,16 +424,8 @@ def load_rlu_atari(
     return_bin=return_bin,
   )
   episodes = read_rlu_episodes(p)
-  store = TransitionStore.from_episodes(
-    episodes,
-    discount=discount,
-    n_step=n_step,
-    frame_stack=frame_stack,
-    fraction=p.fraction,
-    subsample=p.subsample,
-    seed=seed,
-    num_actions=_num_actions(p, episodes.metadata),
-  )
+  settings = transforms.TransitionSettings(discount, n_step, frame_stack, p.fraction, p.subsample, seed)
+  store = TransitionStore.from_episodes(episodes, settings, num_actions=_num_actions(p, episodes.metadata))
   if len(store) == 0:
     raise DatasetError(
       f"{episodes.source}: the selection has no transitions; expected at least one. Fix: pass a larger fraction"
@@ -518,11 +510,7 @@ def stream_rlu_atari(
     seed=seed,
     repeat=repeat,
     drop_remainder=drop_remainder,
-    discount=discount,
-    n_step=n_step,
-    frame_stack=frame_stack,
-    fraction=p.fraction,
-    subsample=p.subsample,
+    settings=transforms.TransitionSettings(discount, n_step, frame_stack, p.fraction, p.subsample, seed),
   )
 
 

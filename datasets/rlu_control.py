@@ -248,21 +248,12 @@ def load_rlu_control(
     TransitionStore: observation float32 [D * frame_stack] (keys in `options['observation_keys']`),
     action / next_action float32 [T, action_size] exactly as stored; num_actions 0 (continuous).
   """
-  transforms.check_options(discount, n_step, frame_stack, fraction, subsample)
+  settings = transforms.TransitionSettings(discount, n_step, frame_stack, fraction, subsample, seed).checked()
   opened = _open(source, data_dir, split)
   schema = check_schema(opened)
-  selection = select_episodes(opened.num_episodes, fraction if subsample == "episodes" else 1.0, seed)
+  selection = select_episodes(opened.num_episodes, settings.episode_fraction, seed)
   episodes, actions = read_control_episodes(opened, schema, selection)
-  store = TransitionStore.from_episodes(
-    episodes,
-    discount=discount,
-    n_step=n_step,
-    frame_stack=frame_stack,
-    fraction=fraction,
-    subsample=subsample,
-    seed=seed,
-    num_actions=0,
-  )
+  store = TransitionStore.from_episodes(episodes, settings, num_actions=0)
   if len(store) == 0:
     raise DatasetError(
       f"{opened.name}: the selection has no transitions; expected at least one. Fix: pass a larger fraction"
@@ -310,23 +301,20 @@ def stream_rlu_control(
   (repeat=False, drop_remainder=False) yields the transitions of `load_rlu_control`, in another order.
   """
   tf = tf_module()
-  transforms.check_options(discount, n_step, frame_stack, fraction, subsample)
+  settings = transforms.TransitionSettings(discount, n_step, frame_stack, fraction, subsample, seed).checked()
   if batch_size < 1:
     raise ConfigError(f"batch_size={batch_size}: expected >= 1")
   if episodes_per_chunk < 1:
     raise ConfigError(f"episodes_per_chunk={episodes_per_chunk}: expected >= 1")
   opened = _open(source, data_dir, split)
   schema = check_schema(opened)
-  selection = select_episodes(opened.num_episodes, fraction if subsample == "episodes" else 1.0, seed)
+  selection = select_episodes(opened.num_episodes, settings.episode_fraction, seed)
   if selection is not None and not len(selection):
     raise DatasetError(f"{opened.name}: the selection holds no episodes; expected at least one")
   spec = observation_spec_of(schema, frame_stack)
   keys = list(schema.observation_keys)
   dict_observation = hasattr(opened.step_features["observation"], "keys")
   steps_read = ("observation", "action") + _SCALAR_STEPS
-  options = dict(
-    discount=discount, n_step=n_step, frame_stack=frame_stack, fraction=fraction, subsample=subsample, seed=seed
-  )
   errors: list[RbveError] = []
 
   def flat(ep):
@@ -345,7 +333,7 @@ def stream_rlu_control(
       steps["action"] = np.arange(len(observation), dtype=np.int64)
       episodes = Episodes(opened.name, steps, row_splits, {}, index, dict(opened.metadata))
       validate_episodes(episodes)
-      store = TransitionStore.from_episodes(episodes, num_actions=0, **options)
+      store = TransitionStore.from_episodes(episodes, settings, num_actions=0)
       out = _with_float_actions(store, np.asarray(action, np.float32)).materialize()
       return tuple(np.asarray(getattr(out, f)) for f in _FIELDS)
     except RbveError as e:

@@ -17,6 +17,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from rbve.datasets import loaders, minari_loader
+from rbve.datasets import options as options_lib
 from rbve.datasets.rlds_reader import open_source
 from rbve.datasets.store import ObservationSpec
 
@@ -40,15 +41,14 @@ class DataSpec(NamedTuple):
 
 
 def read_spec(source: str | os.PathLike, loader: str = "rlds", **load_kwargs: Any) -> DataSpec:
-  """The DataSpec of `source` read by `loader` with `load_kwargs` (rbve.datasets.loaders), from the
-  dataset's features or spaces alone."""
+  """The DataSpec of `source` read by `loader` with the options `load_kwargs` (rbve.datasets.options;
+  the loader's defaults for the rest), from the dataset's features or spaces alone."""
   batches = loaders.batches_of(loader)
-  accepted = loaders.kwargs_of(loader)
-  kwargs = {k: v for k, v in load_kwargs.items() if k in accepted or k == "frame_stack"}
-  observation = loaders.get(loader).spec(source, **kwargs)
+  options = options_lib.options_for(loader, values=load_kwargs)
+  observation = loaders.get(loader).spec(source, options)
   return DataSpec(
     ObservationSpec(tuple(observation.shape), np.dtype(observation.dtype)),
-    _float_actions(source, loader, kwargs),
+    _float_actions(source, loader, options.kwargs()),
     batches,
   )
 

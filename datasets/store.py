@@ -120,25 +120,16 @@ class TransitionStore:
   def from_episodes(
     cls,
     episodes: Episodes,
+    settings: transforms.TransitionSettings | None = None,
     *,
-    discount: float = 0.99,
-    n_step: int = 1,
-    frame_stack: int = 1,
-    fraction: float = 1.0,
-    subsample: str = "episodes",
-    seed: int = 0,
     num_actions: int | None = None,
+    **fields: Any,
   ) -> "TransitionStore":
-    """Builds the store from validated `Episodes` (see `transforms.build_transitions`)."""
-    idx = transforms.build_transitions(
-      episodes,
-      discount=discount,
-      n_step=n_step,
-      frame_stack=frame_stack,
-      fraction=fraction,
-      subsample=subsample,
-      seed=seed,
-    )
+    """Builds the store from validated `Episodes` by `settings` (transforms.TransitionSettings; `fields`
+    such as frame_stack=4 replace its values; see `transforms.build_transitions`)."""
+    settings = transforms.settings_of(settings, fields)
+    fraction, subsample = settings.fraction, settings.subsample
+    idx = transforms.build_transitions(episodes, settings)
     observation = episodes.steps["observation"]
     if isinstance(observation, dict):  # a dict observation: one vector per step (observation_keys' order)
       observation = flatten_observation(observation, episodes.source)
@@ -177,9 +168,7 @@ class TransitionStore:
       num_actions=int(num_actions),
       source=episodes.source,
       metadata=dict(episodes.metadata),
-      options=dict(
-        discount=discount, n_step=n_step, frame_stack=frame_stack, fraction=fraction, subsample=subsample, seed=seed
-      ),
+      options=settings._asdict(),
     )
 
 
@@ -211,19 +200,9 @@ def load_store(
   so the others are never decoded) or of the transitions (subsample='transitions', a seeded Bernoulli
   choice made after returns and n-step targets were computed on whole episodes).
   """
-  transforms.check_options(discount, n_step, frame_stack, fraction, subsample)
-  episodes = read_episodes(
-    source, data_dir=data_dir, split=split, fraction=fraction if subsample == "episodes" else 1.0, seed=seed
-  )
-  store = TransitionStore.from_episodes(
-    episodes,
-    discount=discount,
-    n_step=n_step,
-    frame_stack=frame_stack,
-    fraction=fraction,
-    subsample=subsample,
-    seed=seed,
-  )
+  settings = transforms.TransitionSettings(discount, n_step, frame_stack, fraction, subsample, seed).checked()
+  episodes = read_episodes(source, data_dir=data_dir, split=split, fraction=settings.episode_fraction, seed=seed)
+  store = TransitionStore.from_episodes(episodes, settings)
   if len(store) == 0:
     raise DatasetError(
       f"{episodes.source}: has no transitions ({episodes.num_episodes} episodes of one step "

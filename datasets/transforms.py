@@ -43,6 +43,37 @@ class TransitionIndex(NamedTuple):
   local_step: np.ndarray  # int64 [T] t within its episode
 
 
+class TransitionSettings(NamedTuple):
+  """How episodes become transitions: n-step targets and returns with `discount` (times the dataset's),
+  `frame_stack` frames per observation, and a seeded `fraction` of the 'episodes' (chosen when reading)
+  or of the 'transitions' (`subsample`; `seed`). Built once by a loader (`checked()`), passed down whole."""
+
+  discount: float = 0.99
+  n_step: int = 1
+  frame_stack: int = 1
+  fraction: float = 1.0
+  subsample: str = "episodes"
+  seed: int = 0
+
+  def checked(self) -> "TransitionSettings":
+    check_options(self.discount, self.n_step, self.frame_stack, self.fraction, self.subsample)
+    return self
+
+  @property
+  def episode_fraction(self) -> float:
+    """The fraction of episodes a reader keeps (1 where the subsample is of transitions)."""
+    return self.fraction if self.subsample == "episodes" else 1.0
+
+
+def settings_of(settings: TransitionSettings | None, fields: dict) -> TransitionSettings:
+  """`settings` (default TransitionSettings()) with `fields` replaced, checked."""
+  base = TransitionSettings() if settings is None else settings
+  unknown = sorted(set(fields) - set(TransitionSettings._fields))
+  if unknown:
+    raise TypeError(f"unexpected keyword argument(s) {unknown}; the settings are {TransitionSettings._fields}")
+  return base._replace(**fields).checked()
+
+
 def check_options(discount: float, n_step: int, frame_stack: int, fraction: float, subsample: str) -> None:
   if not 0.0 <= discount <= 1.0:
     raise ConfigError(f"discount={discount}: expected 0 <= discount <= 1")
@@ -144,22 +175,14 @@ def keep_transitions(episode_id: np.ndarray, local_step: np.ndarray, fraction: f
   return (h >> _U64(11)).astype(np.float64) * 2.0**-53 < fraction
 
 
-def build_transitions(
-  episodes: Episodes,
-  *,
-  discount: float = 0.99,
-  n_step: int = 1,
-  frame_stack: int = 1,
-  fraction: float = 1.0,
-  subsample: str = "episodes",
-  seed: int = 0,
-) -> TransitionIndex:
-  """All transitions of `episodes` (or the seeded fraction of them when subsample='transitions').
+def build_transitions(episodes: Episodes, settings: TransitionSettings | None = None, **fields) -> TransitionIndex:
+  """All transitions of `episodes` (or the seeded fraction of them when subsample='transitions'), by
+  `settings` (TransitionSettings; `fields` such as frame_stack=4 replace its values).
 
   Episode subsampling happens when reading (`read_episodes(fraction=...)`), so here fraction only
   applies with subsample='transitions'. Returns and n-step targets are computed on whole episodes first.
   """
-  check_options(discount, n_step, frame_stack, fraction, subsample)
+  discount, n_step, frame_stack, fraction, subsample, seed = settings_of(settings, fields)
   steps, offsets = episodes.steps, episodes.offsets
   t, episode, local = transition_positions(offsets)
   if subsample == "transitions" and fraction < 1.0:

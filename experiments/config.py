@@ -7,12 +7,10 @@ import os
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from rbve.datasets import loaders
+from rbve.datasets import options as options_lib
 from rbve.environments import jax_bsuite
 from rbve.errors import ConfigError
 
-# Keyword arguments `rbve.datasets.load_store` (the 'rlds' loader) accepts besides the source.
-LOAD_KWARGS: tuple[str, ...] = loaders.COMMON_KWARGS
 # ExperimentConfig.eval_backend: bsuite's Python environments, or the JAX ones in one compiled call
 # (jax-fused: that call also runs the K updates before the evaluation).
 EVAL_BACKENDS: tuple[str, ...] = ("python", "jax", "jax-fused")
@@ -29,9 +27,9 @@ class ExperimentConfig:
     dataset: path of an RLDS dataset directory (or a registered TFDS name the loader accepts).
     dataset_factory: alternatively, a zero-argument callable returning the dataset path (called once
       per run; e.g. `rbve.datasets.bsuite_generation.ensure_dataset`).
-    load_kwargs: extra arguments of the loader (fraction, subsample, frame_stack, ...; the
-      'rlu_atari' loader also run, variant, checkpoints); `n_step` and `discount` default to the
-      agent config's.
+    load_kwargs: the loader's options (rbve.datasets.options: fraction, subsample, seed, ...; the
+      'rlu_atari' loader also run, variant, checkpoints); `discount`, `n_step` and `frame_stack`
+      come from the agent config. Checked here: an unknown key or a bad value is a ConfigError.
     loader: how the dataset is read (rbve.datasets.loaders): 'rlds' (one split of any RLDS
       dataset) or 'rlu_atari' (RL Unplugged Atari names, checkpoint splits, checkpoint subsets).
     task: evaluation environment: a bsuite task (catch, cartpole, mountain_car) or 'atari/<Game>'.
@@ -166,12 +164,7 @@ class ExperimentConfig:
         "eval_backend='jax-fused' compiles the updates from the in-memory store with the evaluation: "
         "drop --streaming, or use --eval-backend jax"
       )
-    accepted = loaders.kwargs_of(self.loader)
-    unknown = sorted(set(self.load_kwargs) - set(accepted))
-    if unknown:
-      raise ConfigError(
-        f"load_kwargs has unknown keys {unknown} for loader {self.loader!r}: expected some of {', '.join(accepted)}"
-      )
+    options_lib.options_for(self.loader, values=self.load_kwargs)  # unknown keys and bad values, named
     if updates_per_call is not None:
       k = int(updates_per_call)
       cadences = {

@@ -1,7 +1,8 @@
 """Where a plan's updates come from: stores read once per process, streams, and members' stores stacked.
 
-  cached_store(builder, dataset, load_kwargs, loader)   a DeviceStore, read once per process
-  stream_source(builder, dataset, config, k)            a loop.StreamSource of batches [K, B, ...]
+  load_options(agent, config)                           the loader's options (rbve.datasets.options)
+  cached_store(agent, dataset, config)                  a DeviceStore, read once per process
+  stream_opener(agent, dataset, config, k)              opens a stream of batches [K, B, ...]
   sequence_data(agent, dataset, config, k, env_spec)    a sequence run's store or stream
   stack_stores(stores) -> PaddedStore                    members' datasets padded to one shape, stacked
 
@@ -14,16 +15,17 @@ from __future__ import annotations
 
 import json
 import os
-from typing import Any, Callable, Mapping, NamedTuple, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
 import numpy as np
 
 from rbve import caching, errors
 from rbve.agents import builders
-from rbve.datasets import loaders, rlu_dmlab, sequences
+from rbve.datasets import learner_data, loaders, rlu_dmlab, sequences
+from rbve.datasets import options as options_lib
 from rbve.errors import ConfigError
-from rbve.experiments import loop, recurrent
+from rbve.experiments import loop
 
 
 def _nbytes(tree: Any) -> int:
@@ -35,16 +37,22 @@ STORE_CACHE_BYTES = 2**30
 _STORES = caching.Memo(64, max_bytes=STORE_CACHE_BYTES, size=_nbytes)
 
 
-def cached_store(builder: Any, dataset: str, load_kwargs: Mapping[str, Any], loader: str) -> Any:
-  """The DeviceStore of (dataset, loader, load kwargs), cached in-process (the most recently used, up to
+def load_options(agent: Any, config: Any, **more: Any) -> Any:
+  """The loader options of a run: the agent's discount, n_step and frame_stack, then the config's
+  load_kwargs, then `more` (rbve.datasets.options.options_for)."""
+  return options_lib.options_for(config.loader, agent, {**dict(config.load_kwargs), **more})
+
+
+def cached_store(agent: Any, dataset: str, config: Any) -> Any:
+  """The DeviceStore of (dataset, loader, load options), cached in-process (the most recently used, up to
   STORE_CACHE_BYTES in all), so the demo's agents, a study's runs and its grids read a dataset once."""
-  kwargs = builder.load_kwargs(**load_kwargs)
+  options = load_options(agent, config)
   key = (
     os.path.abspath(dataset) if os.path.exists(dataset) else dataset,
-    loader,
-    json.dumps(kwargs, sort_keys=True, default=repr),
+    config.loader,
+    json.dumps(options.kwargs(), sort_keys=True, default=repr),
   )
-  return _STORES.get(key, lambda: builder.make_dataset_iterator(dataset, loader=loader, **load_kwargs))
+  return _STORES.get(key, lambda: learner_data.device_data(dataset, config.loader, options))
 
 
 def clear_stores() -> None:
@@ -52,23 +60,28 @@ def clear_stores() -> None:
   _STORES.clear()
 
 
-def streaming_spec(builder: Any, dataset: str, config: Any, env_spec: Any) -> Any:
+def streaming_spec(agent: Any, dataset: str, config: Any, env_spec: Any) -> Any:
   """The observation spec of a streamed dataset, from its features (nothing is read: the stream
   itself opens at the first update), and the environment's action count."""
-  spec = loaders.get(config.loader).spec(dataset, **builder.load_kwargs(**config.load_kwargs))
+  spec = loaders.get(config.loader).spec(dataset, load_options(agent, config))
   return builders.EnvironmentSpec(
     tuple(spec.shape), np.dtype(spec.dtype), env_spec.num_actions, env_spec.action_minimum, env_spec.action_maximum
   )
 
 
-def stream_opener(builder: Any, dataset: str, config: Any, k: int) -> Callable[[], Any]:
-  """opens batches stacked [K, B, ...] from the streaming iterator, seeded by the run's seed (or by
-  load_kwargs' seed, which then picks the episode subset as it does for a store)."""
-  kwargs = {"seed": config.seed, **dict(config.load_kwargs)}
+def _stream_options(agent: Any, config: Any) -> Any:
+  # A stream is seeded by the run's seed, or by load_kwargs' seed, which then also picks the episode
+  # subset as it does for a store.
+  return load_options(agent, config, **({} if "seed" in config.load_kwargs else {"seed": config.seed}))
+
+
+def stream_opener(agent: Any, dataset: str, config: Any, k: int) -> Callable[[], Any]:
+  """opens batches stacked [K, B, ...] from the loader's stream (its position saved with checkpoints)."""
+  options = _stream_options(agent, config)
 
   def open_stream() -> Any:
-    return builder.make_dataset_iterator(
-      dataset, streaming=True, updates_per_call=k, loader=config.loader, shuffle_buffer=config.shuffle_buffer, **kwargs
+    return learner_data.batch_stream(
+      dataset, agent.sample_batch_size, k, config.loader, options, shuffle_buffer=config.shuffle_buffer
     )
 
   return open_stream
@@ -79,14 +92,13 @@ def sequence_data(
 ) -> tuple[Any, Any, Callable[[], Any] | None]:
   """(device sequence store or None, spec, stream opener or None) of a sequence run."""
   read = loaders.get(config.loader)
-  kwargs = {"discount": agent.discount, "n_step": agent.n_step, **dict(config.load_kwargs)}
   if not config.streaming:
-    store = read.load(dataset, **kwargs)
+    store = read.load(dataset, load_options(agent, config))
     spec = builders.EnvironmentSpec(
       tuple(store.observation_spec.shape), np.dtype(store.observation_spec.dtype), int(store.num_actions)
     )
     return sequences.device_sequence_store(store), spec, None
-  obs = read.spec(dataset, **kwargs)
+  obs = read.spec(dataset, load_options(agent, config))
   num_actions = (
     env_spec.num_actions if env_spec is not None else rlu_dmlab.NUM_ACTIONS if config.loader == "rlu_dmlab" else None
   )
@@ -96,12 +108,12 @@ def sequence_data(
       f"from the environment, which is not available; drop --streaming"
     )
   spec = builders.EnvironmentSpec(tuple(obs.shape), np.dtype(obs.dtype), int(num_actions))
+  options = _stream_options(agent, config)
 
   def open_stream() -> Any:
-    stream = read.stream(
-      dataset, agent.sample_batch_size, **{"seed": config.seed, "shuffle_buffer": config.shuffle_buffer, **kwargs}
+    return learner_data.batch_stream(
+      dataset, agent.sample_batch_size, k, config.loader, options, shuffle_buffer=config.shuffle_buffer
     )
-    return recurrent.stacked(stream, k)
 
   return None, spec, open_stream
 

@@ -37,6 +37,7 @@ import numpy as np
 
 import rbve
 from rbve import io as rbve_io
+from rbve.datasets.tensorflow_import import tf_module
 from rbve.errors import ConfigError
 from rbve.experiments.policy import Policy, load_policy, recurrent_step_fn
 
@@ -158,9 +159,7 @@ def export_policy(
 
 
 def _save_tf(fn: Callable, inputs: list[dict[str, Any]], out: Path, platforms: tuple[str, ...]) -> None:
-  from rbve.datasets.tensorflow_import import tf_module
-
-  tf = tf_module()
+  tf = tf_module()  # quiet TensorFlow first (its logging off), then jax2tf, which imports it
   from jax.experimental import jax2tf  # lazy: imports TensorFlow (the `data` extra)
 
   polymorphic = [

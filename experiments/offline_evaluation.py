@@ -30,6 +30,7 @@ import numpy as np
 from rbve import io as rbve_io
 from rbve.agents import fqe
 from rbve.datasets import loaders
+from rbve.datasets import options as options_lib
 from rbve.errors import ConfigError
 from rbve.experiments.policy import Policy
 from rbve.experiments.restore import restore_agent
@@ -138,9 +139,8 @@ def evaluate_run(
       f"--loader {loader!r} yields sequences; offline evaluation reads transitions "
       f"(rlds, rlu_atari, rlu_control, minari)"
     )
-  kwargs: dict[str, Any] = {"discount": float(agent.discount), "n_step": 1, "frame_stack": int(agent.frame_stack)}
-  kwargs = {k: v for k, v in kwargs.items() if k in loaders.kwargs_of(loader)}
-  store = loaders.get(loader).load(source, **kwargs)
+  # The whole dataset (not a run's subset), one-step transitions, with the agent's discount and frame stack.
+  store = loaders.get(loader).load(source, options_lib.options_for(loader, agent.replace(n_step=1)))
   spec = restored.spec
   found = store.observation_spec
   if tuple(found.shape) != tuple(spec.observation_shape) or int(store.num_actions) > int(spec.num_actions):

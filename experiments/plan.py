@@ -273,7 +273,6 @@ def prepare(configs: ExperimentConfig | Sequence[ExperimentConfig]) -> RunPlan:
         f"load_kwargs[{name!r}]={c0.load_kwargs[name]!r} differs from the agent's {name}="
         f"{getattr(base, name)!r}: set it once, as an agent override (agent_overrides / --set {name}=...)"
       )
-  builder = restore_lib.builder_of(base)
   skipped = None if c0.environment_factory is not None else environments.unavailable(c0.task)
   env_factory = None
   if skipped is None:
@@ -285,10 +284,10 @@ def prepare(configs: ExperimentConfig | Sequence[ExperimentConfig]) -> RunPlan:
     store, spec, opener = data.sequence_data(base, datasets[0], c0, k, env_spec)
   elif c0.streaming:
     store = None
-    spec = data.streaming_spec(builder, datasets[0], c0, env_spec)
-    opener = data.stream_opener(builder, datasets[0], c0, k)
+    spec = data.streaming_spec(base, datasets[0], c0, env_spec)
+    opener = data.stream_opener(base, datasets[0], c0, k)
   else:
-    stores = [data.cached_store(builder, ds, c.load_kwargs, c.loader) for ds, c in zip(datasets, configs)]
+    stores = [data.cached_store(base, ds, c) for ds, c in zip(datasets, configs)]
     spec = builders.EnvironmentSpec.from_store(stores[0])
     store = data.stack_stores(stores) if stacked else stores[0]
   if env_spec is None:

@@ -12,8 +12,6 @@ from __future__ import annotations
 from typing import Any, Callable, Mapping
 
 import dm_env
-import jax
-import numpy as np
 
 from rbve.agents import recurrent_agents
 from rbve.agents.config import AgentConfig
@@ -86,22 +84,3 @@ def is_recurrent(builder: Any) -> bool:
 def evaluation_actor(builder: Any, policy: Any, environment_factory: Callable[[int], Any]) -> Any:
   """The ReseedingActor of a recurrent agent's evaluation policy."""
   return ReseedingActor(lambda environment: builder.make_actor(policy, environment), environment_factory)
-
-
-class _Stacked:
-  """K consecutive sequence batches stacked on a new leading axis: [K, B, T, ...] for
-  SequenceLearner.update_batches. Sequence streams have no saved position (no save_state)."""
-
-  def __init__(self, iterator: Any, k: int):
-    self._inner, self._k = iterator, int(k)
-
-  def __iter__(self) -> "_Stacked":
-    return self
-
-  def __next__(self) -> Any:
-    group = [next(self._inner) for _ in range(self._k)]
-    return jax.tree.map(lambda *xs: np.stack(xs), *group)
-
-
-def stacked(iterator: Any, k: int) -> _Stacked:
-  return _Stacked(iterator, k)

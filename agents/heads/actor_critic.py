@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from rbve.agents import actor_critic_losses as ac_losses
+from rbve.agents import config_checks as C
 from rbve.agents.heads.base import Head
 from rbve.agents.loss_fns import CrrLoss, Td3BcLoss
 from rbve.agents.modules import ActorCriticNetworks, ActorOutput, preprocess
@@ -78,6 +79,7 @@ class ActorCriticHead(Head):
   actor_critic = True
   action_dims = 1
   backups = ("policy",)
+  config_fields = {"policy_update_period": C.positive_int}
   num_critics = 1
   gaussian = False
   loss_class = None
@@ -136,6 +138,7 @@ class Td3BcHead(ActorCriticHead):
   """TD3+BC: twin critics and a deterministic tanh actor (Fujimoto & Gu, 2021)."""
 
   name = "td3bc"
+  config_fields = {"td3_alpha": C.non_negative, "td3_policy_noise": C.non_negative, "td3_noise_clip": C.non_negative}
   num_critics = 2
   loss_class = Td3BcLoss
 
@@ -146,5 +149,11 @@ class CrrHead(ActorCriticHead):
 
   name = "crr"
   backups = ("policy", "sarsa")
+  config_fields = {
+    "crr_weight": C.one_of("exp", "binary"),
+    "crr_beta": C.positive,
+    "crr_max_weight": C.positive,
+    "crr_samples": C.positive_int,
+  }
   gaussian = True
   loss_class = CrrLoss

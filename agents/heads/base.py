@@ -11,8 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from rbve.agents import actors, losses
+from rbve.agents import terms as terms_lib
 from rbve.agents.loss_fns import TransitionLoss
 from rbve.agents.modules import AgentNetworks, NetworkOutput, TdInput, make_torso  # noqa: F401 (TdInput re-exported)
+from rbve.errors import ConfigError
 
 
 class HeadInputs(NamedTuple):
@@ -50,6 +52,39 @@ class Head:
   actor_critic = False  # True: an actor and a critic (rbve.agents.heads.actor_critic), mlp torso, no terms
   reparametrized_head: Optional[str] = None  # the registered head a reparametrised config uses instead
   recurrent_ready = False  # True: a recurrent core can end in this head (its outputs unrolled over sequences)
+  config_fields: dict = {}  # the AgentConfig fields this head owns, with their checks (rbve.agents.config_checks)
+
+  @classmethod
+  def check_config(cls, config) -> None:
+    """Raises ConfigError where `config`'s fields do not fit together with this head (the head it names)."""
+    agent = f"AgentConfig {config.name}"
+    if config.reparametrized and not cls.reparametrizable:
+      raise ConfigError(
+        f"{agent}: reparametrized=True needs head='q' (the tanh x alpha head) or 'decoupled', "
+        f"found head={config.head!r}"
+      )
+    if not cls.has_values and (config.backup != "none" or config.ranking_coef or config.cql_coef):
+      raise ConfigError(
+        f"{agent}: head='bc' has no action values: use backup='none' and ranking_coef=cql_coef=0 "
+        f"(found backup={config.backup!r})"
+      )
+    if not cls.has_values and config.bc_coef <= 0:
+      raise ConfigError(f"{agent}: head='bc' trains only the BC loss; bc_coef must be > 0, found {config.bc_coef}")
+    if config.backup == "none" and cls.has_values:
+      raise ConfigError(f"{agent}: backup='none' (no TD term) is only for head='bc'")
+    if config.backup not in cls.backups:
+      raise ConfigError(f"{agent}: head {config.head!r} takes the backups {cls.backups}, found {config.backup!r}")
+    if cls.actor_critic:
+      if config.network != "mlp":
+        raise ConfigError(
+          f"{agent}: head {config.head!r} (an actor and a critic on float actions) takes network='mlp', "
+          f"found {config.network!r}"
+        )
+      if terms_lib.from_config(config):
+        raise ConfigError(
+          f"{agent}: head {config.head!r} composes no loss terms (ranking, CQL, BC, extra_terms): "
+          f"set their coefficients to 0"
+        )
 
   @classmethod
   def network_head(cls, reparametrized: bool) -> str:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import haiku as hk
 
+from rbve.agents import config_checks as C
 from rbve.agents import losses
 from rbve.agents.heads.base import Head
 from rbve.agents.modules import NetworkOutput, make_torso
@@ -12,6 +13,7 @@ from rbve.agents.modules import NetworkOutput, make_torso
 
 class Bcq(Head):
   name = "bcq"
+  config_fields = {"bcq_threshold": C.unit_interval}
 
   def __init__(self, threshold: float = 0.3):
     self.threshold = float(threshold)

@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rbve.agents import config_checks as C
 from rbve.agents.heads.base import Head
 from rbve.agents.heads.bc import BehaviourCloningHead
 from rbve.agents.heads.q import PlainQ
@@ -58,6 +59,7 @@ class DecoupledQ(Head):
   name = "decoupled"
   action_dims = 1  # a dataset action is a float vector [D]
   reparametrizable = True
+  config_fields = {"action_bins": C.at_least(2, "bins per action dimension")}
 
   def __init__(self, bins: int = 3, inner: Head | None = None):
     if int(bins) != bins or bins < 2:

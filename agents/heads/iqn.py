@@ -7,6 +7,7 @@ import haiku as hk
 import jax
 import jax.numpy as jnp
 
+from rbve.agents import config_checks as C
 from rbve.agents import losses
 from rbve.agents.heads.base import Head, HeadInputs
 from rbve.agents.modules import IQN_NUM_COSINES, NetworkOutput, cosine_embedding, make_torso
@@ -15,6 +16,13 @@ from rbve.agents.modules import IQN_NUM_COSINES, NetworkOutput, cosine_embedding
 class Iqn(Head):
   name = "iqn"
   backups = ("sarsa", "max", "double_q")  # a bootstrapped backup: the quantile loss needs Z'(s', a')
+  config_fields = {
+    "iqn_num_online": C.positive_int,
+    "iqn_num_target": C.positive_int,
+    "iqn_num_policy": C.positive_int,
+    "iqn_num_cosines": C.positive_int,
+    "iqn_kappa": C.non_negative,
+  }
 
   def __init__(
     self,

@@ -11,6 +11,7 @@ trains with value rescaling.
 from __future__ import annotations
 
 from rbve.agents import actors
+from rbve.agents import config_checks as C
 from rbve.agents import recurrent_networks as rn
 from rbve.agents.heads.base import Head
 from rbve.agents.loss_fns import SequenceLoss
@@ -30,6 +31,11 @@ def _core_kwargs(config) -> tuple[str, dict]:
 
 class RecurrentCore(Head):
   name = "recurrent"
+  config_fields = {
+    "lstm_size": C.optional(C.positive_int, "the core's default"),
+    "value_rescaling": C.boolean,
+    "burn_in": C.non_negative_int,
+  }
 
   def __init__(self, has_values: bool = True, value_rescaling: bool = True, recurrent_ready: bool = True):
     self.has_values = bool(has_values)

@@ -4,6 +4,7 @@ over heads (w_k = 1 / H). The network mixes in parameter space (rbve.agents.modu
 
 from __future__ import annotations
 
+from rbve.agents import config_checks as C
 from rbve.agents import losses
 from rbve.agents.heads.base import Head, HeadInputs, uniform_head_weights
 from rbve.agents.modules import MultiHeadLinear, NetworkOutput, make_torso
@@ -11,6 +12,7 @@ from rbve.agents.modules import MultiHeadLinear, NetworkOutput, make_torso
 
 class Rem(Head):
   name = "rem"
+  config_fields = {"rem_heads": C.positive_int}
 
   def __init__(self, num_heads: int = 1):
     self._num_heads = int(num_heads)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from rbve.agents import config_checks as C
 from rbve.agents import losses
 from rbve.agents.heads.base import Head
 from rbve.agents.modules import NetworkOutput, TanhHead, make_torso
@@ -16,6 +17,7 @@ SATURATED = 0.99  # |Qhat| above this counts as tanh's saturated regime (the qha
 class TanhQ(Head):
   name = "tanh"
   config_selectable = False  # chosen by AgentConfig.reparametrized=True with head 'q'
+  config_fields = {"refine_gates": C.boolean}
 
   def __init__(self, refine_gates: bool = True):
     self.refine_gates = bool(refine_gates)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from rbve.agents import config_checks as C
 from rbve.agents import losses
 from rbve.agents.modules import TdInput
 from rbve.agents.terms.base import Term
@@ -60,9 +61,19 @@ def alpha_terms(ctx):
   return alpha_td, alpha_reg
 
 
+# Algorithm 1's step of alpha: where sqrt(B1 / B2) goes (decision 0020).
+ALPHA_FACTOR_MODES = ("step_size", "gradient")
+
+
 class AlphaTd(Term):
   name = "alpha_loss"
   scale_only = True
+  # The alpha step: B2 / B1, eta2 / eta1 and where sqrt(B1 / B2) goes.
+  config_fields = {
+    "alpha_batch_multiplier": C.positive_int,
+    "alpha_lr_factor": C.positive,
+    "alpha_factor_mode": C.one_of(ALPHA_FACTOR_MODES),
+  }
 
   @classmethod
   def from_config(cls, config):
@@ -75,6 +86,7 @@ class AlphaTd(Term):
 class AlphaRegularizer(Term):
   name = "alpha_reg_loss"
   scale_only = True
+  config_fields = {"alpha_reg_coef": C.non_negative}
 
   @classmethod
   def from_config(cls, config):

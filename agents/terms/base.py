@@ -61,6 +61,7 @@ class Term:
   name = ""
   coef = ""
   scale_only = False  # True: the term trains the scale alpha alone (no gradient reaches theta)
+  config_fields: dict = {}  # the AgentConfig fields this term owns, with their checks (rbve.agents.config_checks)
 
   def __init__(self, weight: Optional[float] = None):
     self.weight = weight

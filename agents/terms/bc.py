@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from rbve.agents import config_checks as C
 from rbve.agents import losses
 from rbve.agents.terms.base import Term
 
 
 class BehaviourCloning(Term):
   name = "bc_loss"
+  config_fields = {"bc_coef": C.non_negative}
   coef = "bc_coef"
 
   @classmethod

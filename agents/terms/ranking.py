@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from rbve.agents import config_checks as C
 from rbve.agents import losses
 from rbve.agents.terms.base import Term
 
@@ -23,6 +24,13 @@ RANKING_WEIGHTS = ("batch_mean", "standardised")
 
 class Ranking(Term):
   name = "ranking_loss"
+  config_fields = {
+    "ranking_coef": C.non_negative,
+    "ranking_margin": C.non_negative,
+    "ranking_beta": C.positive,
+    "ranking_values": C.one_of(RANKING_VALUES),
+    "ranking_weights": C.one_of(RANKING_WEIGHTS),
+  }
   coef = "ranking_coef"
 
   def __init__(self, weight, margin, beta, values="q", weighting="batch_mean"):

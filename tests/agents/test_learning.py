@@ -10,9 +10,10 @@ import optax
 import pytest
 
 from rbve.agents import losses
-from rbve.agents.builders import AgentBuilder, EnvironmentSpec, builder_for, stacked_batches
+from rbve.agents.builders import AgentBuilder, EnvironmentSpec, builder_for
 from rbve.agents.config import AGENTS, AgentConfig, agent_config, atari_config
 from rbve.agents.learning import default_updates_per_call
+from rbve.datasets.learner_data import stacked_batches
 from rbve.errors import ConfigError, NonFiniteLossError
 from rbve.types import Transitions
 

@@ -13,7 +13,9 @@ from rbve.agents.config import AGENTS, AgentConfig, agent_config, atari_config
 from rbve.agents.constants import EVALUATION_EPSILON
 from rbve.agents.learning import Learner
 from rbve.agents.recurrent_agents import RECURRENT_AGENTS, recurrent_config
+from rbve.datasets import learner_data
 from rbve.datasets import memory_generation as MG
+from rbve.datasets import options as options_lib
 from rbve.datasets import sequences as S
 from rbve.environments import memory_envs as M
 from rbve.errors import ConfigError
@@ -58,10 +60,12 @@ def test_heads_come_from_the_config_and_the_constant_has_one_definition():
   assert recurrent_config("R2D2").network == "r2d2" and recurrent_config("R2D2").recurrent
 
 
-def test_a_recurrent_builder_reads_sequence_datasets(tmp_path):
+def test_a_recurrent_agent_reads_sequence_datasets_with_its_options(tmp_path):
   path = MG.ensure_dataset(0.25, 0, episodes=30, memory_length=2, root=tmp_path)
   builder = builder_for("B", recurrent=True, network="mlp_lstm", hidden_sizes=(8,), batch_size=4, discount=0.99)
-  store = builder.make_dataset_iterator(str(path), loader="sequences")
+  options = options_lib.options_for("sequences", builder.config)
+  assert (options.discount, options.n_step) == (0.99, builder.config.n_step)
+  store = learner_data.device_data(str(path), "sequences", options)
   assert isinstance(store, S.DeviceSequenceStore)
   batch = store.sample(jax.random.PRNGKey(0), 4)
   assert batch.action.ndim == 2 and batch.action.shape[0] == 4

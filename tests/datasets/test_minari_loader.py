@@ -9,6 +9,7 @@ minari = pytest.importorskip("minari")
 gym = pytest.importorskip("gymnasium")
 
 from rbve.datasets import loaders, minari_loader  # noqa: E402
+from rbve.datasets import options as options_lib  # noqa: E402
 from rbve.errors import DatasetError  # noqa: E402
 
 DATASET_ID = "cartpole/random-v0"
@@ -91,12 +92,14 @@ def test_a_path_reads_the_same_data_and_the_registered_loader_works(in_store):
     np.testing.assert_array_equal(by_path.action, by_id.action)
   loader = loaders.get("minari")
   assert loaders.batches_of("minari") == "transitions"
-  store = loader.load(DATASET_ID, n_step=3, frame_stack=2)
-  assert store.observation_spec == loader.spec(DATASET_ID, frame_stack=2)
+  opts = options_lib.options_for("minari", n_step=3, frame_stack=2)
+  store = loader.load(DATASET_ID, opts)
+  assert store.observation_spec == loader.spec(DATASET_ID, opts)
   assert store.observation_spec.shape == (8,)
-  half = loader.load(DATASET_ID, fraction=0.5, seed=1)
-  assert len(set(half.episode_ids.tolist())) == 4
-  assert half.episode_ids.tolist() == loader.load(DATASET_ID, fraction=0.5, seed=1).episode_ids.tolist()
+  half = options_lib.options_for("minari", fraction=0.5, seed=1)
+  kept = loader.load(DATASET_ID, half)
+  assert len(set(kept.episode_ids.tolist())) == 4
+  assert kept.episode_ids.tolist() == loader.load(DATASET_ID, half).episode_ids.tolist()
 
 
 def test_bad_input_gets_clear_errors(in_store, tmp_path):

@@ -206,12 +206,15 @@ def test_rbve_dataset_control_writes_what_the_loader_and_stats_read(prepared, tm
 
 def test_registered_as_loader_rlu_control(prepared):
   from rbve.datasets import loaders
+  from rbve.datasets import options as options_lib
 
   _, builder = prepared
   read = loaders.get("rlu_control")
-  assert loaders.batches_of("rlu_control") == "transitions" and "subsample" in loaders.kwargs_of("rlu_control")
-  assert len(read.load(builder.data_dir, n_step=2)) == sum(LENGTHS) - len(LENGTHS)
-  assert read.spec(builder.data_dir) == ((5,), np.dtype(np.float32))
+  assert loaders.batches_of("rlu_control") == "transitions" and "subsample" in options_lib.option_names("rlu_control")
+  assert len(read.load(builder.data_dir, options_lib.options_for("rlu_control", n_step=2))) == sum(LENGTHS) - len(
+    LENGTHS
+  )
+  assert read.spec(builder.data_dir, read.options()) == ((5,), np.dtype(np.float32))
 
 
 def test_stats_reports_the_binning_error_of_float_actions(prepared):

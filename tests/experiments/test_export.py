@@ -16,7 +16,9 @@ import pytest
 
 import rbve
 from rbve import cli
+from rbve.agents.config import AgentConfig
 from rbve.datasets import loaders
+from rbve.datasets import options as options_lib
 from rbve.errors import ConfigError
 from rbve.experiments.config import ExperimentConfig
 from rbve.experiments.run import run_experiment
@@ -59,7 +61,9 @@ def _observations(run: Path, count: int = 16) -> np.ndarray:
   """The first `count` observations of the run's own dataset, as its loader reads them."""
   record = json.loads((run / "run.json").read_text())
   data = record["data"]
-  store = loaders.get(data["loader"]).load(data["dataset"], **_load_args(record))
+  agent = AgentConfig.from_dict(record["agent"])
+  options = options_lib.options_for(data["loader"], agent, data["load_kwargs"])
+  store = loaders.get(data["loader"]).load(data["dataset"], options)
   if hasattr(store, "frames"):
     from rbve.datasets import device_store
 
@@ -67,14 +71,6 @@ def _observations(run: Path, count: int = 16) -> np.ndarray:
     batch = stored.gather(np.arange(min(count, stored.size)))
     return np.asarray(batch.observation)
   return np.asarray(store.observation[:count])
-
-
-def _load_args(record: dict) -> dict:
-  agent = record["agent"]
-  args = {"discount": agent["discount"], "n_step": agent["n_step"], **record["data"]["load_kwargs"]}
-  if record["data"]["batches"] == "transitions":
-    args["frame_stack"] = agent["frame_stack"]
-  return args
 
 
 def _check_export(run: Path, tmp_path: Path) -> None:

@@ -314,8 +314,12 @@ def test_configuration_errors_are_clear(catch_dataset, tmp_path):
     run_experiment(small_config(catch_dataset, task="pong"))
   with pytest.raises(ConfigError, match="needs a dataset"):
     ExperimentConfig(agent="B").validate()
-  with pytest.raises(ConfigError, match="unknown keys \\['checkpoints'\\] for loader 'rlds'"):
+  with pytest.raises(ConfigError, match="\\['checkpoints'\\] are not options of loader 'rlds': it takes discount"):
     small_config(catch_dataset, load_kwargs={"checkpoints": [0]}).validate()
+  with pytest.raises(ConfigError, match="fraction=1.5: expected 0 < fraction <= 1"):
+    small_config(catch_dataset, load_kwargs={"fraction": 1.5}).validate()
+  with pytest.raises(ConfigError, match="return_bin='top' \\(rlu_atari\\)"):
+    small_config(catch_dataset, loader="rlu_atari", load_kwargs={"return_bin": "top"}).validate()
   small_config(catch_dataset, loader="rlu_atari", load_kwargs={"checkpoints": [0]}).validate()
   with pytest.raises(ConfigError, match="loader 'tfrecord': expected one of rlds, rlu_atari"):
     small_config(catch_dataset, loader="tfrecord").validate()
