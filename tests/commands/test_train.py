@@ -103,7 +103,7 @@ def test_train_command_end_to_end_paused_and_resumed_in_new_processes(tiny_catch
     (["--set", "ranking_coef"], "expected FIELD=VALUE"),
     (["--updates-per-call", "300"], "not a multiple of the agent's updates_per_call=300"),
     (["--task", "cartpole"], "does not fit task 'cartpole'"),
-    (["--checkpoints", "0"], "unknown keys ['checkpoints'] for loader 'rlds'"),
+    (["--checkpoints", "0"], "load option(s) ['checkpoints'] are not options of loader 'rlds'"),
     (["--subsample", "checkpoints", "--fraction", "0.5"], "needs --loader rlu_atari"),
   ],
 )
