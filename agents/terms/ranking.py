@@ -4,7 +4,7 @@ V is what the hinge ranks (`ranking_values`): 'q', the head's action values Q (a
 reparametrised head, alpha held fixed), or 'qhat', the values before the scale, Qhat in [-1, 1]
 (appendix F, eqs. 13-14; equal to Q for heads without a scale). The weights read G^B as eq. 5
 writes it ('batch_mean': exp((G - mean_B G) / beta)) or standardised ('standardised':
-exp((G - mean_B G) / (beta std_B G))), both with the e^20 guard (docs/decisions/0009, 0118).
+exp((G - mean_B G) / (beta std_B G))), both with the e^20 guard (docs/decisions/0009; the readings measured: 0122).
 
 Diagnostics (means over the batch): ranking_at_guard, the share of weights whose exponent reached
 the guard; ranking_weight_mean, the mean weight.

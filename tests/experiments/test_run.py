@@ -401,8 +401,9 @@ def test_br_and_brr_beat_a_random_policy_on_catch(catch_dataset, agent):
   assert result.final_score >= 0.6 and result.final_score > random_score + 1.0, (agent, scores)
 
 
-def test_streaming_runs_learn_catch_and_are_deterministic(catch_dataset, tmp_path):
-  """config.streaming reads through the tf.data iterator (update_batches) instead of a device store."""
+def test_streaming_runs_learn_catch(catch_dataset, tmp_path):
+  """config.streaming reads through the tf.data iterator (update_batches) instead of a device store; that
+  a streaming run gives the same numbers again is the resume test's below (bitwise against a whole run)."""
   cfg = ExperimentConfig(
     agent="BR",
     dataset=str(catch_dataset),
@@ -418,9 +419,6 @@ def test_streaming_runs_learn_catch_and_are_deterministic(catch_dataset, tmp_pat
     agent_overrides={"updates_per_call": 500},
   )
   a = run_experiment(cfg.replace(workdir=str(tmp_path / "a")))
-  b = run_experiment(cfg.replace(workdir=str(tmp_path / "b")))
-  _assert_bitwise_equal(a.state, b.state)
-  assert a.evaluations == b.evaluations
   assert a.final_step == 6000 and a.final_score >= 0.6, a.evaluations
   with pytest.raises(ConfigError, match="different configuration"):
     run_experiment(cfg.replace(workdir=str(tmp_path / "a"), streaming=False, num_steps=9000))
