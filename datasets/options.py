@@ -110,10 +110,9 @@ class AtariOptions(TransitionOptions):
 
 
 @dataclasses.dataclass(frozen=True)
-class SequenceOptions(_Options):
-  """Whole-episode sequences for recurrent agents (rbve.datasets.sequences): windows of sequence_length
-  steps (None: whole episodes, padded to pad_to) every `period` steps, the first burn_in of them
-  unrolled without gradient; n-step targets with `discount`; a seeded fraction of the episodes."""
+class _WindowOptions(_Options):
+  """What every sequence loader takes: windows of sequence_length steps (None: whole episodes) every
+  `period` steps, the first burn_in of them unrolled without gradient; n-step targets with `discount`."""
 
   discount: float = sequences.DEFAULT_DISCOUNT
   n_step: int = sequences.DEFAULT_N_STEP
@@ -122,6 +121,13 @@ class SequenceOptions(_Options):
   sequence_length: Optional[int] = None
   burn_in: int = 0
   period: Optional[int] = None
+
+
+@dataclasses.dataclass(frozen=True)
+class SequenceOptions(_WindowOptions):
+  """Whole-episode sequences for recurrent agents (rbve.datasets.sequences): the window options, whole
+  episodes padded to pad_to, and a seeded fraction of the episodes."""
+
   fraction: float = 1.0
   seed: int = 0
   pad_to: Optional[int] = None
@@ -144,18 +150,11 @@ def _check_sequence_fields(options: Any, owner: str) -> None:
 
 
 @dataclasses.dataclass(frozen=True)
-class DmlabOptions(_Options):
-  """RL Unplugged DeepMind Lab as sequences (rbve.datasets.rlu_dmlab): the sequence options, the previous
+class DmlabOptions(_WindowOptions):
+  """RL Unplugged DeepMind Lab as sequences (rbve.datasets.rlu_dmlab): the window options, the previous
   action and reward the core sees ('dataset': as recorded, 'shift': shifted from the steps), and at most
   max_episodes episodes read into memory."""
 
-  discount: float = sequences.DEFAULT_DISCOUNT
-  n_step: int = sequences.DEFAULT_N_STEP
-  data_dir: Optional[str] = None
-  split: str = "train"
-  sequence_length: Optional[int] = None
-  burn_in: int = 0
-  period: Optional[int] = None
   previous_inputs: str = "dataset"
   max_episodes: Optional[int] = None
   seed: int = 0
