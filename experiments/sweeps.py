@@ -112,8 +112,10 @@ MEDIUM = Preset(
 
 # Hyperparameter selection under an evaluation budget (rbve.studies.selection; docs/decisions/0121): each
 # method's paper grid (appendix D: learning rates x its coefficients), 3 seeds, the three tasks at one noise
-# level (0.2), the paper's datasets, every run's final policy over 100 episodes. The horizon fits about
-# three hours on 2 CPU cores with the compiled path (measured: docs/reproducing.md#selection-preset).
+# level (0.2), the paper's datasets, every run's final policy over 100 episodes: 756 runs. The horizon is
+# sized from the reduced preset's compiled-path rate (198 runs x 5,000 updates in about 150 s on 2 cores)
+# to fit about three hours with the datasets and the final episodes; the preset has not been run end to end
+# yet (docs/limitations.md).
 SELECTION = Preset(
   name="selection",
   num_steps=20_000,
