@@ -24,8 +24,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
-import json
-import os
 import time
 from pathlib import Path
 from typing import Any, Sequence
@@ -545,18 +543,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
   out = Path(args.out)
   out.mkdir(parents=True, exist_ok=True)
-  (out / "sweep.json").write_text(
-    json.dumps(
-      {
-        "preset": dataclasses.asdict(preset),
-        "args": {k: v for k, v in vars(args).items()},
-        "num_runs": len(specs),
-        "cpu_count": os.cpu_count(),
-      },
-      indent=1,
-      default=str,
-    )
-  )
+  tables.write_sweep_record(out, preset, args, len(specs))
   print(f"bsuite study, preset {preset.name}: {len(specs)} runs -> {out}", flush=True)
   res = run_study(
     specs,

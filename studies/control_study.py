@@ -32,7 +32,6 @@ import dataclasses
 import functools
 import hashlib
 import json
-import os
 import time
 from pathlib import Path
 from typing import Any, Sequence
@@ -457,13 +456,7 @@ def run(args: argparse.Namespace) -> int:
     raise errors.ConfigError("--out: required unless --list (the study's output directory)")
   out = Path(args.out)
   out.mkdir(parents=True, exist_ok=True)
-  (out / "sweep.json").write_text(
-    json.dumps(
-      {"preset": dataclasses.asdict(preset), "args": vars(args), "num_runs": len(specs), "cpu_count": os.cpu_count()},
-      indent=1,
-      default=str,
-    )
-  )
+  tables.write_sweep_record(out, preset, args, len(specs))
   print(f"control study, preset {preset.name}: {len(specs)} runs -> {out}", flush=True)
   res = run_study(
     preset,

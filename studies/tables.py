@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
+import os
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
@@ -224,3 +225,15 @@ def write_csv(path: str | Path, rows: Sequence[dict[str, Any]]) -> Path:
     w.writeheader()
     w.writerows(rows)
   return path
+
+
+def write_sweep_record(out: str | Path, preset: Any, args: Any, num_runs: int) -> Path:
+  """OUT/sweep.json, written atomically: the study's preset, its command-line arguments, the number of
+  runs and this machine's CPU count (what a reader needs to know how the study was started)."""
+  record = {
+    "preset": dataclasses.asdict(preset),
+    "args": dict(vars(args)),
+    "num_runs": num_runs,
+    "cpu_count": os.cpu_count(),
+  }
+  return rbve_io.atomic_write_json(Path(out) / "sweep.json", record, default=str)
