@@ -665,3 +665,47 @@ def test_evaluator_cli_evaluates_a_finished_runs_checkpoints_as_the_run_did(tmp_
   assert [int(e["step"]) for e in ev] == [50, 100]
   assert [float(e["mean_return"]) for e in ev] == [float(e["mean_return"]) for e in inproc]
   assert evaluator_command.run(args) == 0 and len(tables.read_rows(tmp_path / "eval.csv")) == 2
+
+
+def test_a_study_holds_its_out_and_each_unit_its_runs(tmp_path, data_root):
+  """One process per directory inside a study: a study's OUT held by another live process refuses the whole
+  study at once and writes nothing; a run directory held by another process fails only the grid that runs
+  it (its error names the holder; the other grid's rows are written), and once the directory is free the
+  same call runs that grid alone, each row once."""
+  import socket
+
+  from rbve import locks
+  from rbve.studies import bsuite_study
+
+  specs = _tiny_specs(("DDQN", "BR"))
+  holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(300)"])
+  lock = json.dumps({"pid": holder.pid, "host": socket.gethostname(), "started": time.time(), "command": "rbve x"})
+  study = tmp_path / "study"
+
+  def run():
+    return bsuite_study.run_study(specs, study, launcher="local", data_root=data_root, progress=False, outputs=False)
+
+  try:
+    study.mkdir()
+    (study / locks.LOCK_FILE).write_text(lock)
+    with pytest.raises(errors.LockedError, match=f"in use by pid {holder.pid}"):
+      run()
+    assert sorted(p.name for p in study.iterdir()) == [locks.LOCK_FILE]  # nothing written
+    (study / locks.LOCK_FILE).unlink()
+    held = study / "runs" / specs[0].run_id  # DDQN seed 0: its grid is DDQN's two seeds
+    held.mkdir(parents=True)
+    (held / locks.LOCK_FILE).write_text(lock)
+    res = run()
+    assert res.ran == 2 and sorted(rid for rid, _ in res.failures) == sorted(s.run_id for s in specs[:2])
+    assert all(f"in use by pid {holder.pid}" in text for _, text in res.failures)
+    assert sorted(r["method"] for r in tables.read_rows(study / "runs.csv")) == ["BR", "BR"]
+    assert (held / locks.LOCK_FILE).read_text() == lock  # another's lock is left alone
+  finally:
+    holder.kill()
+    holder.wait()
+  (held / locks.LOCK_FILE).unlink()
+  again = run()
+  assert again.ran == 2 and again.skipped == 2 and not again.failures
+  rows = tables.read_rows(study / "runs.csv")
+  assert sorted(r["run_id"] for r in rows) == sorted(s.run_id for s in specs)  # each row once
+  assert not (study / locks.LOCK_FILE).exists()

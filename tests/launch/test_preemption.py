@@ -160,6 +160,25 @@ def test_a_stale_lock_is_taken_over_and_another_hosts_lock_refuses(tmp_path):
   assert locks.read_holder(d)["host"] == "elsewhere"  # left alone
 
 
+def test_a_dataset_root_held_by_another_process_is_refused_and_left_alone(tmp_path, capsys):
+  """`rbve dataset bsuite-grid` on a ROOT another live process holds: exit 2 at once with one line naming
+  the holder, nothing generated, the holder's lock kept."""
+  root = tmp_path / "root"
+  root.mkdir()
+  holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(300)"])
+  try:
+    lock = json.dumps({"pid": holder.pid, "host": socket.gethostname(), "started": 0, "command": "rbve dataset"})
+    (root / locks.LOCK_FILE).write_text(lock)
+    argv = ["dataset", "bsuite-grid", "--out", str(root), "--tasks", "catch", "--epsilons", "0", "--seeds", "0"]
+    assert cli.main([*argv, "--episodes", "5", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert f"in use by pid {holder.pid}" in err and "Traceback" not in err
+    assert sorted(p.name for p in root.iterdir()) == [locks.LOCK_FILE] and (root / locks.LOCK_FILE).read_text() == lock
+  finally:
+    holder.kill()
+    holder.wait()
+
+
 def test_the_evaluator_stops_cleanly(dataset, tmp_path):
   run = tmp_path / "run"
   assert cli.main(_argv(dataset, run, steps=400)[:-2] + ["--checkpoint-every", "100", "--workdir", str(run)]) == 0
