@@ -171,7 +171,9 @@ def _float(x: Any) -> float:
 def run_summary(out: Path, spec: sweeps.RunSpec) -> dict[str, Any] | None:
   """A finished run's score, window noise and final diagnostics from its logs (None if unfinished)."""
   logs = out / "runs" / spec.run_id / "logs"
-  evals = _rows(logs / "eval.csv")
+  # One row per step (the last written): a run resumed by an older revision could log its final
+  # evaluation twice, and the protocol's window mean counts each evaluation once.
+  evals = list({e["step"]: e for e in _rows(logs / "eval.csv")}.values())
   if not evals:
     return None
   start = (1.0 - spec.score_window) * spec.num_steps
