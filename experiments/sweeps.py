@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-from typing import Any, Iterable, Sequence
+from typing import Any, ClassVar, Iterable, Sequence
 
 from rbve import errors
 
@@ -161,6 +161,14 @@ class RunSpec:
   load_fraction: float = 1.0  # share of the dataset's episodes trained on (figure 6's subsampling)
   extra: tuple[tuple[str, Any], ...] = ()  # more AgentConfig overrides, sorted (key, value) pairs
 
+  SCHEDULE: ClassVar[tuple[str, ...]] = ("num_steps", "batch_size", "eval_every", "eval_episodes", "score_window")
+
+  @classmethod
+  def of(cls, preset: Any, **fields: Any) -> "RunSpec":
+    """A run on `preset`'s schedule (the SCHEDULE fields it has: updates, batch size, evaluation cadence
+    and episodes, the scored window; RunSpec's defaults for the others) with `fields` for the rest."""
+    return cls(**{name: getattr(preset, name) for name in cls.SCHEDULE if hasattr(preset, name)}, **fields)
+
   @property
   def setting(self) -> str:
     """The hyperparameter setting, the unit over which the best is chosen: 'lr=0.0001 coef=0.05'."""
@@ -274,9 +282,9 @@ def make_runs(
       for task in tasks:
         for eps in epsilons:
           for seed in seeds:
-            episodes = (preset.dataset_episodes or {}).get(task)
             runs.append(
-              RunSpec(
+              RunSpec.of(
+                preset,
                 study=study,
                 method=method,
                 task=task,
@@ -284,13 +292,8 @@ def make_runs(
                 seed=int(seed),
                 learning_rate=lr,
                 coefficient=coef,
-                num_steps=preset.num_steps,
-                batch_size=preset.batch_size,
-                eval_every=preset.eval_every,
-                eval_episodes=preset.eval_episodes,
-                score_window=preset.score_window,
                 dataset_fraction=preset.dataset_fraction,
-                dataset_episodes=episodes,
+                dataset_episodes=(preset.dataset_episodes or {}).get(task),
               )
             )
   return runs

@@ -140,89 +140,57 @@ def run_sweep(
   if worker_retries < 0:
     raise errors.ConfigError(f"worker_retries={worker_retries}: expected >= 0")
   with locks.DirectoryLock(out_dir, what="study output"):
-    return _run_sweep(
-      specs,
-      run_fn,
-      out_dir,
-      address,
-      num_cpus,
-      cpus_per_run,
-      gpus_per_run,
-      progress,
-      shutdown,
-      worker_env,
-      worker_retries,
-      group_fn,
-      group_by,
-    )
+    store = local.ResultsStore(out_dir)
+    pending = store.pending(specs)
+    skipped = len(specs) - len(pending)
+    rows: list[dict[str, Any]] = []
+    failures: list[tuple[str, str]] = []
+    if not pending:
+      return local.SweepResult(rows, skipped, failures)
+    started = init_ray(address, num_cpus, worker_env=worker_env)
+    import ray
 
-
-def _run_sweep(
-  specs,
-  run_fn,
-  out_dir,
-  address,
-  num_cpus,
-  cpus_per_run,
-  gpus_per_run,
-  progress,
-  shutdown,
-  worker_env,
-  worker_retries,
-  group_fn,
-  group_by,
-) -> local.SweepResult:
-  store = local.ResultsStore(out_dir)
-  pending = store.pending(specs)
-  skipped = len(specs) - len(pending)
-  rows: list[dict[str, Any]] = []
-  failures: list[tuple[str, str]] = []
-  if not pending:
+    try:
+      # max_retries counts system failures only (a dead worker), not exceptions of the run
+      remote = ray.remote(
+        num_cpus=cpus_per_run, num_gpus=gpus_per_run, max_retries=worker_retries, retry_exceptions=False
+      )(_ray_execute)
+      run_ref, group_ref = ray.put(run_fn), ray.put(group_fn)
+      units = (group_by or group_by_seeds)(pending) if group_fn else [[s] for s in pending]
+      out = str(Path(out_dir).resolve())
+      refs = {}
+      for unit in units:
+        grouped = group_fn is not None and len(unit) > 1
+        refs[remote.remote(unit, group_ref if grouped else run_ref, out, grouped)] = unit
+      bar = local.progress_bar(len(specs), skipped, "sweep (ray)", progress)
+      while refs:
+        ready, _ = ray.wait(list(refs), num_returns=1)
+        for ref in ready:
+          unit = refs.pop(ref)
+          try:
+            new = ray.get(ref)
+          except Exception as e:  # noqa: BLE001 - RayTaskError wraps the run's exception
+            text = f"{type(e).__name__}: {e}"
+            if _worker_died(e):
+              text = (
+                f"its worker process died ({type(e).__name__}) {worker_retries + 1} time(s): killed, "
+                f"out of memory or its node lost; the finished runs are kept and rerunning the sweep "
+                f"resumes this one from its newest checkpoint"
+              )
+            for spec in unit:
+              failures.append((spec.run_id, text))
+              print(f"[ray] FAILED {spec.run_id}: {text}", file=sys.stderr, flush=True)
+          else:
+            for row in new:
+              store.append(row)
+              rows.append(row)
+              msg = f"[ray] {row['run_id']} score={float(row['score']):.3f} wall={row['wall_time_s']:.1f}s"
+              (bar.write(msg, file=sys.stderr) if bar else print(msg, flush=True))
+          if bar:
+            bar.update(len(unit))
+      if bar:
+        bar.close()
+    finally:
+      if started and shutdown:
+        ray.shutdown()
     return local.SweepResult(rows, skipped, failures)
-  started = init_ray(address, num_cpus, worker_env=worker_env)
-  import ray
-
-  try:
-    # max_retries counts system failures only (a dead worker), not exceptions of the run
-    remote = ray.remote(
-      num_cpus=cpus_per_run, num_gpus=gpus_per_run, max_retries=worker_retries, retry_exceptions=False
-    )(_ray_execute)
-    run_ref, group_ref = ray.put(run_fn), ray.put(group_fn)
-    units = (group_by or group_by_seeds)(pending) if group_fn else [[s] for s in pending]
-    out = str(Path(out_dir).resolve())
-    refs = {}
-    for unit in units:
-      grouped = group_fn is not None and len(unit) > 1
-      refs[remote.remote(unit, group_ref if grouped else run_ref, out, grouped)] = unit
-    bar = local.progress_bar(len(specs), skipped, "sweep (ray)", progress)
-    while refs:
-      ready, _ = ray.wait(list(refs), num_returns=1)
-      for ref in ready:
-        unit = refs.pop(ref)
-        try:
-          new = ray.get(ref)
-        except Exception as e:  # noqa: BLE001 - RayTaskError wraps the run's exception
-          text = f"{type(e).__name__}: {e}"
-          if _worker_died(e):
-            text = (
-              f"its worker process died ({type(e).__name__}) {worker_retries + 1} time(s): killed, "
-              f"out of memory or its node lost; the finished runs are kept and rerunning the sweep "
-              f"resumes this one from its newest checkpoint"
-            )
-          for spec in unit:
-            failures.append((spec.run_id, text))
-            print(f"[ray] FAILED {spec.run_id}: {text}", file=sys.stderr, flush=True)
-        else:
-          for row in new:
-            store.append(row)
-            rows.append(row)
-            msg = f"[ray] {row['run_id']} score={float(row['score']):.3f} wall={row['wall_time_s']:.1f}s"
-            (bar.write(msg, file=sys.stderr) if bar else print(msg, flush=True))
-        if bar:
-          bar.update(len(unit))
-    if bar:
-      bar.close()
-  finally:
-    if started and shutdown:
-      ray.shutdown()
-  return local.SweepResult(rows, skipped, failures)

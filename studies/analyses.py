@@ -40,7 +40,7 @@ from rbve.agents.networks import AgentNetworks, NetworkOutput
 from rbve.experiments import sweeps
 from rbve.experiments.sweeps import RunSpec
 from rbve.launch import ray_sweep
-from rbve.studies import bsuite_study, figures, statistics, tables
+from rbve.studies import bsuite_study, figures, statistics, study_command, tables
 from rbve.studies.bsuite_study import import_agents_first
 
 ANALYSES = ("appendix_a", "fraction", "ranking", "coverage")
@@ -101,7 +101,8 @@ def _spec(
   load_fraction: float = 1.0,
   episodes: int | None = None,
 ) -> RunSpec:
-  return RunSpec(
+  return RunSpec.of(
+    preset,
     study=study,
     method=method,
     task=task,
@@ -109,10 +110,6 @@ def _spec(
     seed=int(seed),
     learning_rate=1e-4,
     coefficient=coefficient,
-    num_steps=preset.num_steps,
-    eval_every=preset.eval_every,
-    eval_episodes=preset.eval_episodes,
-    score_window=preset.score_window,
     dataset_fraction=preset.dataset_fraction,
     dataset_episodes=episodes,
     load_fraction=load_fraction,
@@ -493,14 +490,7 @@ def run(args: argparse.Namespace) -> int:
     )
   print(f"analysis {args.analysis}, preset {preset.name}: {len(specs)} runs -> {out}", flush=True)
   res = bsuite_study.run_study(
-    specs,
-    out,
-    launcher=args.launcher,
-    ray_address=args.ray_address,
-    num_cpus=args.num_cpus,
-    data_root=args.data_root,
-    progress=not args.no_progress,
-    outputs=False,
+    specs, out, **study_command.launch_options(args), data_root=args.data_root, outputs=False
   )
   wanted = {s.run_id for s in specs}
   rows = []
@@ -517,13 +507,7 @@ def run(args: argparse.Namespace) -> int:
   print(Path(csv_path).read_text())
   if (out / f"{args.analysis}_aggregates.md").exists():
     print((out / f"{args.analysis}_aggregates.md").read_text())
-  print(
-    f"{res.ran} runs ran, {res.skipped} already finished, {len(res.failures)} failed; "
-    f"{res.wall_time_s:.0f} s. CSV {csv_path}, figure(s) {figs}"
-  )
-  for rid, err in res.failures:
-    print(f"  FAILED {rid}: {err}")
-  return 1 if res.failures else 0
+  return study_command.finish(res, f"CSV {csv_path}, figure(s) {figs}")
 
 
 def _print_appendix_a(csv_path: Path) -> None:

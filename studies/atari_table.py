@@ -69,7 +69,7 @@ from rbve.experiments import run as run_lib
 from rbve.experiments.config import ExperimentConfig
 from rbve.launch import local, ray_sweep
 from rbve.overrides import parse_overrides
-from rbve.studies import atari_scores, statistics
+from rbve.studies import atari_scores, statistics, study_command
 
 LAUNCHERS: tuple[str, ...] = ("local", "ray")
 GAME_SETS: tuple[str, ...] = ("online", "offline", "all")
@@ -722,25 +722,8 @@ def run(args: argparse.Namespace) -> int:
   steps = specs[0].num_steps
   ckpt, log = cadences(steps, args.checkpoint_every or preset.checkpoint_every, preset.log_every)
   if args.list:
-    for s in specs:
-      print(s.run_id)
-    print(f"{len(specs)} runs")
-    return 0
-  out = Path(args.out)
-  out.mkdir(parents=True, exist_ok=True)
-  (out / "table.json").write_text(
-    json.dumps(
-      {
-        "preset": dataclasses.asdict(preset),
-        "args": vars(args),
-        "num_runs": len(specs),
-        "checkpoint_every": ckpt,
-        "log_every": log,
-      },
-      indent=1,
-      default=str,
-    )
-  )
+    return study_command.print_run_list(specs)
+  out = study_command.start(args.out, preset, args, specs, checkpoint_every=ckpt, log_every=log)
   games = sorted({s.game for s in specs})
   agents = list(dict.fromkeys(s.agent for s in specs))
   print(
@@ -754,11 +737,8 @@ def run(args: argparse.Namespace) -> int:
     data_dir=args.data_dir,
     checkpoint_every=ckpt,
     log_every=log,
-    launcher=args.launcher,
-    ray_address=args.ray_address,
-    num_cpus=args.num_cpus,
+    **study_command.launch_options(args),
     cpus_per_run=args.cpus_per_run,
-    progress=not args.no_progress,
     run_progress=args.run_progress,
     tensorboard=args.tensorboard,
   )
@@ -774,10 +754,4 @@ def run(args: argparse.Namespace) -> int:
       )
   if "aggregates_md" in res.outputs:
     print("\n" + res.outputs["aggregates_md"].read_text())
-  print(
-    f"{res.ran} runs ran, {res.skipped} already finished, {len(res.failures)} failed; "
-    f"{res.wall_time_s:.0f} s. CSV {res.csv_path}"
-  )
-  for rid, err in res.failures:
-    print(f"  FAILED {rid}: {err}")
-  return 1 if res.failures else 0
+  return study_command.finish(res, f"CSV {res.csv_path}")

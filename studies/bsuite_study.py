@@ -40,7 +40,7 @@ from rbve.experiments.config import EVAL_BACKENDS, IN_GRAPH_BACKENDS, Experiment
 from rbve.experiments.run import run_experiment
 from rbve.experiments.sweeps import RunSpec
 from rbve.launch import evaluator, local, ray_sweep
-from rbve.studies import figures, fqe_selection, selection, statistics, tables
+from rbve.studies import figures, fqe_selection, selection, statistics, study_command, tables
 
 LAUNCHERS = ("local", "ray", "processes")
 DEFAULT_FINAL_EPISODES = 100  # --final-episodes with in-graph evaluation (rbve.studies.selection)
@@ -537,22 +537,14 @@ def run(args: argparse.Namespace) -> int:
   table_select = "cell" if args.select == "fqe" else args.select
   specs = sweeps.make_runs(preset, tasks=args.tasks, methods=args.methods, epsilons=args.epsilons, seeds=args.seeds)
   if args.list:
-    for s in specs:
-      print(s.run_id)
-    print(f"{len(specs)} runs")
-    return 0
-  out = Path(args.out)
-  out.mkdir(parents=True, exist_ok=True)
-  tables.write_sweep_record(out, preset, args, len(specs))
+    return study_command.print_run_list(specs)
+  out = study_command.start(args.out, preset, args, specs)
   print(f"bsuite study, preset {preset.name}: {len(specs)} runs -> {out}", flush=True)
   res = run_study(
     specs,
     out,
-    launcher=args.launcher,
-    ray_address=args.ray_address,
-    num_cpus=args.num_cpus,
+    **study_command.launch_options(args),
     data_root=args.data_root,
-    progress=not args.no_progress,
     select=table_select,
     run_progress=args.run_progress,
     vmap_seeds=args.vmap_seeds,
@@ -570,11 +562,5 @@ def run(args: argparse.Namespace) -> int:
     selection.write_selection(out)  # again, now with FQE's pick at 0 episodes
   if (out / selection.SELECTION_DIR / "selection.md").exists():
     print((out / selection.SELECTION_DIR / "selection.md").read_text())
-  print(
-    f"{res.ran} runs ran, {res.skipped} already finished, {len(res.failures)} failed; "
-    f"{res.wall_time_s:.0f} s. CSV {res.csv_path}, table {res.table_path}, "
-    f"figures {', '.join(str(p) for p in res.figures)}"
-  )
-  for rid, err in res.failures:
-    print(f"  FAILED {rid}: {err}")
-  return 1 if res.failures else 0
+  figures = ", ".join(str(p) for p in res.figures)
+  return study_command.finish(res, f"CSV {res.csv_path}, table {res.table_path}, figures {figures}")

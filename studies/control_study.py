@@ -48,7 +48,7 @@ from rbve.experiments.config import ExperimentConfig
 from rbve.experiments.run import run_experiment
 from rbve.experiments.sweeps import RunSpec
 from rbve.launch import local, ray_sweep
-from rbve.studies import figures, statistics, tables
+from rbve.studies import figures, statistics, study_command, tables
 
 LAUNCHERS = ("local", "ray")
 METHODS: tuple[str, ...] = ("B", "BR", "BRr", "Q", "QR", "QRr", "DDQN", "CQL", "MC", "BC", "CRR", "TD3BC")
@@ -165,7 +165,8 @@ def make_runs(
   )
   study = f"control:{preset.source}"
   return [
-    RunSpec(
+    RunSpec.of(
+      preset,
       study=study,
       method=m,
       task=t,
@@ -173,11 +174,6 @@ def make_runs(
       seed=int(s),
       learning_rate=lr,
       coefficient=c,
-      num_steps=preset.num_steps,
-      batch_size=preset.batch_size,
-      eval_every=preset.eval_every,
-      eval_episodes=preset.eval_episodes,
-      score_window=preset.score_window,
       dataset_fraction=preset.behaviour.fraction,
     )
     for m in methods
@@ -448,35 +444,15 @@ def run(args: argparse.Namespace) -> int:
     preset = preset.replace(num_steps=int(args.num_steps))
   specs = make_runs(preset, tasks=args.tasks, methods=args.methods, epsilons=args.epsilons, seeds=args.seeds)
   if args.list:
-    for s in specs:
-      print(s.run_id)
-    print(f"{len(specs)} runs")
-    return 0
+    return study_command.print_run_list(specs)
   if not args.out:
     raise errors.ConfigError("--out: required unless --list (the study's output directory)")
-  out = Path(args.out)
-  out.mkdir(parents=True, exist_ok=True)
-  tables.write_sweep_record(out, preset, args, len(specs))
+  out = study_command.start(args.out, preset, args, specs)
   print(f"control study, preset {preset.name}: {len(specs)} runs -> {out}", flush=True)
-  res = run_study(
-    preset,
-    specs,
-    out,
-    launcher=args.launcher,
-    ray_address=args.ray_address,
-    num_cpus=args.num_cpus,
-    data_root=args.data_root,
-    progress=not args.no_progress,
-  )
+  res = run_study(preset, specs, out, **study_command.launch_options(args), data_root=args.data_root)
   if res.table_path is not None:
     print(res.table_path.read_text())
     if (out / "aggregates.md").exists():
       print((out / "aggregates.md").read_text())
-  print(
-    f"{res.ran} runs ran, {res.skipped} already finished, {len(res.failures)} failed; "
-    f"{res.wall_time_s:.0f} s. CSV {res.csv_path}, table {res.table_path}, "
-    f"figures {', '.join(str(p) for p in res.figures)}"
-  )
-  for rid, err in res.failures:
-    print(f"  FAILED {rid}: {err}")
-  return 1 if res.failures else 0
+  figures = ", ".join(str(p) for p in res.figures)
+  return study_command.finish(res, f"CSV {res.csv_path}, table {res.table_path}, figures {figures}")

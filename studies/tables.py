@@ -227,13 +227,14 @@ def write_csv(path: str | Path, rows: Sequence[dict[str, Any]]) -> Path:
   return path
 
 
-def write_sweep_record(out: str | Path, preset: Any, args: Any, num_runs: int) -> Path:
+def write_sweep_record(out: str | Path, preset: Any, args: Any, num_runs: int, **extra: Any) -> Path:
   """OUT/sweep.json, written atomically: the study's preset, its command-line arguments, the number of
-  runs and this machine's CPU count (what a reader needs to know how the study was started)."""
+  runs, this machine's CPU count (what a reader needs to know how the study was started) and `extra`."""
   record = {
     "preset": dataclasses.asdict(preset),
     "args": dict(vars(args)),
     "num_runs": num_runs,
     "cpu_count": os.cpu_count(),
+    **extra,
   }
   return rbve_io.atomic_write_json(Path(out) / "sweep.json", record, default=str)
