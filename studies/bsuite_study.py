@@ -208,13 +208,15 @@ def run_spec(
 
 
 def group_by_grid(specs: Sequence[RunSpec]) -> list[list[RunSpec]]:
-  """Runs equal up to seed, learning rate, coefficient and epsilon (one method on one task: one network,
-  and datasets padded to one shape), each group in input order: the units of a fused study."""
+  """Runs equal up to seed, epsilon, learning rate and, where the method's coefficient is one a plan can
+  vary (plan.GRID_FIELDS: a loss weight), coefficient: one method on one task (one network, datasets
+  padded to one shape), each group in input order: the units of a fused study. BCQ's threshold shapes
+  its policy, not a weight, so each threshold is a grid of its own."""
   groups: dict[RunSpec, list[RunSpec]] = {}
   for s in specs:
-    key = dataclasses.replace(
-      s, seed=0, epsilon=0.0, learning_rate=0.0, coefficient=None if s.coefficient is None else 0.0
-    )
+    traced = sweeps.COEFFICIENT_FIELD.get(s.method) in plan_lib.GRID_FIELDS
+    coefficient = 0.0 if s.coefficient is not None and traced else s.coefficient
+    key = dataclasses.replace(s, seed=0, epsilon=0.0, learning_rate=0.0, coefficient=coefficient)
     groups.setdefault(key, []).append(s)
   return list(groups.values())
 

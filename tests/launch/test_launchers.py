@@ -483,6 +483,26 @@ def test_vmapped_bc_seeds_report_no_value_errors_as_a_run_alone_does(tmp_path, d
         assert math.isnan(float(e["value_error"])) and not math.isnan(float(e["mean_return"]))
 
 
+@pytest.mark.parametrize("preset", sorted(sweeps.PRESETS))
+def test_every_grid_a_fused_study_forms_is_one_plan(preset):
+  """group_by_grid never puts together runs that prepare() refuses to train as one program: in every
+  preset each group's configs share one plan key (BCQ's thresholds, which shape the policy, are grids of
+  their own; the loss weights of the ranking and CQL terms vary within one)."""
+  from rbve.experiments import plan
+  from rbve.studies import bsuite_study
+
+  specs = sweeps.make_runs(sweeps.get_preset(preset), tasks=["catch"], epsilons=[0.0], seeds=[0, 1])
+  groups = bsuite_study.group_by_grid(specs)
+  for group in groups:
+    keys = {plan.plan_key(bsuite_study.experiment_config(s, Path(s.run_id), "data")) for s in group}
+    assert len(keys) == 1, [s.run_id for s in group]
+  methods = {s.method for s in specs}
+  settings = {m: {s.setting for s in specs if s.method == m} for m in methods}
+  grids = {m: sum(g[0].method == m for g in groups) for m in methods}
+  # one grid per method, except BCQ: one per threshold
+  assert grids == {m: len({x.split("coef=")[-1] for x in settings[m]}) if m == "BCQ" else 1 for m in methods}
+
+
 def test_fused_grids_reproduce_the_sequential_runs(tmp_path, data_root, local_study):
   from rbve.studies import bsuite_study
 
