@@ -112,15 +112,16 @@ MEDIUM = Preset(
 
 # Hyperparameter selection under an evaluation budget (rbve.studies.selection; docs/decisions/0121): each
 # method's paper grid (appendix D: learning rates x its coefficients), 3 seeds, the three tasks at one noise
-# level (0.2), the paper's datasets, every run's final policy over 100 episodes: 756 runs. The horizon is
-# sized from the reduced preset's compiled-path rate (198 runs x 5,000 updates in about 150 s on 2 cores)
-# to fit about three hours with the datasets and the final episodes; the preset has not been run end to end
-# yet (docs/limitations.md).
+# level (0.2), the paper's datasets, every run's final policy over 100 episodes: 756 runs of 10,000 updates,
+# evaluated every 2,500 and scored on the final quarter (the evaluations at 7,500 and 10,000). 20,000
+# updates measured at about 200 s per 9-run grid on a shared core, so about 2.5 h of training alone: the
+# horizon is halved to leave the datasets, the final episodes and FQE's post-pass room in about three hours
+# (docs/reproducing.md#selection-under-an-evaluation-budget has the measured wall time).
 SELECTION = Preset(
   name="selection",
-  num_steps=20_000,
+  num_steps=10_000,
   batch_size=128,
-  eval_every=5_000,
+  eval_every=2_500,
   eval_episodes=10,
   score_window=0.25,
   epsilons=(0.2,),
