@@ -50,7 +50,7 @@ def tf_module():
     return sys.modules["tensorflow"]
   os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "0" if verbose() else "2")
   os.environ.setdefault("TF_ENABLE_ONEDNN_OPTS", "0")
-  with quiet_native_stderr():
+  with quiet_native_stderr(), _without_keras_at_import():
     import tensorflow as tf
 
     logging.getLogger("tensorflow").setLevel(logging.ERROR)  # deprecation notices from tfds' decoders
@@ -60,6 +60,24 @@ def tf_module():
     except (RuntimeError, ValueError):  # already initialised: leave it
       pass
   return tf
+
+
+@contextlib.contextmanager
+def _without_keras_at_import() -> Iterator[None]:
+  """TensorFlow's import loads Keras' optimizers eagerly (Keras, SciPy and OpenCV with them: about 3 s
+  of every process's start-up) only to register them for Keras SavedModels, which rbve neither writes
+  nor reads; it skips that when Keras cannot be imported. Keras is made unimportable for the duration
+  of the import only (unless the process already imported it), so `import keras` and `tf.keras` work
+  afterwards as usual (docs/decisions/0123)."""
+  if "keras" in sys.modules:
+    yield
+    return
+  sys.modules["keras"] = None  # type: ignore[assignment] - the import system's 'not importable' marker
+  try:
+    yield
+  finally:
+    if sys.modules.get("keras", 0) is None:
+      del sys.modules["keras"]
 
 
 def _quiet_tfds(record: logging.LogRecord) -> bool:

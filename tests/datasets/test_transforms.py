@@ -217,3 +217,28 @@ def test_importing_the_data_layer_loads_neither_tensorflow_nor_jax():
   )
   out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
   assert out.strip() == "[]"
+
+
+def test_tensorflow_is_imported_without_keras_and_keras_still_imports_afterwards():
+  """tf_module() keeps TensorFlow's eager Keras import out of start-up (decision 0123); a user's
+  `import keras` and `tf.keras` work afterwards, and a Keras the process imported first is left alone."""
+  import subprocess
+
+  code = (
+    "import sys\n"
+    "from rbve.datasets.tensorflow_import import tfds_module, tf_module\n"
+    "tf = tf_module(); tfds_module()\n"
+    "before = 'keras' in sys.modules\n"
+    "import keras\n"
+    "print(before, tf.keras.layers.Dense(2).units, type(keras.layers.Dense(3)).__name__)\n"
+  )
+  out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+  assert out.split() == ["False", "2", "Dense"]
+  first = (
+    "import sys, keras\n"
+    "from rbve.datasets.tensorflow_import import tf_module\n"
+    "tf_module()\n"
+    "print(sys.modules['keras'] is keras)\n"
+  )
+  out = subprocess.run([sys.executable, "-c", first], capture_output=True, text=True, check=True).stdout
+  assert out.strip() == "True"
