@@ -456,7 +456,14 @@ def test_vmapped_seeds_reproduce_the_sequential_runs(tmp_path, data_root, local_
   out, _ = local_study
   specs = _tiny_specs(("DDQN",))
   res = bsuite_study.run_study(
-    specs, tmp_path, launcher="local", data_root=data_root, progress=False, vmap_seeds=True, outputs=False
+    specs,
+    tmp_path,
+    launcher="local",
+    data_root=data_root,
+    progress=False,
+    final_episodes=0,
+    vmap_seeds=True,
+    outputs=False,
   )
   assert res.ran == 2 and not res.failures
   seq = {r["run_id"]: r for r in tables.read_rows(out / "runs.csv")}
@@ -474,7 +481,14 @@ def test_vmapped_bc_seeds_report_no_value_errors_as_a_run_alone_does(tmp_path, d
   specs = _tiny_specs(("BC",))
   for name, vmap in (("alone", False), ("vmapped", True)):
     res = bsuite_study.run_study(
-      specs, tmp_path / name, launcher="local", data_root=data_root, progress=False, vmap_seeds=vmap, outputs=False
+      specs,
+      tmp_path / name,
+      launcher="local",
+      data_root=data_root,
+      progress=False,
+      final_episodes=0,
+      vmap_seeds=vmap,
+      outputs=False,
     )
     assert res.ran == 2 and not res.failures
     for r in tables.read_rows(tmp_path / name / "runs.csv"):
@@ -510,7 +524,15 @@ def test_fused_grids_reproduce_the_sequential_runs(tmp_path, data_root, local_st
   specs = sweeps.make_runs(_TINY.replace(learning_rates=(1e-4, 3e-4)), tasks=["catch"], methods=["BR"])
   assert [len(g) for g in bsuite_study.group_by_grid(specs)] == [4]
   res = bsuite_study.run_study(
-    specs, tmp_path, launcher="local", data_root=data_root, progress=False, fuse=True, eval_backend="jax", outputs=False
+    specs,
+    tmp_path,
+    launcher="local",
+    data_root=data_root,
+    progress=False,
+    final_episodes=0,
+    fuse=True,
+    eval_backend="jax",
+    outputs=False,
   )
   assert res.ran == 4 and not res.failures
   seq = {r["run_id"]: r for r in tables.read_rows(out / "runs.csv")}
@@ -559,6 +581,7 @@ def test_concurrent_fused_grids_give_the_numbers_of_one_grid_at_a_time(tmp_path,
       launcher="local",
       data_root=data_root,
       progress=False,
+      final_episodes=0,
       fuse=True,
       workers=workers,
       eval_backend="jax",
@@ -580,7 +603,7 @@ def test_concurrent_fused_grids_give_the_numbers_of_one_grid_at_a_time(tmp_path,
   ):
     with pytest.raises(errors.ConfigError, match=match):
       bsuite_study.run_study(
-        specs, tmp_path / "x", data_root=data_root, progress=False, **{"launcher": "local", **kwargs}
+        specs, tmp_path / "x", data_root=data_root, progress=False, final_episodes=0, **{"launcher": "local", **kwargs}
       )
 
 
@@ -634,7 +657,7 @@ def test_tiny_ray_sweep_with_two_cpus_matches_the_local_sweep(tmp_path, data_roo
   out, _ = local_study
   specs = _tiny_specs(("BR",))
   res = bsuite_study.run_study(
-    specs, tmp_path, launcher="ray", num_cpus=2, data_root=data_root, progress=False, fuse=False
+    specs, tmp_path, launcher="ray", num_cpus=2, data_root=data_root, progress=False, final_episodes=0, fuse=False
   )
   assert res.ran == 2 and not res.failures
   rows = tables.read_rows(tmp_path / "runs.csv")
@@ -645,7 +668,7 @@ def test_tiny_ray_sweep_with_two_cpus_matches_the_local_sweep(tmp_path, data_roo
   assert "| BR |" in (tmp_path / "table.md").read_text()
   # A rerun finds everything finished and starts no Ray tasks.
   again = bsuite_study.run_study(
-    specs, tmp_path, launcher="ray", num_cpus=2, data_root=data_root, progress=False, fuse=False
+    specs, tmp_path, launcher="ray", num_cpus=2, data_root=data_root, progress=False, final_episodes=0, fuse=False
   )
   assert again.ran == 0 and again.skipped == 2
 
@@ -703,7 +726,9 @@ def test_a_study_holds_its_out_and_each_unit_its_runs(tmp_path, data_root):
   study = tmp_path / "study"
 
   def run():
-    return bsuite_study.run_study(specs, study, launcher="local", data_root=data_root, progress=False, outputs=False)
+    return bsuite_study.run_study(
+      specs, study, launcher="local", data_root=data_root, progress=False, final_episodes=0, outputs=False
+    )
 
   try:
     study.mkdir()
