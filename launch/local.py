@@ -315,7 +315,11 @@ def _in_order(units: list[list[RunSpec]], execute: Callable[[list[RunSpec]], Any
 def execute_unit(
   unit: list[RunSpec], *, run_fn: RunFn, group_fn: GroupRunFn | None, out_dir: str | Path
 ) -> list[dict[str, Any]]:
-  """One unit of a sweep: a group through group_fn (execute_group), or one run (execute_run)."""
+  """One unit of a sweep: a group through group_fn (execute_group), or one run (execute_run). A unit that
+  reaches a worker after a stop was asked for (a process pool hands out a queued unit it can no longer
+  cancel) does not start: StopRequested, before it compiles or writes anything."""
+  if signals.requested():
+    raise errors.StopRequested(f"{unit[0].run_id}: not started ({signals.signal_name()})")
   if group_fn is not None and len(unit) > 1:
     return execute_group(unit, group_fn, out_dir)
   return [execute_run(unit[0], run_fn, out_dir)]

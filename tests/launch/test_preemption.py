@@ -229,6 +229,24 @@ def _study_argv(out, data_root):
   ]
 
 
+def test_a_unit_handed_out_after_a_stop_does_not_start(tmp_path):
+  """A process pool may hand a worker a unit it could no longer cancel; after a stop request that unit
+  raises StopRequested before it runs anything or makes its run directory."""
+  from rbve.errors import StopRequested
+  from rbve.experiments import sweeps
+  from rbve.launch import local
+
+  spec = sweeps.make_runs(sweeps.REDUCED, tasks=["catch"], methods=["DDQN"], epsilons=[0.0], seeds=[0])[0]
+  ran = []
+  signals.request(signal.SIGTERM)
+  try:
+    with pytest.raises(StopRequested, match="not started \\(SIGTERM\\)"):
+      local.execute_unit([spec], run_fn=lambda s, d: ran.append(s), group_fn=None, out_dir=tmp_path)
+  finally:
+    signals.reset()
+  assert ran == [] and not (tmp_path / "runs").exists()
+
+
 def test_a_stopped_study_keeps_its_rows_and_the_same_command_completes_it(tmp_path):
   """SIGTERM to `rbve experiment bsuite` (three grids, two at a time in pinned worker processes) once the first
   grid's rows are in: exit 75, the finished rows kept, the grids in flight checkpointed; the same command
