@@ -398,7 +398,7 @@ def _figure(path: Path, eop: Sequence[dict], summary: Mapping, picks: Mapping) -
   left.set_title("EOP: best of n settings, mean over tasks")
   right.set_xlabel("online evaluation episodes")
   right.set_ylabel("true score of the bandit's pick (normalised)")
-  right.set_title("UCB bandit; square: FQE's pick (0 episodes); dotted: the pool's best")
+  right.set_title("UCB bandit\nsquare: FQE's pick (0 episodes); dotted: the pool's best")
   left.legend(fontsize=8)
   fig.tight_layout()
   return figures.save(fig, path, dpi=90)
