@@ -113,10 +113,10 @@ MEDIUM = Preset(
 # Hyperparameter selection under an evaluation budget (rbve.studies.selection; docs/decisions/0121): each
 # method's paper grid (appendix D: learning rates x its coefficients), 3 seeds, the three tasks at one noise
 # level (0.2), the paper's datasets, every run's final policy over 100 episodes: 756 runs of 10,000 updates,
-# evaluated every 2,500 and scored on the final quarter (the evaluations at 7,500 and 10,000). 20,000
-# updates measured at about 200 s per 9-run grid on a shared core, so about 2.5 h of training alone: the
-# horizon is halved to leave the datasets, the final episodes and FQE's post-pass room in about three hours
-# (docs/reproducing.md#selection-under-an-evaluation-budget has the measured wall time).
+# evaluated every 2,500 and scored on the final quarter (the evaluations at 7,500 and 10,000). Measured on 2
+# cores: the 756 runs in 38 min, the 9 datasets in about 15 min, FQE's post-pass (--select fqe --fqe-steps
+# 2000, one run after another in one process) about 6 s per run, 75 min; about 2 h 10 min in all, inside
+# the three hours it was sized for (docs/reproducing.md#selection-under-an-evaluation-budget).
 SELECTION = Preset(
   name="selection",
   num_steps=10_000,
