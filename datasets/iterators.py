@@ -202,6 +202,8 @@ class ShuffleBufferIterator:
         f"{self._name}: reading failed ({type(e).__name__}: {str(e).splitlines()[0]}). "
         "Fix: check the dataset with `rbve dataset verify PATH`"
       ) from e
+    if self._errors:  # a bad episode of this chunk or of one transformed beside it (stream_parts' transform)
+      raise self._errors[0]
     rows = len(chunk["action"])
     if rows:
       self._pending.append(chunk)
@@ -498,18 +500,25 @@ def stream_parts(
 
   errors: list[RbveError] = []
 
+  out_dtypes = transition_dtypes(spec.dtype)
+  obs_shape = (None,) + tuple(spec.shape)
+  no_transitions = tuple(
+    np.zeros((0, *spec.shape) if f in ("observation", "next_observation") else (0,), d)
+    for f, d in zip(_FIELDS, out_dtypes)
+  )
+
   def transform(index, row_splits, *arrays):
+    """A chunk's transitions. A bad episode is recorded in `errors` and gives no transitions instead of
+    raising: an exception raised inside TensorFlow's worker threads is formatted and logged there, and
+    the consumer (ShuffleBufferIterator) raises the recorded error in its own thread instead."""
     try:
       out = chunk_transitions(
         name_of(index), dict(zip(_STREAM_STEPS, arrays)), row_splits, index, settings, metadata=first.metadata
       )
       return tuple(np.asarray(getattr(out, f)) for f in _FIELDS)
     except RbveError as e:
-      errors.append(e)
-      raise
-
-  out_dtypes = transition_dtypes(spec.dtype)
-  obs_shape = (None,) + tuple(spec.shape)
+      errors.append(e.with_traceback(None))
+      return no_transitions
 
   def to_transitions(chunk):
     steps = chunk["steps"]  # ragged [episodes, steps, ...]: flat values + row splits = Episodes layout

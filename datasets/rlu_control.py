@@ -327,19 +327,6 @@ def stream_rlu_control(
     out["observation"] = tf.reshape(tf.cast(obs, tf.float32), [length, schema.observation_size])
     return {"_index": ep["_index"], "steps": out}
 
-  def transform(index, row_splits, observation, action, *scalars):
-    try:
-      steps = dict(zip(_SCALAR_STEPS, scalars), observation=observation)
-      steps["action"] = np.arange(len(observation), dtype=np.int64)
-      episodes = Episodes(opened.name, steps, row_splits, {}, index, dict(opened.metadata))
-      validate_episodes(episodes)
-      store = TransitionStore.from_episodes(episodes, settings, num_actions=0)
-      out = _with_float_actions(store, np.asarray(action, np.float32)).materialize()
-      return tuple(np.asarray(getattr(out, f)) for f in _FIELDS)
-    except RbveError as e:
-      errors.append(e)
-      raise
-
   dtypes = transition_dtypes(np.float32)
   for field in ("action", "next_action"):
     dtypes[_FIELDS.index(field)] = np.dtype(np.float32)
@@ -349,6 +336,23 @@ def stream_rlu_control(
     "action": (None, schema.action_size),
     "next_action": (None, schema.action_size),
   }
+
+  no_transitions = tuple(
+    np.zeros((0, *[d or 0 for d in shapes.get(f, (None,))[1:]]), d) for f, d in zip(_FIELDS, dtypes)
+  )
+
+  def transform(index, row_splits, observation, action, *scalars):
+    try:
+      steps = dict(zip(_SCALAR_STEPS, scalars), observation=observation)
+      steps["action"] = np.arange(len(observation), dtype=np.int64)
+      episodes = Episodes(opened.name, steps, row_splits, {}, index, dict(opened.metadata))
+      validate_episodes(episodes)
+      store = TransitionStore.from_episodes(episodes, settings, num_actions=0)
+      out = _with_float_actions(store, np.asarray(action, np.float32)).materialize()
+      return tuple(np.asarray(getattr(out, f)) for f in _FIELDS)
+    except RbveError as e:  # recorded and raised by the consumer (as rbve.datasets.iterators.stream_parts does)
+      errors.append(e.with_traceback(None))
+      return no_transitions
 
   def to_transitions(chunk):
     steps = chunk["steps"]

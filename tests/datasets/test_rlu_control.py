@@ -248,3 +248,28 @@ def test_stream_resumes_where_it_stopped(prepared, tmp_path):
   for a, b in zip(after, (next(resumed) for _ in range(4))):
     np.testing.assert_array_equal(_bits(a.action), _bits(b.action))
     np.testing.assert_array_equal(a.observation, b.observation)
+
+
+def test_a_bad_episode_in_a_stream_is_a_dataset_error_naming_it(tmp_path):
+  """A NaN reward in a streamed episode: DatasetError naming the dataset, the episode and the field, raised
+  in the reading thread (the transform records it and gives no transitions inside tf.data's threads)."""
+  bad = [synthetic(e, n) for e, n in enumerate(LENGTHS)]
+  bad[1]["steps"]["reward"][0] = np.nan
+  mp = pytest.MonkeyPatch()
+  mp.setattr(
+    R.RluControlSuite,
+    "_split_generators",
+    lambda self, dl_manager: {"train": ((f"e{i}", ep) for i, ep in enumerate(bad))},
+  )
+  try:
+    builder = tfds.builder("rlu_control_suite/cartpole_swingup", data_dir=str(tmp_path))
+    builder.download_and_prepare(
+      download_config=tfds.download.DownloadConfig(
+        try_download_gcs=False, download_mode=tfds.download.GenerateMode.REUSE_CACHE_IF_EXISTS
+      )
+    )
+  finally:
+    mp.undo()
+  stream = RC.stream_rlu_control(builder.data_dir, 2, repeat=False, drop_remainder=False, shuffle_buffer=4)
+  with pytest.raises(DatasetError, match=r"cartpole_swingup.*episode \d+ .*reward.*nan"):
+    list(stream)
