@@ -116,7 +116,7 @@ MEDIUM = Preset(
 # evaluated every 2,500 and scored on the final quarter (the evaluations at 7,500 and 10,000). Measured on 2
 # cores: the 756 runs in 38 min, the 9 datasets in about 15 min, FQE's post-pass (--select fqe --fqe-steps
 # 2000, one run after another in one process) about 6 s per run, 75 min; about 2 h 10 min in all, inside
-# the three hours it was sized for (docs/reproducing.md#selection-under-an-evaluation-budget).
+# the three hours it was sized for (docs/reproducing.md#selection-under-an-evaluation-budget-selection-preset).
 SELECTION = Preset(
   name="selection",
   num_steps=10_000,
