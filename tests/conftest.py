@@ -2,7 +2,12 @@
 datasets come from `rbve.datasets.testing`.
 
 The session gets its own dataset cache (RBVE_CACHE) unless one is set, so the tests neither read a user's
-~/.cache/rbve nor write into it, and subprocesses the tests start inherit it. TensorFlow's and MuJoCo's
+~/.cache/rbve nor write into it, and subprocesses the tests start inherit it. The test processes (the
+pytest-xdist workers of one session together) share one JAX persistent compilation cache, so a program
+of equal HLO that several tests build (the same network on the same tiny dataset) compiles once per
+session: a loaded program is the compiled one, so no number changes. It is set in JAX's config, not in
+the environment, so the subprocesses that tests start keep the CLI's own cache set-up (RBVE_COMPILE_CACHE
+=off in the environment turns the shared cache off). TensorFlow's and MuJoCo's
 start-up noise is turned off for the same processes, and every test restores os.environ when it ends.
 """
 
@@ -25,6 +30,32 @@ def _hermetic_environment(tmp_path_factory):
   yield
   for k in added:
     os.environ.pop(k, None)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _shared_compilation_cache(tmp_path_factory):
+  if os.environ.get("RBVE_COMPILE_CACHE", "").strip().lower() in ("0", "off", "false", "no"):
+    yield
+    return
+  import jax  # lazy: only the test processes need it here
+
+  base = tmp_path_factory.getbasetemp()
+  directory = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "xla"
+  directory.mkdir(exist_ok=True)
+  saved = {
+    name: getattr(jax.config, name)
+    for name in (
+      "jax_compilation_cache_dir",
+      "jax_persistent_cache_min_compile_time_secs",
+      "jax_persistent_cache_min_entry_size_bytes",
+    )
+  }
+  jax.config.update("jax_compilation_cache_dir", str(directory))
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+  jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+  yield
+  for name, value in saved.items():
+    jax.config.update(name, value)
 
 
 @pytest.fixture(autouse=True)
