@@ -61,6 +61,21 @@ def final_score(
   return float(np.mean(inside))
 
 
+def numeric_rows(evaluations: Sequence[Mapping[str, Any]]) -> list[dict[str, float]]:
+  """Evaluation rows (as eval.csv or a run result gives them) with their numeric fields as floats and the
+  others dropped, in step order."""
+  rows = [{k: float(v) for k, v in e.items() if _is_number(v)} for e in evaluations]
+  return sorted(rows, key=lambda e: e["step"])
+
+
+def _is_number(v: Any) -> bool:
+  try:
+    float(v)
+    return True
+  except (TypeError, ValueError):
+    return False
+
+
 def result_row(result: Any, step: int, *, has_values: bool = True) -> dict[str, Any]:
   """The eval.csv row of an EvalResult at `step` (value errors NaN for a policy without values)."""
   row = {"step": int(step), **result.summary()}

@@ -538,17 +538,6 @@ def _ray_sweep(
       ray.shutdown()
 
 
-@dataclasses.dataclass
-class TableResult:
-  csv_path: Path
-  outputs: dict[str, Any]
-  num_runs: int
-  ran: int
-  skipped: int
-  failures: list[tuple[str, str]]
-  wall_time_s: float
-
-
 def run_table(
   specs: Sequence[AtariRun],
   out: str | Path,
@@ -564,7 +553,7 @@ def run_table(
   run_progress: bool = False,
   tensorboard: bool = False,
   reps: int = 2000,
-) -> TableResult:
+) -> study_command.StudyResult:
   """Every unfinished run on `launcher`, then the tables from every finished run of `specs`."""
   if launcher not in LAUNCHERS:
     raise errors.ConfigError(f"--launcher {launcher!r}: expected one of {', '.join(LAUNCHERS)}")
@@ -588,9 +577,7 @@ def run_table(
   else:
     res = local.run_sweep(specs, fn, out, progress=progress)
   outputs = write_outputs(out, specs, reps=reps)
-  return TableResult(
-    out / "runs.csv", outputs, len(specs), len(res.rows), res.skipped, res.failures, time.perf_counter() - t0
-  )
+  return study_command.StudyResult.of_sweep(out, res, len(specs), t0, outputs=outputs)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -146,8 +146,7 @@ def _window_mean(evaluations: Sequence[dict[str, Any]], spec: RunSpec, key: str)
 
 
 def _metrics(spec: RunSpec, evaluations: Sequence[dict[str, Any]], extra: dict[str, Any]) -> dict[str, Any]:
-  evaluations = sorted(evaluations, key=lambda e: float(e["step"]))
-  evals = [{k: float(v) for k, v in e.items() if _is_number(v)} for e in evaluations]
+  evals = evaluation_lib.numeric_rows(evaluations)
   history = [(int(e["step"]), e["mean_return"]) for e in evals]
   return {
     "score": sweeps.protocol_score(history, spec.num_steps, spec.score_window),
@@ -157,14 +156,6 @@ def _metrics(spec: RunSpec, evaluations: Sequence[dict[str, Any]], extra: dict[s
     "num_evaluations": len(evals),
     **extra,
   }
-
-
-def _is_number(v: Any) -> bool:
-  try:
-    float(v)
-    return True
-  except (TypeError, ValueError):
-    return False
 
 
 def _train_metrics(run_dir: Path, keys: Sequence[str] = ("action_gap", "q_mean", "alpha")) -> dict[str, float]:
@@ -283,18 +274,6 @@ def fast_path_defaults(
   return bool(fuse), eval_backend
 
 
-@dataclasses.dataclass
-class StudyResult:
-  csv_path: Path
-  table_path: Path | None
-  figures: list[Path]
-  num_runs: int
-  ran: int
-  skipped: int
-  failures: list[tuple[str, str]]
-  wall_time_s: float
-
-
 def prepare_datasets(
   specs: Sequence[RunSpec], *, launcher: str, data_root: str | None, progress: bool = True
 ) -> list[str]:
@@ -358,7 +337,7 @@ def run_study(
   fuse: bool | None = None,
   workers: int | None = None,
   final_episodes: int | None = None,
-) -> StudyResult:
+) -> study_command.StudyResult:
   """Datasets, then every unfinished run on `launcher`, then the table and figures.
 
   The compiled path is the default (fast_path_defaults): each grid as one plan (`fuse`) and the
@@ -441,9 +420,7 @@ def run_study(
     concurrent = (workers or local.default_workers()) if fuse else 1
     res = local.run_sweep(specs, fn, out, progress=progress, group_fn=group_fn, group_by=group_by, workers=concurrent)
   table_path, figs = write_outputs(out, select=select) if outputs else (None, [])
-  return StudyResult(
-    out / "runs.csv", table_path, figs, len(specs), len(res.rows), res.skipped, res.failures, time.perf_counter() - t0
-  )
+  return study_command.StudyResult.of_sweep(out, res, len(specs), t0, table_path=table_path, figures=figs)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -296,9 +296,7 @@ def run_spec(spec: RunSpec, run_dir: Path, *, preset: ControlPreset, data_root: 
   dataset = ensure_datasets(preset, spec.task, spec.seed, (spec.epsilon,), data_root)[0]
   t0 = time.perf_counter()
   result = run_experiment(experiment_config(spec, preset, Path(run_dir), dataset))
-  evals = sorted(
-    ({k: float(v) for k, v in e.items() if _is_number(v)} for e in result.evaluations), key=lambda e: e["step"]
-  )
+  evals = evaluation_lib.numeric_rows(result.evaluations)
   history = [(int(e["step"]), e["mean_return"]) for e in evals]
   return {
     "score": sweeps.protocol_score(history, spec.num_steps, spec.score_window),
@@ -313,28 +311,8 @@ def run_spec(spec: RunSpec, run_dir: Path, *, preset: ControlPreset, data_root: 
   }
 
 
-def _is_number(v: Any) -> bool:
-  try:
-    float(v)
-    return True
-  except (TypeError, ValueError):
-    return False
-
-
 # ------------------------------------------------------------------------------------------------
 # The study
-
-
-@dataclasses.dataclass
-class StudyResult:
-  csv_path: Path
-  table_path: Path | None
-  figures: list[Path]
-  num_runs: int
-  ran: int
-  skipped: int
-  failures: list[tuple[str, str]]
-  wall_time_s: float
 
 
 def normalised_scores(rows: Sequence[dict[str, Any]], episode_steps: int) -> dict[str, dict[str, np.ndarray]]:
@@ -377,7 +355,7 @@ def run_study(
   num_cpus: int | None = None,
   data_root: str | None = None,
   progress: bool = True,
-) -> StudyResult:
+) -> study_command.StudyResult:
   """Datasets, then every unfinished run on `launcher`, then the table, aggregates and figures."""
   if launcher not in LAUNCHERS:
     raise errors.ConfigError(f"--launcher {launcher!r}: expected one of {LAUNCHERS}")
@@ -401,9 +379,7 @@ def run_study(
       prepare_datasets(preset, pending, launcher=launcher, data_root=data_root)
     res = local.run_sweep(specs, fn, out, progress=progress)
   table_path, figs = write_outputs(out, preset.episode_steps)
-  return StudyResult(
-    out / "runs.csv", table_path, figs, len(specs), len(res.rows), res.skipped, res.failures, time.perf_counter() - t0
-  )
+  return study_command.StudyResult.of_sweep(out, res, len(specs), t0, table_path=table_path, figures=figs)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -4,10 +4,35 @@ list them, record how the study was started, hand the launcher its options, and 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import time
 from pathlib import Path
 from typing import Any, Sequence
 
 from rbve.studies import tables
+
+
+@dataclasses.dataclass
+class StudyResult:
+  """How a study's sweep ended (what `finish` reports) and what the study wrote: runs.csv, then its table
+  and figures (bsuite, control) or its named outputs (the Atari table)."""
+
+  csv_path: Path
+  num_runs: int
+  ran: int
+  skipped: int
+  failures: list[tuple[str, str]]
+  wall_time_s: float
+  table_path: Path | None = None
+  figures: list[Path] = dataclasses.field(default_factory=list)
+  outputs: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+  @classmethod
+  def of_sweep(cls, out: str | Path, sweep: Any, num_runs: int, started: float, **written: Any) -> "StudyResult":
+    """The result of a study whose `local.run_sweep`-like `sweep` (rows, skipped, failures) began at
+    time.perf_counter() `started` and wrote OUT/runs.csv."""
+    elapsed = time.perf_counter() - started
+    return cls(Path(out) / "runs.csv", num_runs, len(sweep.rows), sweep.skipped, sweep.failures, elapsed, **written)
 
 
 def print_run_list(specs: Sequence[Any]) -> int:
