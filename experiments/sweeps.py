@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
 from typing import Any, ClassVar, Iterable, Sequence
 
 from rbve import errors
@@ -196,6 +197,22 @@ class RunSpec:
     digest = hashlib.sha1(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:8]
     coef = "none" if self.coefficient is None else f"{self.coefficient:g}"
     return f"{self.method}_{self.task}_eps{self.epsilon:g}_seed{self.seed}_lr{self.learning_rate:g}_coef{coef}_{digest}"
+
+  def experiment_fields(self, run_dir: str | os.PathLike) -> dict[str, Any]:
+    """The ExperimentConfig fields a study's run of this spec has whatever its data: the method and its
+    overrides, the schedule, the seed and RUN_DIR (no TensorBoard; the two newest checkpoints kept)."""
+    return {
+      "agent": self.method,
+      "num_steps": self.num_steps,
+      "agent_overrides": self.agent_overrides(),
+      "eval_every": self.eval_every,
+      "eval_episodes": self.eval_episodes,
+      "score_window": self.score_window,
+      "seed": self.seed,
+      "workdir": str(run_dir),
+      "tensorboard": False,
+      "keep_checkpoints": 2,
+    }
 
   def agent_overrides(self) -> dict[str, Any]:
     """AgentConfig overrides: learning rate, batch size, the coefficient's field, `extra`."""

@@ -109,20 +109,11 @@ def experiment_config(
   if spec.load_fraction != 1.0:
     load_kwargs = {"fraction": spec.load_fraction, "subsample": "episodes", "seed": spec.seed}
   return ExperimentConfig(
-    agent=spec.method,
+    **spec.experiment_fields(run_dir),
     dataset=dataset,
     task=spec.task,
-    num_steps=spec.num_steps,
-    agent_overrides=spec.agent_overrides(),
-    eval_every=spec.eval_every,
-    eval_episodes=spec.eval_episodes,
-    score_window=spec.score_window,
-    seed=spec.seed,
-    workdir=str(run_dir),
     progress=progress,
-    tensorboard=False,
     load_kwargs=load_kwargs,
-    keep_checkpoints=2,
     eval_backend=eval_backend,
     final_episodes=final_episodes,
   )

@@ -273,21 +273,12 @@ def _ensure_item(
 def experiment_config(spec: RunSpec, preset: ControlPreset, run_dir: Path, dataset: str) -> Any:
   d, t = control_envs.split_task(spec.task)
   return ExperimentConfig(
-    agent=spec.method,
+    **spec.experiment_fields(run_dir),
     dataset=dataset,
     loader="rlu_control",
     task=f"{control_envs.CONTROL_PREFIX}{d}/{t}",
     task_kwargs={"episode_steps": preset.episode_steps},
-    num_steps=spec.num_steps,
-    agent_overrides=spec.agent_overrides(),
-    eval_every=spec.eval_every,
-    eval_episodes=spec.eval_episodes,
-    score_window=spec.score_window,
-    seed=spec.seed,
-    workdir=str(run_dir),
     progress=False,
-    tensorboard=False,
-    keep_checkpoints=2,
   )
 
 
