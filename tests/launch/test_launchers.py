@@ -152,15 +152,17 @@ def importable_tests(monkeypatch):
 
 
 class MeetingGroup:
-  """A picklable group function for worker processes: each call waits (up to a minute) until `meet`
-  calls have arrived in `rendezvous`, fails once for `fail_id`, and reports its process and CPUs."""
+  """A picklable group function for worker processes: each call leaves `<run id>.<pid>` (holding its
+  CPUs) in `rendezvous` and waits (up to a minute) until `meet` calls have arrived, fails once for
+  `fail_id`, and reports its process and CPUs."""
 
   def __init__(self, rendezvous: str, meet: int, fail_id: str = ""):
     self.rendezvous, self.meet, self.fail_id = rendezvous, meet, fail_id
 
   def __call__(self, unit, dirs):
     folder = Path(self.rendezvous)
-    (folder / f"{unit[0].run_id}.{os.getpid()}").write_text("")
+    cpus = ",".join(map(str, sorted(os.sched_getaffinity(0))))
+    (folder / f"{unit[0].run_id}.{os.getpid()}").write_text(cpus)
     deadline = time.monotonic() + 60
     while len(list(folder.iterdir())) < self.meet:
       if time.monotonic() > deadline:
@@ -169,7 +171,6 @@ class MeetingGroup:
     if unit[0].run_id == self.fail_id and not (folder / "failed").exists():
       (folder / "failed").write_text("")
       raise RuntimeError("boom")
-    cpus = ",".join(map(str, sorted(os.sched_getaffinity(0))))
     return [{"score": synthetic_score(s), "pid": os.getpid(), "cpus": cpus} for s in unit]
 
 
@@ -186,9 +187,11 @@ def test_units_in_worker_processes_run_at_once_each_pinned_to_one_cpu(tmp_path, 
   )
   assert sorted(f[0] for f in res.failures) == sorted(s.run_id for s in specs[2:4])
   assert "RuntimeError: boom" in res.failures[0][1]
-  pids = {r["pid"] for r in res.rows}
-  assert len(pids) == 2 and os.getpid() not in pids
-  cpus = {r["pid"]: r["cpus"] for r in res.rows}
+  # Which process runs the units after the first two is a race (the one that failed may take none), so
+  # the processes and their CPUs are read from the rendezvous, where every unit left its mark.
+  cpus = {int(f.name.rsplit(".", 1)[1]): f.read_text() for f in meeting.iterdir() if f.name != "failed"}
+  assert len(cpus) == 2 and os.getpid() not in cpus
+  assert {r["pid"] for r in res.rows} <= set(cpus)
   assert all("," not in c for c in cpus.values())  # one CPU each
   if len(local.usable_cpus()) >= 2:
     assert len(set(cpus.values())) == 2
