@@ -25,7 +25,7 @@ from rbve import caching
 from rbve.agents import actors, ingraph_eval
 from rbve.environments import jax_bsuite
 from rbve.errors import ConfigError
-from rbve.experiments import recurrent
+from rbve.experiments import recurrent, sweeps
 from rbve.experiments.config import IN_GRAPH_BACKENDS
 
 EVAL_STREAM = 1  # np.random.SeedSequence([seed, step, EVAL_STREAM]) seeds evaluation `step`
@@ -59,6 +59,21 @@ def final_score(
   if not inside:
     inside = [float(max(evaluations, key=lambda e: e["step"])[key])]
   return float(np.mean(inside))
+
+
+def protocol_metrics(evaluations: Sequence[Mapping[str, Any]], num_steps: int, window: float) -> dict[str, Any]:
+  """A run's study metrics from its evaluation rows (eval.csv's or a run result's): `score`, D.1.1's
+  mean evaluation return over the final `window` of `num_steps`; the same window's mean over-estimation
+  and value errors where the rows have them; the last evaluation's return and the number of evaluations.
+  Raises ConfigError on a run without evaluations."""
+  evals = numeric_rows(evaluations)
+  history = [(int(e["step"]), e["mean_return"]) for e in evals]
+  metrics: dict[str, Any] = {"score": sweeps.protocol_score(history, num_steps, window)}
+  for key in ("overestimation_error", "value_error"):
+    if key in evals[-1]:
+      metrics[key] = final_score(evals, num_steps, window, key=key)
+  metrics.update(final_return=evals[-1]["mean_return"], num_evaluations=len(evals))
+  return metrics
 
 
 def numeric_rows(evaluations: Sequence[Mapping[str, Any]]) -> list[dict[str, float]]:

@@ -132,21 +132,8 @@ def _final_metrics(result: Any) -> dict[str, Any]:
   }
 
 
-def _window_mean(evaluations: Sequence[dict[str, Any]], spec: RunSpec, key: str) -> float:
-  return evaluation_lib.final_score(list(evaluations), spec.num_steps, spec.score_window, key=key)
-
-
 def _metrics(spec: RunSpec, evaluations: Sequence[dict[str, Any]], extra: dict[str, Any]) -> dict[str, Any]:
-  evals = evaluation_lib.numeric_rows(evaluations)
-  history = [(int(e["step"]), e["mean_return"]) for e in evals]
-  return {
-    "score": sweeps.protocol_score(history, spec.num_steps, spec.score_window),
-    "overestimation_error": _window_mean(evals, spec, "overestimation_error"),
-    "value_error": _window_mean(evals, spec, "value_error"),
-    "final_return": evals[-1]["mean_return"],
-    "num_evaluations": len(evals),
-    **extra,
-  }
+  return {**evaluation_lib.protocol_metrics(evaluations, spec.num_steps, spec.score_window), **extra}
 
 
 def _train_metrics(run_dir: Path, keys: Sequence[str] = ("action_gap", "q_mean", "alpha")) -> dict[str, float]:

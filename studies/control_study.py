@@ -287,15 +287,8 @@ def run_spec(spec: RunSpec, run_dir: Path, *, preset: ControlPreset, data_root: 
   dataset = ensure_datasets(preset, spec.task, spec.seed, (spec.epsilon,), data_root)[0]
   t0 = time.perf_counter()
   result = run_experiment(experiment_config(spec, preset, Path(run_dir), dataset))
-  evals = evaluation_lib.numeric_rows(result.evaluations)
-  history = [(int(e["step"]), e["mean_return"]) for e in evals]
   return {
-    "score": sweeps.protocol_score(history, spec.num_steps, spec.score_window),
-    "final_return": evals[-1]["mean_return"],
-    "num_evaluations": len(evals),
-    "value_error": evaluation_lib.final_score(evals, spec.num_steps, spec.score_window, key="value_error")
-    if evals and "value_error" in evals[-1]
-    else "",
+    **evaluation_lib.protocol_metrics(result.evaluations, spec.num_steps, spec.score_window),
     "episode_steps": preset.episode_steps,
     "data_source": preset.source,
     "train_wall_s": round(time.perf_counter() - t0, 3),
