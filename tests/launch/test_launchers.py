@@ -728,9 +728,9 @@ def test_a_study_holds_its_out_and_each_unit_its_runs(tmp_path, data_root):
   lock = json.dumps({"pid": holder.pid, "host": socket.gethostname(), "started": time.time(), "command": "rbve x"})
   study = tmp_path / "study"
 
-  def run():
+  def run():  # the grids one after another in this process: the locks are taken where each unit runs
     return bsuite_study.run_study(
-      specs, study, launcher="local", data_root=data_root, progress=False, final_episodes=0, outputs=False
+      specs, study, launcher="local", data_root=data_root, progress=False, final_episodes=0, outputs=False, workers=1
     )
 
   try:
