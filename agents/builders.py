@@ -11,7 +11,8 @@ Final public API (stable; rbve.experiments builds on it):
     .config -> AgentConfig;  .head -> the rbve.agents.heads Head object
     .make_networks(spec: EnvironmentSpec) -> AgentNetworks (RecurrentNetworks for recurrent cores)
     .make_learner(networks: AgentNetworks, spec: EnvironmentSpec | None = None, *,
-                  updates_per_call: int | None = None, traced: tuple[str, ...] = ()) -> Learner
+                  updates_per_call: int | None = None, traced: tuple[str, ...] = (),
+                  diagnostics: bool | None = None) -> Learner
     .make_policy(networks: AgentNetworks, evaluation: bool = True, epsilon: float | None = None)
         -> policy(policy_params: PolicyParams, key, observation [*obs])
            -> (action int32[], q float32[])
@@ -202,9 +203,10 @@ class AgentBuilder:
     *,
     updates_per_call: Optional[int] = None,
     traced: tuple[str, ...] = (),
+    diagnostics: Optional[bool] = None,
   ) -> Learner:
-    """The generic Learner for this config (`traced`: hyperparameters held in its state, see Learner).
-    `spec`, if given, is checked against the networks."""
+    """The generic Learner for this config (`traced`: hyperparameters held in its state, `diagnostics`:
+    its gradient diagnostics, see Learner). `spec`, if given, is checked against the networks."""
     if spec is not None and spec.num_actions != networks.num_actions:
       raise ConfigError(
         f"make_learner: spec has {spec.num_actions} actions, the networks "
@@ -216,6 +218,7 @@ class AgentBuilder:
       loss=self._head.make_loss(self._config),
       updates_per_call=updates_per_call,
       traced=tuple(traced),
+      diagnostics=diagnostics,
     )
 
   def make_policy(self, networks: AgentNetworks, evaluation: bool = True, epsilon: Optional[float] = None) -> Policy:

@@ -15,6 +15,9 @@ from rbve.errors import ConfigError
 # (jax-fused: that call also runs the K updates before the evaluation).
 EVAL_BACKENDS: tuple[str, ...] = ("python", "jax", "jax-fused")
 IN_GRAPH_BACKENDS: tuple[str, ...] = ("jax", "jax-fused")
+# ExperimentConfig.gradient_diagnostics=None: the learner's gradient diagnostics for runs of at least this
+# many updates (docs/decisions/0124-gradient-diagnostics-for-long-runs.md).
+GRADIENT_DIAGNOSTICS_MIN_STEPS = 20_000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,6 +72,12 @@ class ExperimentConfig:
       rbve.experiments.evaluation.final_seed, apart from the training-time evaluations) and their returns
       go to <workdir>/final_returns.npy (0: none). Not part of the run record: a finished run evaluated
       again with another count keeps its training; a rerun reads the file instead of playing again.
+    gradient_diagnostics: log each loss part's gradient norm and share once per compiled call
+      (rbve.agents.learning.Learner diagnostics: <part>_grad_norm, <part>_grad_share in train.csv).
+      None: for runs of at least GRADIENT_DIAGNOSTICS_MIN_STEPS updates (calls of 100 updates or
+      more), where their compile time (a forward and a backward pass per part, about 1.5 s on a CPU
+      core) is small against the training's; True or False: always or never. They change no number
+      of the training; not part of the run record, so a run resumed with another setting continues.
   """
 
   agent: str
@@ -98,6 +107,15 @@ class ExperimentConfig:
   shuffle_buffer: int = 20_000
   eval_backend: str = "python"
   final_episodes: int = 0
+  gradient_diagnostics: bool | None = None
+
+  @property
+  def learner_diagnostics(self) -> bool | None:
+    """The learner's `diagnostics` argument: the explicit setting, else None (the learner's own rule,
+    calls of at least 100 updates) for runs of GRADIENT_DIAGNOSTICS_MIN_STEPS updates or more, else False."""
+    if self.gradient_diagnostics is not None:
+      return bool(self.gradient_diagnostics)
+    return None if self.num_steps >= GRADIENT_DIAGNOSTICS_MIN_STEPS else False
 
   @property
   def checkpoint_interval(self) -> int:
@@ -136,6 +154,8 @@ class ExperimentConfig:
       value = getattr(self, name)
       if not isinstance(value, int) or value < 1:
         raise ConfigError(f"{name} must be a positive integer, got {value!r}")
+    if self.gradient_diagnostics not in (None, True, False):
+      raise ConfigError(f"gradient_diagnostics must be True, False or None, got {self.gradient_diagnostics!r}")
     if not isinstance(self.final_episodes, int) or self.final_episodes < 0:
       raise ConfigError(f"final_episodes must be an integer >= 0, got {self.final_episodes!r}")
     for name in ("eval_every", "checkpoint_every", "log_every"):

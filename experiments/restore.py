@@ -257,19 +257,27 @@ class Program:
 _PROGRAMS = caching.Memo(8)
 
 
-def program(agent: AgentConfig, spec: Any, updates_per_call: int, traced: tuple[str, ...] = ()) -> Program:
-  """The Program of (agent, spec, K, traced hyperparameters), reused in-process: learners and policies
-  are stateless apart from their jit caches, so runs of one agent in one process compile the update and
-  policy once. `traced`: what the learner holds in its state (Learner(traced=...)), for plans of
-  several members."""
+def program(
+  agent: AgentConfig,
+  spec: Any,
+  updates_per_call: int,
+  traced: tuple[str, ...] = (),
+  diagnostics: bool | None = None,
+) -> Program:
+  """The Program of (agent, spec, K, traced hyperparameters, gradient diagnostics), reused in-process:
+  learners and policies are stateless apart from their jit caches, so runs of one agent in one process
+  compile the update and policy once. `traced`: what the learner holds in its state (Learner(traced=...)),
+  for plans of several members; `diagnostics`: Learner(diagnostics=...)."""
 
   def make() -> Program:
     builder = builder_of(agent)
     networks = builder.make_networks(spec)
-    learner = builder.make_learner(networks, spec, updates_per_call=int(updates_per_call), traced=tuple(traced))
+    learner = builder.make_learner(
+      networks, spec, updates_per_call=int(updates_per_call), traced=tuple(traced), diagnostics=diagnostics
+    )
     return Program(builder, networks, learner, builder.make_policy(networks, evaluation=True))
 
-  return _PROGRAMS.get((agent, tuple(spec), int(updates_per_call), tuple(traced)), make)
+  return _PROGRAMS.get((agent, tuple(spec), int(updates_per_call), tuple(traced), diagnostics), make)
 
 
 def has_values(builder: Any) -> bool:

@@ -24,7 +24,7 @@ from typing import Any
 from rbve import environments
 from rbve.datasets import bsuite_generation, loaders, memory_generation, minari_loader, rlu_atari
 from rbve.errors import ConfigError
-from rbve.experiments.config import EVAL_BACKENDS, ExperimentConfig
+from rbve.experiments.config import EVAL_BACKENDS, GRADIENT_DIAGNOSTICS_MIN_STEPS, ExperimentConfig
 from rbve.experiments.run import RESULT_FILE, run_experiment
 from rbve.overrides import parse_overrides
 
@@ -159,6 +159,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--no-progress", action="store_true", help="no progress bar")
   parser.add_argument("--no-tensorboard", action="store_true", help="no TensorBoard event files")
   parser.add_argument(
+    "--gradient-diagnostics",
+    action=argparse.BooleanOptionalAction,
+    default=None,
+    help="log each loss part's gradient norm and share once per compiled call (train.csv, TensorBoard); "
+    f"default: for runs of at least {GRADIENT_DIAGNOSTICS_MIN_STEPS:,} updates",
+  )
+  parser.add_argument(
     "--streaming",
     action="store_true",
     help="stream the dataset from disk (tf.data, shuffle buffer) instead of loading "
@@ -245,6 +252,7 @@ def config_from_args(args: argparse.Namespace):
     streaming=args.streaming,
     shuffle_buffer=args.shuffle_buffer,
     eval_backend=args.eval_backend,
+    gradient_diagnostics=args.gradient_diagnostics,
   )
 
 

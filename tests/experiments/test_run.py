@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import signal
 import subprocess
@@ -20,7 +21,7 @@ from rbve.agents import actors
 from rbve.errors import ConfigError
 from rbve.experiments import checkpointing
 from rbve.experiments import logging as exp_logging
-from rbve.experiments.config import ExperimentConfig
+from rbve.experiments.config import GRADIENT_DIAGNOSTICS_MIN_STEPS, ExperimentConfig
 from rbve.experiments.evaluation import final_score
 from rbve.experiments.plan import choose_updates_per_call
 from rbve.experiments.run import run_experiment
@@ -254,6 +255,33 @@ def test_same_seed_same_numbers(catch_dataset, tmp_path):
   assert wide == pytest.approx(np.mean([e["mean_return"] for e in a.evaluations[1:]]))
   summary = json.loads((tmp_path / "a" / "experiment.json").read_text())
   assert summary["final_score"] == a.final_score and summary["final_step"] == 600
+
+
+def test_gradient_diagnostics_are_for_long_runs_and_change_no_number(catch_dataset, tmp_path):
+  """gradient_diagnostics=None: the learner's own rule (calls of 100 updates or more) for runs of at least
+  GRADIENT_DIAGNOSTICS_MIN_STEPS updates, none for shorter ones; forced on, a short run logs each part's
+  gradient norm and share, and every other column, the evaluations and the state are those without."""
+  assert small_config(catch_dataset).learner_diagnostics is False  # 600 updates
+  assert small_config(catch_dataset, num_steps=GRADIENT_DIAGNOSTICS_MIN_STEPS).learner_diagnostics is None
+  assert small_config(catch_dataset, num_steps=GRADIENT_DIAGNOSTICS_MIN_STEPS - 100).learner_diagnostics is False
+  assert small_config(catch_dataset, gradient_diagnostics=False, num_steps=10**6).learner_diagnostics is False
+  with pytest.raises(ConfigError, match="gradient_diagnostics must be True, False or None, got 'yes'"):
+    small_config(catch_dataset, gradient_diagnostics="yes").validate()
+  plain = run_experiment(small_config(catch_dataset, tmp_path / "plain", agent="BR"))
+  forced = run_experiment(small_config(catch_dataset, tmp_path / "forced", agent="BR", gradient_diagnostics=True))
+
+  def rows(run: str, name: str) -> list[dict[str, str]]:
+    with (tmp_path / run / "logs" / name).open(newline="") as f:
+      return list(csv.DictReader(f))
+
+  without, with_ = rows("plain", "train.csv"), rows("forced", "train.csv")
+  assert len(without) == len(with_) == 6 and not any(k.endswith("_grad_share") for k in without[0])
+  for a, b in zip(without, with_):
+    assert {k: b[k] for k in a} == a
+    shares = float(b["td_loss_grad_share"]) + float(b["ranking_loss_grad_share"])
+    assert 0.0 < float(b["ranking_loss_grad_share"]) < 1.0 and shares == pytest.approx(1.0, abs=1e-6)
+  assert rows("plain", "eval.csv") == rows("forced", "eval.csv")
+  _assert_bitwise_equal(plain.state, forced.state)
 
 
 class Killed(Exception):
