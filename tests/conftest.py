@@ -9,29 +9,13 @@ session: a loaded program is the compiled one, so no number changes. It is set i
 the environment, so the subprocesses that tests start keep the CLI's own cache set-up (RBVE_COMPILE_CACHE
 =off in the environment turns the shared cache off). TensorFlow's and MuJoCo's
 start-up noise is turned off for the same processes, and every test restores os.environ when it ends.
-The packages with the longest tests are collected first (LONGEST_FIRST).
 """
 
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import pytest
-
-TESTS = Path(__file__).resolve().parent
-# The packages whose tests take longest on average, in that order, before the rest: pytest-xdist hands
-# tests out in collection order, so a session ends on short tests instead of one worker waiting behind
-# a minute-long study while the other is idle.
-LONGEST_FIRST = ("launch", "experiments", "core", "commands", "studies")
-
-
-def pytest_collection_modifyitems(items):
-  def rank(item) -> int:
-    package = Path(item.path).resolve().relative_to(TESTS).parts[0]
-    return LONGEST_FIRST.index(package) if package in LONGEST_FIRST else len(LONGEST_FIRST)
-
-  items.sort(key=rank)  # stable: each package keeps its own order
 
 
 @pytest.fixture(scope="session", autouse=True)
