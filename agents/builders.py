@@ -12,7 +12,7 @@ Final public API (stable; rbve.experiments builds on it):
     .make_networks(spec: EnvironmentSpec) -> AgentNetworks (RecurrentNetworks for recurrent cores)
     .make_learner(networks: AgentNetworks, spec: EnvironmentSpec | None = None, *,
                   updates_per_call: int | None = None, traced: tuple[str, ...] = (),
-                  diagnostics: bool | None = None) -> Learner
+                  diagnostics: bool | None = False) -> Learner
     .make_policy(networks: AgentNetworks, evaluation: bool = True, epsilon: float | None = None)
         -> policy(policy_params: PolicyParams, key, observation [*obs])
            -> (action int32[], q float32[])
@@ -203,7 +203,7 @@ class AgentBuilder:
     *,
     updates_per_call: Optional[int] = None,
     traced: tuple[str, ...] = (),
-    diagnostics: Optional[bool] = None,
+    diagnostics: Optional[bool] = False,
   ) -> Learner:
     """The generic Learner for this config (`traced`: hyperparameters held in its state, `diagnostics`:
     its gradient diagnostics, see Learner). `spec`, if given, is checked against the networks."""

@@ -56,9 +56,6 @@ from rbve.agents.config import AgentConfig
 from rbve.agents.loss_fns import LossParams
 from rbve.errors import ConfigError, NonFiniteLossError
 
-# Gradient diagnostics (Learner._gradient_diagnostics) run once per compiled call of at least this many
-# updates by default (their cost, a forward and a backward pass per loss part, is then under 1%).
-DIAGNOSTICS_MIN_K = 100
 DIAGNOSTICS_STREAM = 0x6469  # fold_in constant of the diagnostics' batch key
 
 
@@ -108,12 +105,17 @@ class Learner:
     update_pure(state, store) / update_batches_pure(state, batches) -> (state, K-means, first
         non-finite index per term): the traceable bodies the host calls compile and callers vmap
     policy_params(state) -> PolicyParams
-    updates_per_call (K), batch_size (B1), sample_batch_size (rows per update: B2 if reparametrised)
+    updates_per_call (K), batch_size (B1), sample_batch_size (rows per update: B2 if reparametrised),
+    gradient_diagnostics (whether the calls measure them)
   `store` is anything with a jit-safe `.sample(key, batch_size) -> batch` that is a pytree
   (rbve.datasets.DeviceStore of Transitions, DeviceSequenceStore of Sequences): the loss object
   says which batch kind it takes. Batches given to update_batches need `sample_batch_size` rows.
 
   `loss`: a loss object (rbve.agents.loss_fns); default `networks.head.make_loss(config)`.
+  `diagnostics`: also measure each loss part's gradient norm and share once per call
+  (`_gradient_diagnostics`; a forward and a backward pass per part, compiled into the update): True (a
+  ConfigError if the loss has no parts), None (where the loss has parts) or False (the default). Runs
+  choose by their length (rbve.experiments.config.ExperimentConfig.gradient_diagnostics).
   """
 
   def __init__(
@@ -124,7 +126,7 @@ class Learner:
     loss: Any = None,
     updates_per_call: Optional[int] = None,
     traced: Sequence[str] = (),
-    diagnostics: Optional[bool] = None,
+    diagnostics: Optional[bool] = False,
   ):
     self._networks = networks
     self._config = config
@@ -179,7 +181,7 @@ class Learner:
     can_diagnose = hasattr(loss, "parts") and not self._groups
     if diagnostics and not can_diagnose:
       raise ConfigError(f"agent {config.name}: its loss has no parts to take gradient diagnostics of")
-    self._diagnose = can_diagnose and (self._k >= DIAGNOSTICS_MIN_K if diagnostics is None else bool(diagnostics))
+    self._diagnose = can_diagnose and diagnostics is not False
 
     self._update_jit = jax.jit(self._update_many)
     self._update_batches_jit = jax.jit(self._update_batches_many)
@@ -271,6 +273,11 @@ class Learner:
   @property
   def sample_batch_size(self) -> int:
     return self._config.sample_batch_size
+
+  @property
+  def gradient_diagnostics(self) -> bool:
+    """Whether each call also measures the loss parts' gradients (<part>_grad_norm, <part>_grad_share)."""
+    return self._diagnose
 
   # -- state --------------------------------------------------------------------------------------
 

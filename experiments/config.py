@@ -15,9 +15,12 @@ from rbve.errors import ConfigError
 # (jax-fused: that call also runs the K updates before the evaluation).
 EVAL_BACKENDS: tuple[str, ...] = ("python", "jax", "jax-fused")
 IN_GRAPH_BACKENDS: tuple[str, ...] = ("jax", "jax-fused")
-# ExperimentConfig.gradient_diagnostics=None: the learner's gradient diagnostics for runs of at least this
-# many updates (docs/decisions/0124-gradient-diagnostics-for-long-runs.md).
+# ExperimentConfig.gradient_diagnostics=None: the learner's gradient diagnostics for runs of at least
+# GRADIENT_DIAGNOSTICS_MIN_STEPS updates in calls of at least GRADIENT_DIAGNOSTICS_MIN_K (their cost, a forward
+# and a backward pass per loss part once per call, is then under 1% of the training and a small part of
+# the compile time; docs/decisions/0124-gradient-diagnostics-for-long-runs.md).
 GRADIENT_DIAGNOSTICS_MIN_STEPS = 20_000
+GRADIENT_DIAGNOSTICS_MIN_K = 100
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,10 +77,11 @@ class ExperimentConfig:
       again with another count keeps its training; a rerun reads the file instead of playing again.
     gradient_diagnostics: log each loss part's gradient norm and share once per compiled call
       (rbve.agents.learning.Learner diagnostics: <part>_grad_norm, <part>_grad_share in train.csv).
-      None: for runs of at least GRADIENT_DIAGNOSTICS_MIN_STEPS updates (calls of 100 updates or
-      more), where their compile time (a forward and a backward pass per part, about 1.5 s on a CPU
-      core) is small against the training's; True or False: always or never. They change no number
-      of the training; not part of the run record, so a run resumed with another setting continues.
+      None: for runs of at least GRADIENT_DIAGNOSTICS_MIN_STEPS updates in calls of at least
+      GRADIENT_DIAGNOSTICS_MIN_K, where their compile time (a forward and a backward pass per part,
+      about 1.5 s on a CPU core) is small against the training's; True or False: always or never. They
+      change no number of the training; not part of the run record, so a run resumed with another
+      setting continues.
   """
 
   agent: str
@@ -109,13 +113,14 @@ class ExperimentConfig:
   final_episodes: int = 0
   gradient_diagnostics: bool | None = None
 
-  @property
-  def learner_diagnostics(self) -> bool | None:
-    """The learner's `diagnostics` argument: the explicit setting, else None (the learner's own rule,
-    calls of at least 100 updates) for runs of GRADIENT_DIAGNOSTICS_MIN_STEPS updates or more, else False."""
+  def learner_diagnostics(self, updates_per_call: int) -> bool | None:
+    """The learner's `diagnostics` for calls of `updates_per_call` updates: the explicit setting (True:
+    an agent whose loss has no parts is refused), else None (where the loss has parts) for runs of at
+    least GRADIENT_DIAGNOSTICS_MIN_STEPS updates in calls of at least GRADIENT_DIAGNOSTICS_MIN_K, else False."""
     if self.gradient_diagnostics is not None:
       return bool(self.gradient_diagnostics)
-    return None if self.num_steps >= GRADIENT_DIAGNOSTICS_MIN_STEPS else False
+    long = self.num_steps >= GRADIENT_DIAGNOSTICS_MIN_STEPS and updates_per_call >= GRADIENT_DIAGNOSTICS_MIN_K
+    return None if long else False
 
   @property
   def checkpoint_interval(self) -> int:

@@ -309,7 +309,7 @@ def prepare(configs: ExperimentConfig | Sequence[ExperimentConfig]) -> RunPlan:
       f"dataset {datasets[0]} has {'float' if data_spec.float_actions else 'discrete'} actions, task "
       f"{c0.task!r} {'float' if spec.continuous else 'discrete'} ones: pass the --task the dataset was recorded in"
     )
-  program = restore_lib.program(base, spec, k, traced, diagnostics=c0.learner_diagnostics)
+  program = restore_lib.program(base, spec, k, traced, diagnostics=c0.learner_diagnostics(k))
   evaluation = None
   if env_factory is not None:
     env_key = (

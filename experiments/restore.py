@@ -262,7 +262,7 @@ def program(
   spec: Any,
   updates_per_call: int,
   traced: tuple[str, ...] = (),
-  diagnostics: bool | None = None,
+  diagnostics: bool | None = False,
 ) -> Program:
   """The Program of (agent, spec, K, traced hyperparameters, gradient diagnostics), reused in-process:
   learners and policies are stateless apart from their jit caches, so runs of one agent in one process

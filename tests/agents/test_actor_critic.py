@@ -211,6 +211,16 @@ def same(a, b):
   return all(np.array_equal(x, y) for x, y in zip(leaves(a), leaves(b)))
 
 
+def test_gradient_diagnostics_where_the_loss_has_parts():
+  """Parameter groups take their own gradients, so an actor-critic loss has no parts to measure: None (a
+  long run's default) leaves the diagnostics off, True is refused by name."""
+  builder = builders.builder_for("TD3BC", batch_size=8, hidden_sizes=(8,))
+  networks = builder.make_networks(SPEC)
+  assert not builder.make_learner(networks, SPEC, diagnostics=None).gradient_diagnostics
+  with pytest.raises(ConfigError, match="agent TD3BC: its loss has no parts to take gradient diagnostics of"):
+    builder.make_learner(networks, SPEC, diagnostics=True)
+
+
 def test_td3bc_delays_the_actor_and_moves_the_targets_by_tau():
   builder = builders.builder_for("TD3BC", batch_size=8, hidden_sizes=(8,))
   networks = builder.make_networks(SPEC)

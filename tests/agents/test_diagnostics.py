@@ -111,7 +111,7 @@ def test_diagnostics_leave_training_unchanged_and_are_logged_per_call():
   s2, m2 = without.update(without.init(jax.random.PRNGKey(0)), store)
   chex_equal = jax.tree.map(lambda x, y: np.array_equal(np.asarray(x), np.asarray(y)), s1, s2)
   assert all(jax.tree.leaves(chex_equal))
-  assert "td_loss_grad_share" not in m1  # K = 5 < DIAGNOSTICS_MIN_K: off by default
+  assert "td_loss_grad_share" not in m1  # off unless asked for
   forced = type(with_diag)(b.make_networks(SPEC), b.config, updates_per_call=5, diagnostics=True)
   s3, m3 = forced.update(forced.init(jax.random.PRNGKey(0)), store)
   assert all(jax.tree.leaves(jax.tree.map(lambda x, y: np.array_equal(np.asarray(x), np.asarray(y)), s1, s3)))

@@ -21,7 +21,7 @@ from rbve.agents import actors
 from rbve.errors import ConfigError
 from rbve.experiments import checkpointing
 from rbve.experiments import logging as exp_logging
-from rbve.experiments.config import GRADIENT_DIAGNOSTICS_MIN_STEPS, ExperimentConfig
+from rbve.experiments.config import GRADIENT_DIAGNOSTICS_MIN_K, GRADIENT_DIAGNOSTICS_MIN_STEPS, ExperimentConfig
 from rbve.experiments.evaluation import final_score
 from rbve.experiments.plan import choose_updates_per_call
 from rbve.experiments.run import run_experiment
@@ -258,15 +258,22 @@ def test_same_seed_same_numbers(catch_dataset, tmp_path):
 
 
 def test_gradient_diagnostics_are_for_long_runs_and_change_no_number(catch_dataset, tmp_path):
-  """gradient_diagnostics=None: the learner's own rule (calls of 100 updates or more) for runs of at least
-  GRADIENT_DIAGNOSTICS_MIN_STEPS updates, none for shorter ones; forced on, a short run logs each part's
-  gradient norm and share, and every other column, the evaluations and the state are those without."""
-  assert small_config(catch_dataset).learner_diagnostics is False  # 600 updates
-  assert small_config(catch_dataset, num_steps=GRADIENT_DIAGNOSTICS_MIN_STEPS).learner_diagnostics is None
-  assert small_config(catch_dataset, num_steps=GRADIENT_DIAGNOSTICS_MIN_STEPS - 100).learner_diagnostics is False
-  assert small_config(catch_dataset, gradient_diagnostics=False, num_steps=10**6).learner_diagnostics is False
+  """gradient_diagnostics=None: on for runs of at least GRADIENT_DIAGNOSTICS_MIN_STEPS updates in calls of
+  at least GRADIENT_DIAGNOSTICS_MIN_K, off otherwise; forced on, a short run logs each part's gradient norm
+  and share, and every other column, the evaluations and the state are those without."""
+  long, k = GRADIENT_DIAGNOSTICS_MIN_STEPS, GRADIENT_DIAGNOSTICS_MIN_K
+  assert small_config(catch_dataset).learner_diagnostics(100) is False  # 600 updates
+  assert small_config(catch_dataset, num_steps=long).learner_diagnostics(k) is None  # where the loss has parts
+  assert small_config(catch_dataset, num_steps=long).learner_diagnostics(k - 1) is False
+  assert small_config(catch_dataset, num_steps=long - 100).learner_diagnostics(k) is False
+  assert small_config(catch_dataset, gradient_diagnostics=True).learner_diagnostics(1) is True
+  assert small_config(catch_dataset, gradient_diagnostics=False, num_steps=10**6).learner_diagnostics(k) is False
   with pytest.raises(ConfigError, match="gradient_diagnostics must be True, False or None, got 'yes'"):
     small_config(catch_dataset, gradient_diagnostics="yes").validate()
+  from rbve.experiments.plan import prepare
+
+  assert prepare(small_config(catch_dataset, agent="BR", num_steps=long)).learner.gradient_diagnostics
+  assert not prepare(small_config(catch_dataset, agent="BR", num_steps=long - 100)).learner.gradient_diagnostics
   plain = run_experiment(small_config(catch_dataset, tmp_path / "plain", agent="BR"))
   forced = run_experiment(small_config(catch_dataset, tmp_path / "forced", agent="BR", gradient_diagnostics=True))
 
