@@ -23,6 +23,13 @@ GRADIENT_DIAGNOSTICS_MIN_STEPS = 20_000
 GRADIENT_DIAGNOSTICS_MIN_K = 100
 
 
+def default_gradient_diagnostics(num_steps: int, updates_per_call: int) -> bool | None:
+  """The learner's `diagnostics` for a run of `num_steps` updates in calls of `updates_per_call` when the
+  run does not choose: None (where the agent's loss has parts) for a long run, else False."""
+  long = num_steps >= GRADIENT_DIAGNOSTICS_MIN_STEPS and updates_per_call >= GRADIENT_DIAGNOSTICS_MIN_K
+  return None if long else False
+
+
 @dataclasses.dataclass(frozen=True)
 class ExperimentConfig:
   """One run: train `agent` on `dataset` for `num_steps` learner updates, evaluating in `task`.
@@ -119,8 +126,7 @@ class ExperimentConfig:
     least GRADIENT_DIAGNOSTICS_MIN_STEPS updates in calls of at least GRADIENT_DIAGNOSTICS_MIN_K, else False."""
     if self.gradient_diagnostics is not None:
       return bool(self.gradient_diagnostics)
-    long = self.num_steps >= GRADIENT_DIAGNOSTICS_MIN_STEPS and updates_per_call >= GRADIENT_DIAGNOSTICS_MIN_K
-    return None if long else False
+    return default_gradient_diagnostics(self.num_steps, updates_per_call)
 
   @property
   def checkpoint_interval(self) -> int:

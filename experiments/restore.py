@@ -40,6 +40,7 @@ from rbve import io as rbve_io
 from rbve.agents import builders
 from rbve.agents.config import LATER_FIELDS, AgentConfig
 from rbve.experiments import checkpointing
+from rbve.experiments.config import default_gradient_diagnostics
 
 RUN_RECORD = "run.json"
 RECORD_FORMAT = "rbve.run"
@@ -399,7 +400,9 @@ def restore_agent(
   agent = agent_config_from_dict(record["agent"])
   spec = spec_from_dict(record["environment_spec"])
   k = int(updates_per_call or record["training"]["updates_per_call"])
-  made = program(agent, spec, k, traced_of(record))
+  # the run's own program where this process built it (the learner the run's default gave it)
+  diagnostics = default_gradient_diagnostics(int(record["training"]["num_steps"]), k)
+  made = program(agent, spec, k, traced_of(record), diagnostics=diagnostics)
   seed = int(record["training"]["seed"])
   restored = restore_checkpoint(checkpoint, made.learner, seed, record_path=run_dir)
   state = restored.tree["learner"]

@@ -289,6 +289,16 @@ def test_gradient_diagnostics_are_for_long_runs_and_change_no_number(catch_datas
     assert 0.0 < float(b["ranking_loss_grad_share"]) < 1.0 and shares == pytest.approx(1.0, abs=1e-6)
   assert rows("plain", "eval.csv") == rows("forced", "eval.csv")
   _assert_bitwise_equal(plain.state, forced.state)
+  from rbve.experiments import restore
+
+  # restoring a run in the process that trained it reuses the run's program (its learner, compiled policy),
+  # short or long
+  learner = prepare(small_config(catch_dataset, tmp_path / "plain", agent="BR")).learner
+  assert restore.restore_agent(tmp_path / "plain").learner is learner and not learner.gradient_diagnostics
+  paused = small_config(catch_dataset, tmp_path / "long", agent="BR", num_steps=long)
+  run_experiment(paused, stop_after=200)
+  learner = prepare(paused).learner
+  assert restore.restore_agent(tmp_path / "long").learner is learner and learner.gradient_diagnostics
 
 
 class Killed(Exception):
