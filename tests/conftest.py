@@ -3,20 +3,17 @@ datasets come from `rbve.datasets.testing`.
 
 The session gets its own dataset cache (RBVE_CACHE) unless one is set, so the tests neither read a user's
 ~/.cache/rbve nor write into it, and subprocesses the tests start inherit it. The test processes (the
-pytest-xdist workers of one session together) and every process they start share one JAX persistent
-compilation cache, so a program of equal HLO that several tests build (the same network on the same tiny
-dataset, in a test or in the `rbve` command it starts) compiles once per session: a loaded program is the
-compiled one, so no number changes. The test processes set it in JAX's config; their subprocesses get it
-through the CLI's own set-up, RBVE_COMPILE_CACHE=<the session's directory> in the environment (a test that
-checks where the CLI puts its cache sets its own). RBVE_COMPILE_CACHE=off turns the shared cache off, and a
-directory given there is used instead. TensorFlow's and MuJoCo's start-up noise is turned off for the same
-processes, and every test restores os.environ when it ends.
+pytest-xdist workers of one session together) share one JAX persistent compilation cache, so a program
+of equal HLO that several tests build (the same network on the same tiny dataset) compiles once per
+session: a loaded program is the compiled one, so no number changes. It is set in JAX's config, not in
+the environment, so the subprocesses that tests start keep the CLI's own cache set-up (RBVE_COMPILE_CACHE
+=off in the environment turns the shared cache off). TensorFlow's and MuJoCo's
+start-up noise is turned off for the same processes, and every test restores os.environ when it ends.
 """
 
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import pytest
 
@@ -37,16 +34,14 @@ def _hermetic_environment(tmp_path_factory):
 
 @pytest.fixture(scope="session", autouse=True)
 def _shared_compilation_cache(tmp_path_factory):
-  choice = os.environ.get("RBVE_COMPILE_CACHE", "").strip()
-  if choice.lower() in ("0", "off", "false", "no"):
+  if os.environ.get("RBVE_COMPILE_CACHE", "").strip().lower() in ("0", "off", "false", "no"):
     yield
     return
   import jax  # lazy: only the test processes need it here
 
   base = tmp_path_factory.getbasetemp()
-  directory = Path(choice) if choice else (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "xla"
-  directory.mkdir(parents=True, exist_ok=True)
-  os.environ["RBVE_COMPILE_CACHE"] = str(directory)  # the subprocesses' `rbve` (rbve.jax_runtime) uses it too
+  directory = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "xla"
+  directory.mkdir(exist_ok=True)
   saved = {
     name: getattr(jax.config, name)
     for name in (
@@ -61,8 +56,6 @@ def _shared_compilation_cache(tmp_path_factory):
   yield
   for name, value in saved.items():
     jax.config.update(name, value)
-  if not choice:
-    os.environ.pop("RBVE_COMPILE_CACHE", None)
 
 
 @pytest.fixture(autouse=True)

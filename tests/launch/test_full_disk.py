@@ -180,7 +180,7 @@ def test_a_full_compilation_cache_warns_and_the_run_completes(tmp_path):
       "--no-tensorboard",
       "--workdir",
       str(tmp_path / "run"),
-      env_extra={"RBVE_CACHE": str(cache), "RBVE_COMPILE_CACHE": ""},  # the CLI's default: $RBVE_CACHE/xla
+      env_extra={"RBVE_CACHE": str(cache)},
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "compilation cache" in proc.stderr and str(cache) in proc.stderr  # one warning names it
