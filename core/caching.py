@@ -9,13 +9,24 @@ lets the runs and grids of one process compile each program once. Threads share 
 runs grids concurrently, docs/decisions/0115-concurrent-grids.md): lookups and insertions hold a lock;
 `make` runs outside it, so a slow build (a dataset read) never blocks another thread's lookup, and two
 threads that miss the same key at once both build and the first to finish is kept.
+
+`cache_home()` is where the on-disk caches live ($RBVE_CACHE, default ~/.cache/rbve): datasets/,
+episodes/ (decoded datasets) and xla/ (compiled programs).
 """
 
 from __future__ import annotations
 
 import collections
+import os
 import threading
-from typing import Any, Callable, Hashable, Optional
+from pathlib import Path
+from typing import Any, Callable, Hashable, Mapping, Optional
+
+
+def cache_home(environ: Mapping[str, str] = os.environ) -> Path:
+  """$RBVE_CACHE, or ~/.cache/rbve: the root of rbve's on-disk caches."""
+  base = environ.get("RBVE_CACHE")
+  return Path(base).expanduser() if base else Path.home() / ".cache" / "rbve"
 
 
 class Memo:

@@ -25,6 +25,8 @@ from typing import Mapping
 
 import numpy as np
 
+from rbve import caching
+
 COMPILE_CACHE_ENV = "RBVE_COMPILE_CACHE"
 ROLLED_THREEFRY_ENV = "RBVE_ROLLED_THREEFRY"
 COMPILE_CACHE_MAX_BYTES = 2 << 30
@@ -87,8 +89,7 @@ def compilation_cache_environment(environ: Mapping[str, str]) -> dict[str, str]:
   if choice:
     directory = Path(choice).expanduser()
   else:
-    base = environ.get("RBVE_CACHE")
-    directory = (Path(base) if base else Path.home() / ".cache" / "rbve") / "xla"
+    directory = caching.cache_home(environ) / "xla"
   wanted = {
     "JAX_COMPILATION_CACHE_DIR": str(directory),
     "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",

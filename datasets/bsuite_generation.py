@@ -26,7 +26,9 @@ from typing import Any, Callable
 import numpy as np
 
 import rbve
-from rbve.datasets import online_dqn, rlds_writer
+from rbve import caching
+from rbve.datasets import episode_cache, online_dqn, rlds_writer, spec
+from rbve.datasets.rlds_reader import read_episodes
 from rbve.datasets.rlds_writer import METADATA_FILE, read_metadata, write_rlds
 from rbve.environments import bsuite_envs
 from rbve.errors import ConfigError, DatasetError
@@ -246,7 +248,17 @@ def generate_dataset(
   )
   # Written after the atomic rename; is_complete() also wants it: a run killed in between redoes it.
   write_training_log(path, stats, keep)
+  warm_episode_cache(path)
   return path
+
+
+def warm_episode_cache(path: str | os.PathLike) -> None:
+  """Reads a dataset just written once, here where TensorFlow is loaded, so that the processes that then
+  read it with the default options (a study's grid workers, `rbve train`) load its decoded copy without
+  TensorFlow (episode_cache; nothing when the cache is off)."""
+  if episode_cache.enabled():
+    spec.read_spec(path)
+    read_episodes(path)
 
 
 def dataset_relpath(task: str, epsilon: float, seed: int) -> Path:
@@ -256,8 +268,7 @@ def dataset_relpath(task: str, epsilon: float, seed: int) -> Path:
 
 def cache_root() -> Path:
   """$RBVE_CACHE/datasets, or ~/.cache/rbve/datasets."""
-  base = os.environ.get("RBVE_CACHE")
-  return (Path(base).expanduser() if base else Path.home() / ".cache" / "rbve") / "datasets"
+  return caching.cache_home() / "datasets"
 
 
 def is_complete(path: str | os.PathLike) -> bool:

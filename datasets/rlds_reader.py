@@ -21,6 +21,7 @@ from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 
+from rbve.datasets import episode_cache
 from rbve.datasets.rlds_writer import read_metadata
 from rbve.datasets.tensorflow_import import tf_module, tfds_module
 from rbve.errors import ConfigError, DatasetError
@@ -783,7 +784,29 @@ def read_episodes(
     required: step fields that must exist (checked before reading).
     fraction, seed: keep round(fraction * E) episodes chosen with `seed` (see `select_episodes`).
     validate: run `validate_episodes` on what was read.
+
+  A local directory read once is loaded again from its decoded copy, without TensorFlow, until any of its
+  files changes (`episode_cache`).
   """
+  arguments = dict(
+    split=split,
+    step_fields=None if step_fields is None else list(step_fields),
+    episode_fields=None if episode_fields is None else list(episode_fields),
+    required=list(required),
+    fraction=float(fraction),
+    seed=int(seed) if fraction < 1.0 else 0,  # every episode: the seed chooses nothing
+    validate=bool(validate),
+  )
+  key = episode_cache.entry_key("episodes", source, arguments, data_dir=data_dir)
+  kept = episode_cache.load_episodes(key)
+  if kept is not None:
+    return Episodes(str(Path(os.fspath(source)).expanduser()), **kept)
+  episodes = _read_episodes(source, data_dir, split, step_fields, episode_fields, required, fraction, seed, validate)
+  episode_cache.save_episodes(key, episodes)
+  return episodes
+
+
+def _read_episodes(source, data_dir, split, step_fields, episode_fields, required, fraction, seed, validate):
   opened = open_source(source, data_dir=data_dir, split=split)
   check_features(opened, required)
   if step_fields is not None:

@@ -16,7 +16,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from rbve.datasets import loaders, minari_loader
+from rbve.datasets import episode_cache, loaders, minari_loader
 from rbve.datasets import options as options_lib
 from rbve.datasets.rlds_reader import open_source
 from rbve.datasets.store import ObservationSpec
@@ -25,6 +25,8 @@ from rbve.datasets.store import ObservationSpec
 FLOAT_ACTION_LOADERS = ("rlu_control",)
 # Loaders whose actions are always discrete (RL Unplugged Atari, DMLab).
 DISCRETE_ACTION_LOADERS = ("rlu_atari", "rlu_dmlab")
+# Loaders whose spec comes from a local RLDS directory's TFDS features (a TensorFlow import to read).
+FEATURE_SPEC_LOADERS = ("rlds", "sequences")
 
 
 class DataSpec(NamedTuple):
@@ -45,12 +47,19 @@ def read_spec(source: str | os.PathLike, loader: str = "rlds", **load_kwargs: An
   the loader's defaults for the rest), from the dataset's features or spaces alone."""
   batches = loaders.batches_of(loader)
   options = options_lib.options_for(loader, values=load_kwargs)
+  kwargs = options.kwargs()
+  key = None
+  if loader in FEATURE_SPEC_LOADERS:  # read from TFDS features: kept once read (episode_cache)
+    arguments = {"loader": loader, "split": kwargs.get("split", "train"), "frame_stack": kwargs.get("frame_stack", 1)}
+    key = episode_cache.entry_key("spec", source, arguments, data_dir=kwargs.get("data_dir"))
+  kept = episode_cache.load_json(key)
+  if kept is not None:
+    return DataSpec(ObservationSpec(tuple(kept["shape"]), np.dtype(kept["dtype"])), kept["float_actions"], batches)
   observation = loaders.get(loader).spec(source, options)
-  return DataSpec(
-    ObservationSpec(tuple(observation.shape), np.dtype(observation.dtype)),
-    _float_actions(source, loader, options.kwargs()),
-    batches,
-  )
+  shape, dtype = tuple(observation.shape), np.dtype(observation.dtype)
+  spec = DataSpec(ObservationSpec(shape, dtype), _float_actions(source, loader, kwargs), batches)
+  episode_cache.save_json(key, {"shape": list(shape), "dtype": dtype.str, "float_actions": spec.float_actions})
+  return spec
 
 
 def _float_actions(source: Any, loader: str, kwargs: dict[str, Any]) -> bool:
