@@ -3,8 +3,8 @@
 `atomic_write(path, data)` writes `data` (str or bytes) to a temp file beside `path`, fsyncs it and
 moves it into place with `os.replace`, so a reader sees the old file or the new one, never a part.
 `read_csv(path)` returns the rows of a CSV file as dicts (no file: no rows); `read_csv_table` also
-returns its header. `append_line(path, text)` appends to a file and, when the write fails (a full disk),
-cuts the file back to its length before, so no partial line is left.
+returns its header. `append_line(path, text)` (and `append_bytes`) appends to a file and, when the write
+fails (a full disk), cuts the file back to its length before, so no partial line is left.
 
 A write that fails for lack of space raises DiskFullError (`disk_full(e, path)` builds it from any
 OSError or TensorFlow error that means ENOSPC): one line naming the path, what was kept, and the fix.
@@ -68,8 +68,12 @@ def atomic_write(path: str | os.PathLike, data: str | bytes) -> Path:
 
 def append_line(path: str | os.PathLike, text: str) -> None:
   """Appends `text` to `path`, fsynced; on a failed write the file is cut back to its length before."""
+  append_bytes(path, text.encode(), "its rows before this one are kept")
+
+
+def append_bytes(path: str | os.PathLike, data: bytes, kept: str = "what it held before is kept") -> None:
+  """Appends `data` to `path`, fsynced; on a failed write the file is cut back to its length before."""
   path = Path(path)
-  data = text.encode()
   fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
   try:
     before = os.fstat(fd).st_size
@@ -84,7 +88,7 @@ def append_line(path: str | os.PathLike, text: str) -> None:
       except OSError:
         pass
       if is_disk_full(e):
-        raise disk_full(e, path, "its rows before this one are kept") from e
+        raise disk_full(e, path, kept) from e
       raise
   finally:
     os.close(fd)

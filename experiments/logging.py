@@ -12,17 +12,21 @@ from __future__ import annotations
 
 import csv
 import io
+import itertools
 import os
+import socket
 import sys
+import time
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 
 from rbve import io as rbve_io
-from rbve.datasets.rlds_reader import tf_module
+from rbve.experiments import tensorboard_events
 
 STEP = "step"
+_WRITERS = itertools.count()  # a process's event files get distinct names, as TensorFlow's do
 
 
 def _format(value: Any) -> str:
@@ -119,57 +123,60 @@ class CsvLogger:
 
 
 class TensorBoardLogger:
-  """Scalars to TensorBoard event files (`tf.summary.create_file_writer`), tag `<label>/<key>`.
+  """Scalars to a TensorBoard event file (`tensorboard_events`: what `tf.summary.scalar` writes, without
+  TensorFlow), tag `<label>/<key>`, one event per row. A new logger (a resumed run) starts a new file
+  beside the earlier ones, as TensorFlow's writers do.
 
-  Written with the core op `tf.summary.write` and the 'scalars' plugin metadata (what
-  `tf.summary.scalar` writes), so the `tensorboard` package is needed only to view the files.
+  Events are buffered and appended on `flush()` (and every MAX_QUEUE events or FLUSH_SECONDS); an append
+  that fails (a full disk) cuts the file back to its last whole event, so the file stays readable.
   """
 
-  def __init__(self, logdir: str | os.PathLike):
-    from tensorflow.core.framework import summary_pb2
+  MAX_QUEUE = 10  # tf.summary.create_file_writer's defaults
+  FLUSH_SECONDS = 120.0
 
-    tf = tf_module()
-    self._tf = tf
-    self._metadata = summary_pb2.SummaryMetadata(
-      plugin_data=summary_pb2.SummaryMetadata.PluginData(plugin_name="scalars")
-    )
-    self._writer = tf.summary.create_file_writer(str(logdir))
+  def __init__(self, logdir: str | os.PathLike):
     self._logdir = Path(logdir)
+    self._logdir.mkdir(parents=True, exist_ok=True)
+    now = time.time()
+    name = f"events.out.tfevents.{int(now):010d}.{socket.gethostname()}.{os.getpid()}.{next(_WRITERS)}.v2"
+    self._path = self._logdir / name
+    self._pending = [tensorboard_events.record(tensorboard_events.file_version_event(now))]
+    self._last_flush = now
+    self.flush()
+
+  @property
+  def path(self) -> Path:
+    return self._path
 
   def write(self, label: str, row: Mapping[str, Any]) -> None:
+    scalars = []
+    for key, value in row.items():
+      if key == STEP:
+        continue
+      try:
+        scalars.append((f"{label}/{key}", float(value)))
+      except (TypeError, ValueError):
+        continue
+    event = tensorboard_events.scalars_event(time.time(), int(row[STEP]), scalars)
+    self._pending.append(tensorboard_events.record(event))
+    if len(self._pending) >= self.MAX_QUEUE or time.time() - self._last_flush >= self.FLUSH_SECONDS:
+      self.flush()
+
+  def flush(self) -> None:
+    if not self._pending:
+      return
+    data = b"".join(self._pending)
     try:
-      self._write(label, row)
+      rbve_io.append_bytes(self._path, data)
     except Exception as e:  # a full disk under the event files: one line naming them
       if rbve_io.is_disk_full(e):
         raise rbve_io.disk_full(e, self._logdir, "the events written before are kept, readable") from None
       raise
-
-  def _write(self, label: str, row: Mapping[str, Any]) -> None:
-    step = int(row[STEP])
-    with self._writer.as_default():
-      for key, value in row.items():
-        if key == STEP:
-          continue
-        try:
-          value = float(value)
-        except (TypeError, ValueError):
-          continue
-        tensor = self._tf.constant(value, self._tf.float32)
-        self._tf.summary.write(f"{label}/{key}", tensor, step=step, metadata=self._metadata)
-
-  def flush(self) -> None:
-    try:
-      self._writer.flush()
-    except Exception as e:
-      if rbve_io.is_disk_full(e):
-        raise rbve_io.disk_full(e, self._logdir, "the events written before are kept, readable") from None
-      raise
+    self._pending = []
+    self._last_flush = time.time()
 
   def close(self) -> None:
-    try:
-      self.flush()
-    finally:
-      self._writer.close()
+    self.flush()
 
 
 class ProgressBar:

@@ -539,6 +539,9 @@ def _execute(plan: RunPlan, *, stop_after: int | None, callbacks: Sequence[Callb
     }
 
   def save(at: int, state: Any) -> None:
+    for logger in loggers:  # the TensorBoard events up to the checkpoint are on disk with it
+      if logger is not None:
+        logger.flush()
     if not plan.stacked:
       m = members[0]
       if m.workdir is None:

@@ -54,10 +54,16 @@ def train_args(dataset, workdir, *extra):
   ]
 
 
-def rbve_subprocess(args):
+# `rbve <args>` in a new process that then says whether it imported TensorFlow
+_CLI = "import sys; from rbve import cli; rc = cli.main(sys.argv[1:]); print('tensorflow' in sys.modules); sys.exit(rc)"
+
+
+def rbve_subprocess(args, *, tensorflow=None):
   env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
-  proc = subprocess.run([sys.executable, "-m", "rbve.cli", *args], capture_output=True, text=True, env=env, timeout=600)
+  proc = subprocess.run([sys.executable, "-c", _CLI, *args], capture_output=True, text=True, env=env, timeout=600)
   assert proc.returncode == 0, proc.stderr[-3000:]
+  if tensorflow is not None:
+    assert proc.stdout.splitlines()[-1] == str(tensorflow), proc.stdout[-2000:]
   return proc.stdout
 
 
@@ -67,7 +73,9 @@ def test_train_command_end_to_end_paused_and_resumed_in_new_processes(tiny_catch
   out = rbve_subprocess(train_args(tiny_catch, workdir, "--stop-after", "200"))
   assert "paused at step 200 of 400" in out and "final score" not in out
   assert (workdir / "checkpoints" / "latest").read_text() == "ckpt_0000000200"
-  out = rbve_subprocess(train_args(tiny_catch, workdir))
+  # It reads the dataset the first one read from the episode cache and writes its TensorBoard events
+  # without TensorFlow: it never imports it (decisions/0125)
+  out = rbve_subprocess(train_args(tiny_catch, workdir), tensorflow=False)
   summary_line = [line for line in out.splitlines() if "final score" in line]
   assert len(summary_line) == 1 and "BR catch seed 0" in summary_line[0]
   assert "400 updates" in summary_line[0] and "resumed from step 200" in summary_line[0]
