@@ -58,13 +58,24 @@ def _shared_compilation_cache(tmp_path_factory):
     jax.config.update(name, value)
 
 
-@pytest.fixture(autouse=True)
-def _environment_restored():
-  """Each test leaves os.environ as it found it: `rbve.cli.main` called in-process sets JAX's compilation
-  cache variables for the process and its children, which would otherwise reach the subprocesses of
-  later tests (a test that gives a subprocess its own RBVE_CACHE would find JAX's cache elsewhere)."""
+def _restored_environment():
   saved = dict(os.environ)
   yield
   if os.environ != saved:
     os.environ.clear()
     os.environ.update(saved)
+
+
+@pytest.fixture(autouse=True)
+def _environment_restored():
+  """Each test leaves os.environ as it found it: `rbve.cli.main` called in-process sets JAX's compilation
+  cache variables for the process and its children, which would otherwise reach the subprocesses of
+  later tests (a test that gives a subprocess its own RBVE_CACHE would find JAX's cache elsewhere)."""
+  yield from _restored_environment()
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _module_environment_restored():
+  """The same for each module: a module-scoped fixture that calls `rbve.cli.main` (set up before any
+  test's own restore) changes the environment of that module's tests only."""
+  yield from _restored_environment()
