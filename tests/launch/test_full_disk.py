@@ -184,4 +184,5 @@ def test_a_full_compilation_cache_warns_and_the_run_completes(tmp_path):
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "compilation cache" in proc.stderr and str(cache) in proc.stderr  # one warning names it
+    assert "the decoded dataset is not kept" in proc.stderr  # the episode cache's one warning (0125)
   assert np.isfinite(float((tmp_path / "run" / "logs" / "eval.csv").read_text().splitlines()[1].split(",")[1]))
