@@ -15,6 +15,8 @@ from __future__ import annotations
 import struct
 from typing import Iterable
 
+import numpy as np
+
 _POLY = 0x82F63B78  # CRC-32C (Castagnoli), reflected
 
 
@@ -76,7 +78,9 @@ _FLOAT_SCALAR = _varint(1 << 3 | 0) + _varint(1) + _field(2, b"")  # TensorProto
 
 def _value(tag: str, value: float) -> bytes:
   """Summary.Value{tag (1), tensor (8): TensorProto{dtype, tensor_shape, float_val (5, packed)}, metadata (9)}."""
-  tensor = _FLOAT_SCALAR + _field(5, struct.pack("<f", value))
+  with np.errstate(over="ignore"):  # beyond float32's range: +-inf, as tf.constant(value, tf.float32) gives
+    single = np.asarray(value, "<f4").tobytes()
+  tensor = _FLOAT_SCALAR + _field(5, single)
   return _field(1, tag.encode()) + _field(8, tensor) + _field(9, _SCALARS_METADATA)
 
 

@@ -27,7 +27,7 @@ def test_events_read_back_with_tensorflow(tmp_path):
   rows = [{"step": 100 * i, "loss": 1.5 / (i + 1), "q_mean": -3.25 * i, "note": "x", "flag": True} for i in range(13)]
   for row in rows:
     logger.write("train", row)
-  logger.write("eval", {"step": 1200, "eval_return": 0.5})
+  logger.write("eval", {"step": 1200, "eval_return": 0.5, "huge": 1e300})
   logger.close()
   files = sorted((tmp_path / "tb").glob("events.out.tfevents.*"))
   assert files == [logger.path]
@@ -40,6 +40,7 @@ def test_events_read_back_with_tensorflow(tmp_path):
       got[(value.tag, event.step)] = float(tf.make_ndarray(value.tensor))
   want = {(f"train/{k}", r["step"]): float(np.float32(r[k])) for r in rows for k in ("loss", "q_mean", "flag")}
   want[("eval/eval_return", 1200)] = 0.5
+  want[("eval/huge", 1200)] = float("inf")  # beyond float32: inf, as TensorFlow's writer gave
   assert got == want  # the text column is left out, the bool written as 1.0
 
 
