@@ -74,7 +74,7 @@ def test_train_command_end_to_end_paused_and_resumed_in_new_processes(tiny_catch
   assert "paused at step 200 of 400" in out and "final score" not in out
   assert (workdir / "checkpoints" / "latest").read_text() == "ckpt_0000000200"
   # It reads the dataset the first one read from the episode cache and writes its TensorBoard events
-  # without TensorFlow: it never imports it (decisions/0125)
+  # without TensorFlow: it never imports it (decisions/0125, 0126)
   out = rbve_subprocess(train_args(tiny_catch, workdir), tensorflow=False)
   summary_line = [line for line in out.splitlines() if "final score" in line]
   assert len(summary_line) == 1 and "BR catch seed 0" in summary_line[0]
