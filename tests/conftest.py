@@ -2,13 +2,16 @@
 datasets come from `rbve.datasets.testing`.
 
 The session gets its own dataset cache (RBVE_CACHE) unless one is set, so the tests neither read a user's
-~/.cache/rbve nor write into it, and subprocesses the tests start inherit it. The test processes (the
-pytest-xdist workers of one session together) share one JAX persistent compilation cache, so a program
-of equal HLO that several tests build (the same network on the same tiny dataset) compiles once per
-session: a loaded program is the compiled one, so no number changes. It is set in JAX's config, not in
-the environment, so the subprocesses that tests start keep the CLI's own cache set-up (RBVE_COMPILE_CACHE
-=off in the environment turns the shared cache off). TensorFlow's and MuJoCo's
-start-up noise is turned off for the same processes, and every test restores os.environ when it ends.
+~/.cache/rbve nor write into it, and subprocesses the tests start inherit it. Every process of one session
+(the pytest-xdist workers, the CLI runs, doc examples, worker processes and Ray workers the tests start)
+shares one JAX persistent compilation cache, so a program of equal HLO that several tests build (the same
+network on the same tiny dataset, a grid run in this process and again in worker processes) compiles once
+per session: a loaded program is the compiled one, so no number changes. It is set in JAX's config for
+the test processes and in JAX's own environment variables for their children, which the CLI then leaves
+as they are (a user's JAX settings win, rbve.jax_runtime); a test of the CLI's own cache set-up gives its
+subprocess an environment without them (RBVE_COMPILE_CACHE=off in the environment turns the shared cache
+off). TensorFlow's and MuJoCo's start-up noise is turned off for the same processes, and every test
+restores os.environ when it ends.
 """
 
 from __future__ import annotations
@@ -53,9 +56,18 @@ def _shared_compilation_cache(tmp_path_factory):
   jax.config.update("jax_compilation_cache_dir", str(directory))
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
   jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+  children = {
+    "JAX_COMPILATION_CACHE_DIR": str(directory),
+    "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+    "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "-1",
+  }
+  added = {k: v for k, v in children.items() if k not in os.environ}
+  os.environ.update(added)
   yield
   for name, value in saved.items():
     jax.config.update(name, value)
+  for k in added:
+    os.environ.pop(k, None)
 
 
 def _restored_environment():

@@ -35,7 +35,11 @@ def tmpfs(path: Path, size: str):
 
 
 def _rbve(*argv: str, env_extra: dict | None = None) -> subprocess.CompletedProcess:
+  """`rbve ARGV` in a new process; one given its own RBVE_CACHE gets the CLI's compilation-cache set-up
+  there (the session's JAX_* cache variables, tests/conftest.py, are left out)."""
   env = dict(os.environ, PYTHONUNBUFFERED="1", **(env_extra or {}))
+  if "RBVE_CACHE" in (env_extra or {}):
+    env = {k: v for k, v in env.items() if not k.startswith("JAX_")}
   return subprocess.run([sys.executable, "-m", "rbve.cli", *argv], capture_output=True, text=True, env=env, timeout=600)
 
 
