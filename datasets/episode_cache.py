@@ -28,7 +28,7 @@ import os
 import warnings
 import zipfile
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -147,30 +147,40 @@ def save_episodes(key: str | None, episodes: Any) -> None:
   _write(_path(key, ".npz"), lambda f: np.savez(f, **arrays))
 
 
-def load_episodes(key: str | None) -> dict[str, Any] | None:
-  """The fields of the Episodes kept under `key` (steps, offsets, episode_fields, episode_ids,
-  metadata), or None."""
+def _kept(key: str | None, suffix: str, read: Callable[[Path], Any], faults: tuple[type[BaseException], ...]) -> Any:
+  """`read(path)` of the entry kept under `key`, marked as used; None where there is none, or where it
+  cannot be read (`faults`): that entry is dropped with a warning."""
   if key is None:
     return None
-  path = _path(key, ".npz")
+  path = _path(key, suffix)
   if not path.is_file():
     return None
   try:
-    with np.load(path, allow_pickle=False) as z:
-      arrays = {name: z[name] for name in z.files}
-    meta = json.loads(arrays.pop(_META).tobytes().decode())
-    episodes = {
-      "steps": _unflatten(arrays, "steps"),
-      "offsets": arrays["offsets"],
-      "episode_fields": _unflatten(arrays, "episode"),
-      "episode_ids": arrays["episode_ids"],
-      "metadata": meta["metadata"],
-    }
-  except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+    value = read(path)
+  except faults as e:
     _dropped(path, e)
     return None
   _touch(path)
-  return episodes
+  return value
+
+
+def _read_episodes(path: Path) -> dict[str, Any]:
+  with np.load(path, allow_pickle=False) as z:
+    arrays = {name: z[name] for name in z.files}
+  meta = json.loads(arrays.pop(_META).tobytes().decode())
+  return {
+    "steps": _unflatten(arrays, "steps"),
+    "offsets": arrays["offsets"],
+    "episode_fields": _unflatten(arrays, "episode"),
+    "episode_ids": arrays["episode_ids"],
+    "metadata": meta["metadata"],
+  }
+
+
+def load_episodes(key: str | None) -> dict[str, Any] | None:
+  """The fields of the Episodes kept under `key` (steps, offsets, episode_fields, episode_ids,
+  metadata), or None."""
+  return _kept(key, ".npz", _read_episodes, (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile))
 
 
 def save_json(key: str | None, value: Any) -> None:
@@ -179,18 +189,8 @@ def save_json(key: str | None, value: Any) -> None:
 
 
 def load_json(key: str | None) -> Any:
-  if key is None:
-    return None
-  path = _path(key, ".json")
-  if not path.is_file():
-    return None
-  try:
-    value = json.loads(path.read_text())
-  except (OSError, ValueError) as e:
-    _dropped(path, e)
-    return None
-  _touch(path)
-  return value
+  """The JSON value kept under `key`, or None."""
+  return _kept(key, ".json", lambda path: json.loads(path.read_text()), (OSError, ValueError))
 
 
 def _write(path: Path, write) -> None:

@@ -133,3 +133,12 @@ def test_entries_beyond_the_cap_are_dropped_oldest_first(cache, dataset, monkeyp
   read_episodes(dataset, fraction=0.5, seed=1)  # another entry of about the same size: the two exceed the cap
   (kept,) = cache.glob("episodes-*.npz")
   assert kept != old and not old.exists()
+
+
+def test_a_damaged_spec_entry_warns_names_it_and_is_read_again(cache, dataset):
+  spec = read_spec(dataset, "rlds")
+  (entry,) = cache.glob("spec-*.json")
+  entry.write_text('{"observation": ')  # cut short
+  with pytest.warns(UserWarning, match=entry.name):
+    assert read_spec(dataset, "rlds") == spec
+  assert read_spec(dataset, "rlds") == spec  # kept again, whole
