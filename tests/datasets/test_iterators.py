@@ -27,21 +27,25 @@ def standard_device(standard_path):
   return device_store(load_store(standard_path, frame_stack=2, n_step=2, discount=0.9))
 
 
+# One compiled draw of 64 for the tests below: a jitted `sample` alone (no loop around it) compiles for
+# about 10 CPU-seconds under rbve's CPU Threefry lowering (decision 0116), so they share it.
+_sample_64 = jax.jit(lambda s, k: s.sample(k, 64))
+
+
 def test_sample_is_uniform_with_replacement(standard_device):
-  batch = jax.jit(lambda s, k: s.sample(k, 16_000))(standard_device, jax.random.PRNGKey(0))
-  first = np.asarray(batch.observation[:, -1])  # s_t identifies the transition (values are unique)
-  values, counts = np.unique(first, return_counts=True)
+  keys = jax.random.split(jax.random.PRNGKey(0), 250)
+  first = np.concatenate([np.asarray(_sample_64(standard_device, k).observation[:, -1]) for k in keys])
+  values, counts = np.unique(first, return_counts=True)  # s_t identifies the transition (values are unique)
   np.testing.assert_array_equal(values, [0, 1, 2, 3, 100, 101, 102, 200])
-  expected = 16_000 / 8
+  expected = first.size / 8
   chi2 = float(((counts - expected) ** 2 / expected).sum())
   assert chi2 < 26.0, (chi2, counts)  # 7 degrees of freedom: P(chi2 > 26) < 0.1%
 
 
 def test_sample_is_deterministic_per_key_and_matches_host_gather(standard_path, standard_device):
-  sample = jax.jit(lambda s, k: s.sample(k, 64))
-  a = sample(standard_device, jax.random.PRNGKey(3))
-  b = sample(standard_device, jax.random.PRNGKey(3))
-  c = sample(standard_device, jax.random.PRNGKey(4))
+  a = _sample_64(standard_device, jax.random.PRNGKey(3))
+  b = _sample_64(standard_device, jax.random.PRNGKey(3))
+  c = _sample_64(standard_device, jax.random.PRNGKey(4))
   jax.tree.map(np.testing.assert_array_equal, a, b)
   assert not np.array_equal(a.observation, c.observation)
   host = load_store(standard_path, frame_stack=2, n_step=2, discount=0.9)
