@@ -268,7 +268,8 @@ def program(
   """The Program of (agent, spec, K, traced hyperparameters, gradient diagnostics), reused in-process:
   learners and policies are stateless apart from their jit caches, so runs of one agent in one process
   compile the update and policy once. `traced`: what the learner holds in its state (Learner(traced=...)),
-  for plans of several members; `diagnostics`: Learner(diagnostics=...)."""
+  for plans of several members; `diagnostics`: Learner(diagnostics=...). The key holds whether the learner
+  takes them, so None (where the loss has parts) shares the program of True or of False."""
 
   def make() -> Program:
     builder = builder_of(agent)
@@ -278,7 +279,11 @@ def program(
     )
     return Program(builder, networks, learner, builder.make_policy(networks, evaluation=True))
 
-  return _PROGRAMS.get((agent, tuple(spec), int(updates_per_call), tuple(traced), diagnostics), make)
+  key = (agent, tuple(spec), int(updates_per_call), tuple(traced))
+  if diagnostics is None:  # the learner decides (its loss has parts or not): building it compiles nothing
+    built = make()
+    return _PROGRAMS.get(key + (built.learner.gradient_diagnostics,), lambda: built)
+  return _PROGRAMS.get(key + (bool(diagnostics),), make)
 
 
 def has_values(builder: Any) -> bool:

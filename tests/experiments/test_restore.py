@@ -241,3 +241,28 @@ def test_dataset_atari_with_a_checkpoint_policy_plays_the_trained_greedy_policy(
   batch = played.gather(np.arange(len(played)))
   actions = [int(greedy(restored.policy_params, jax.random.PRNGKey(0), o)[0]) for o in batch.observation]
   assert list(np.asarray(batch.action)) == actions
+
+
+def test_diagnostics_none_shares_the_program_of_the_learner_it_builds():
+  """restore.program keys on whether the learner takes gradient diagnostics: None ("where the loss has
+  parts") is True's program for BR and False's for TD3BC, whose grouped loss has none."""
+  from rbve.agents import builders
+  from rbve.agents.config import agent_config
+
+  restore.clear_programs()
+  cases = (
+    ("BR", builders.EnvironmentSpec((4,), np.dtype(np.float32), 3), True),
+    ("TD3BC", builders.EnvironmentSpec((4,), np.dtype(np.float32), 0, (-1.0, -1.0), (1.0, 1.0)), False),
+  )
+  for name, spec, takes in cases:
+    agent = agent_config(name, batch_size=16, updates_per_call=5)
+    auto = restore.program(agent, spec, 5, diagnostics=None)
+    assert auto.learner.gradient_diagnostics is takes
+    assert restore.program(agent, spec, 5, diagnostics=takes) is auto
+    assert restore.program(agent, spec, 5, diagnostics=None) is auto
+  br = agent_config("BR", batch_size=16, updates_per_call=5)
+  off = restore.program(br, cases[0][1], 5, diagnostics=False)
+  assert off.learner.gradient_diagnostics is False and off is not restore.program(br, cases[0][1], 5, diagnostics=None)
+  with pytest.raises(ConfigError, match="no parts"):
+    restore.program(agent_config("TD3BC", batch_size=16, updates_per_call=5), cases[1][1], 5, diagnostics=True)
+  restore.clear_programs()
