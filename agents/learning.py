@@ -59,6 +59,12 @@ from rbve.errors import ConfigError, NonFiniteLossError
 DIAGNOSTICS_STREAM = 0x6469  # fold_in constant of the diagnostics' batch key
 
 
+def takes_gradient_diagnostics(loss: Any) -> bool:
+  """Whether a loss admits the learner's gradient diagnostics: it has parts (`loss.parts`) and no
+  parameter groups. Learner(diagnostics=None) takes them exactly then."""
+  return hasattr(loss, "parts") and not tuple(getattr(loss, "param_groups", ()) or ())
+
+
 class LearnerState(NamedTuple):
   """Everything an update reads and writes (a pytree: checkpoint it whole)."""
 
@@ -178,7 +184,7 @@ class Learner:
       self._optimizer = self._make_optimizer(config.learning_rate)
       self._alpha_optimizer = optax.adam(self._alpha_lr(config.learning_rate), eps=config.adam_eps)
     self._group_optimizers = {g.name: self._make_optimizer(g.learning_rate) for g in self._groups}
-    can_diagnose = hasattr(loss, "parts") and not self._groups
+    can_diagnose = takes_gradient_diagnostics(loss)
     if diagnostics and not can_diagnose:
       raise ConfigError(f"agent {config.name}: its loss has no parts to take gradient diagnostics of")
     self._diagnose = can_diagnose and diagnostics is not False

@@ -37,7 +37,7 @@ import numpy as np
 import rbve
 from rbve import caching, environments, errors
 from rbve import io as rbve_io
-from rbve.agents import builders
+from rbve.agents import builders, learning
 from rbve.agents.config import LATER_FIELDS, AgentConfig
 from rbve.experiments import checkpointing
 from rbve.experiments.config import default_gradient_diagnostics
@@ -279,11 +279,9 @@ def program(
     )
     return Program(builder, networks, learner, builder.make_policy(networks, evaluation=True))
 
-  key = (agent, tuple(spec), int(updates_per_call), tuple(traced))
-  if diagnostics is None:  # the learner decides (its loss has parts or not): building it compiles nothing
-    built = make()
-    return _PROGRAMS.get(key + (built.learner.gradient_diagnostics,), lambda: built)
-  return _PROGRAMS.get(key + (bool(diagnostics),), make)
+  if diagnostics is None:  # "where the loss has parts": resolved from the loss, as the learner would
+    diagnostics = learning.takes_gradient_diagnostics(builder_of(agent).head.make_loss(agent))
+  return _PROGRAMS.get((agent, tuple(spec), int(updates_per_call), tuple(traced), bool(diagnostics)), make)
 
 
 def has_values(builder: Any) -> bool:
