@@ -1,6 +1,6 @@
 """A trained policy leaves the library: rbve.load_policy acts (batched and unbatched, every action kind,
 recurrent with its state), rollout plays dm_env and gymnasium environments, and `rbve export` writes
-StableHLO and SavedModel files that a fresh process without rbve reloads and that act as the restored
+StableHLO and SavedModel files that a process without rbve reloads and that act as the restored
 agent does on the run's own dataset: a bsuite run, an Atari (Nature-DQN) run, a float-action run, a
 recurrent run."""
 
@@ -24,37 +24,76 @@ from rbve.experiments.config import ExperimentConfig
 from rbve.experiments.run import run_experiment
 
 _LOADER = r"""
-import json, sys
+import json, sys, traceback
 sys.modules["rbve"] = None  # rbve must not be needed: importing it now raises ImportError
-fmt, d, inputs_path, out_path = sys.argv[1:5]
+fmt = sys.argv[1]
 import numpy as np
-spec = json.load(open(d + "/spec.json"))
-inputs = np.load(inputs_path)
-args = [inputs[s["name"]] for s in spec["inputs"]]
 if fmt == "stablehlo":
   sys.modules["tensorflow"] = None
   import jax
-  out = jax.export.deserialize(open(d + "/policy.stablehlo", "rb").read()).call(*args)
 else:
   sys.modules["jax"] = None
   import tensorflow as tf
-  out = tf.saved_model.load(d).greedy(*args)
-flat = {k: np.asarray(v) for k, v in out.items() if k != "state"}
-flat.update({f"state_{i}": np.asarray(x) for i, x in enumerate(out.get("state", []))})
-np.savez(out_path, **flat)
+for line in sys.stdin:
+  d, inputs_path, out_path = json.loads(line)
+  try:
+    spec = json.load(open(d + "/spec.json"))
+    inputs = np.load(inputs_path)
+    args = [inputs[s["name"]] for s in spec["inputs"]]
+    if fmt == "stablehlo":
+      out = jax.export.deserialize(open(d + "/policy.stablehlo", "rb").read()).call(*args)
+    else:
+      out = tf.saved_model.load(d).greedy(*args)
+    flat = {k: np.asarray(v) for k, v in out.items() if k != "state"}
+    flat.update({f"state_{i}": np.asarray(x) for i, x in enumerate(out.get("state", []))})
+    np.savez(out_path, **flat)
+    reply = {"ok": True}
+  except Exception:
+    reply = {"ok": False, "error": traceback.format_exc()}
+  print("RELOADED " + json.dumps(reply), flush=True)
 """
 
 
-def _reload(fmt: str, directory: Path, inputs: dict, tmp_path: Path) -> dict:
-  np.savez(tmp_path / "inputs.npz", **inputs)
-  proc = subprocess.run(
-    [sys.executable, "-c", _LOADER, fmt, str(directory), str(tmp_path / "inputs.npz"), str(tmp_path / "out.npz")],
-    capture_output=True,
-    text=True,
-    timeout=300,
-  )
-  assert proc.returncode == 0, proc.stderr[-3000:]
-  return dict(np.load(tmp_path / "out.npz"))
+class Reloaders:
+  """One process per format, started on first use and kept for the module, that has neither rbve nor
+  the other format's runtime (JAX for SavedModel, TensorFlow for StableHLO) and reloads every export it
+  is sent: what a user's serving process does, without an interpreter start-up per export."""
+
+  def __init__(self, log_dir: Path):
+    self.log_dir, self.procs = log_dir, {}
+
+  def __call__(self, fmt: str, directory: Path, inputs: dict, tmp_path: Path) -> dict:
+    np.savez(tmp_path / "inputs.npz", **inputs)
+    proc = self.procs.get(fmt)
+    if proc is None:
+      log = open(self.log_dir / f"{fmt}.stderr", "w+")
+      proc = subprocess.Popen(
+        [sys.executable, "-c", _LOADER, fmt], stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, text=True
+      )
+      proc.log = log
+      self.procs[fmt] = proc
+    proc.stdin.write(json.dumps([str(directory), str(tmp_path / "inputs.npz"), str(tmp_path / "out.npz")]) + "\n")
+    proc.stdin.flush()
+    for line in proc.stdout:
+      if line.startswith("RELOADED "):
+        reply = json.loads(line[len("RELOADED ") :])
+        assert reply["ok"], reply["error"]
+        return dict(np.load(tmp_path / "out.npz"))
+    proc.log.seek(0)
+    raise AssertionError(f"the {fmt} reloader ended: {proc.log.read()[-3000:]}")
+
+  def close(self):
+    for proc in self.procs.values():
+      proc.stdin.close()
+      proc.wait(timeout=60)
+      proc.log.close()
+
+
+@pytest.fixture(scope="module")
+def reload(tmp_path_factory):
+  reloaders = Reloaders(tmp_path_factory.mktemp("reloaders"))
+  yield reloaders
+  reloaders.close()
 
 
 def _observations(run: Path, count: int = 16) -> np.ndarray:
@@ -73,7 +112,7 @@ def _observations(run: Path, count: int = 16) -> np.ndarray:
   return np.asarray(store.observation[:count])
 
 
-def _check_export(run: Path, tmp_path: Path) -> None:
+def _check_export(run: Path, tmp_path: Path, reload: Reloaders) -> None:
   policy = rbve.load_policy(run)
   obs = _observations(run)
   want = policy.act(obs)
@@ -83,7 +122,7 @@ def _check_export(run: Path, tmp_path: Path) -> None:
     assert cli.main(["export", "--run", str(run), "--format", fmt, "--out", str(out)]) == 0
     spec = json.loads((out / "spec.json").read_text())
     assert spec["inputs"][0]["shape"] == ["b", *obs.shape[1:]] and spec["step"] == policy.step
-    got = _reload(fmt, out, {"observation": obs}, tmp_path)
+    got = reload(fmt, out, {"observation": obs}, tmp_path)
     if policy.continuous:  # an actor's float action: within float rounding (batched matmuls)
       np.testing.assert_allclose(got["action"], want, rtol=1e-5, atol=1e-6)
     else:
@@ -122,7 +161,7 @@ def catch_dataset(tmp_path_factory):
 
 
 @pytest.mark.parametrize("agent", ["BRr", "IQN", "BC"])
-def test_bsuite_policies_act_batched_and_unbatched_and_export(catch_dataset, tmp_path, agent):
+def test_bsuite_policies_act_batched_and_unbatched_and_export(catch_dataset, tmp_path, agent, reload):
   run = Path(run_experiment(_catch_config(tmp_path, agent, catch_dataset)).config.workdir)
   policy = rbve.load_policy(run)
   obs = _observations(run, 8)
@@ -145,7 +184,7 @@ def test_bsuite_policies_act_batched_and_unbatched_and_export(catch_dataset, tmp
   played = rbve.rollout(policy, bsuite_envs.make_environment("catch", seed=0), episodes=3)
   assert len(played) == 3 and all(p["length"] == 9 and p["return"] in (-1.0, 1.0) for p in played)
   if agent == "BRr":
-    _check_export(run, tmp_path)
+    _check_export(run, tmp_path, reload)
 
 
 def test_a_policy_plays_a_gymnasium_environment(catch_dataset, tmp_path):
@@ -171,7 +210,7 @@ def test_a_policy_plays_a_gymnasium_environment(catch_dataset, tmp_path):
   assert [p["length"] for p in played] == [9, 9]
 
 
-def test_an_atari_nature_dqn_policy_exports(tmp_path):
+def test_an_atari_nature_dqn_policy_exports(tmp_path, reload):
   from rbve.datasets import atari_generation
 
   data = tmp_path / "rlu"
@@ -195,10 +234,10 @@ def test_an_atari_nature_dqn_policy_exports(tmp_path):
   run = Path(run_experiment(config).config.workdir)
   policy = rbve.load_policy(run)
   assert policy.observation_shape == (84, 84, 4) and policy.observation_dtype == np.uint8
-  _check_export(run, tmp_path)
+  _check_export(run, tmp_path, reload)
 
 
-def test_float_action_policies_act_and_export(tmp_path):
+def test_float_action_policies_act_and_export(tmp_path, reload):
   pytest.importorskip("dm_control")
   from rbve.datasets import control_generation
 
@@ -230,10 +269,10 @@ def test_float_action_policies_act_and_export(tmp_path):
     np.testing.assert_allclose(policy.act(obs[0]), actions[0], rtol=1e-5, atol=1e-6)
     values = policy.values(obs)
     assert values.shape == ((6, 2, 3) if agent == "BR" else (6,))
-    _check_export(run, tmp_path / agent)
+    _check_export(run, tmp_path / agent, reload)
 
 
-def test_a_recurrent_policy_carries_its_state_and_exports(tmp_path):
+def test_a_recurrent_policy_carries_its_state_and_exports(tmp_path, reload):
   from rbve.datasets import memory_generation
 
   data = memory_generation.ensure_dataset(0.1, 0, episodes=40, memory_length=3, root=tmp_path / "memory")
@@ -278,7 +317,7 @@ def test_a_recurrent_policy_carries_its_state_and_exports(tmp_path):
   for fmt in ("stablehlo", "savedmodel"):
     out = tmp_path / fmt
     assert cli.main(["export", "--run", str(run), "--format", fmt, "--out", str(out)]) == 0
-    got = _reload(fmt, out, inputs, tmp_path)
+    got = reload(fmt, out, inputs, tmp_path)
     np.testing.assert_array_equal(got["action"], a2)
     np.testing.assert_allclose(got["values"], q, rtol=1e-5, atol=1e-5)
     for i, x in enumerate(__import__("jax").tree.leaves(s2)):  # the state out equals the policy's next state
