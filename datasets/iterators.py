@@ -14,7 +14,7 @@ import os
 import re
 import zipfile
 from pathlib import Path
-from typing import Any, NamedTuple, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 
@@ -162,8 +162,10 @@ class ShuffleBufferIterator:
     drop_remainder: bool,
     name: str = "stream",
     sources: Sequence[Any] = (),
+    chunking: "Chunking | None" = None,
   ):
     tf = tf_module()
+    self._chunking = chunking
     self._sources = list(sources)  # the OpenedSources read, to name the shard of a storage fault
     self._tf_iterator = iter(chunks) if isinstance(chunks, tf.data.Dataset) else None
     self._chunks = self._tf_iterator if self._tf_iterator is not None else chunks
@@ -309,6 +311,8 @@ class ShuffleBufferIterator:
       "batch_size": self._batch,
       "rng": self._rng.bit_generator.state,
     }
+    if self._chunking is not None:
+      state["episodes_per_chunk"] = self._chunking.episodes
     (directory / "state.json").write_text(json.dumps(state))
 
   def _raise_pending_error(self) -> None:
@@ -337,6 +341,7 @@ class ShuffleBufferIterator:
         f"{state['batch_size']}, this stream has {self._capacity} and {self._batch}: "
         "resume with the same settings"
       )
+    self._chunk_as_saved(directory, state)
     try:
       tf.train.Checkpoint(iterator=self._tf_iterator).read(str(directory / "tf_data")).assert_consumed()
       with np.load(directory / "buffer.npz", allow_pickle=False) as data:
@@ -361,6 +366,27 @@ class ShuffleBufferIterator:
     self._exhausted = bool(state["exhausted"])
     self._empty_chunks = int(state["empty_chunks"])
     self._rng.bit_generator.state = state["rng"]
+
+  def _chunk_as_saved(self, directory: Path, state: dict) -> None:
+    """Rebuilds the tf.data pipeline with the episodes per chunk the position was saved with (TensorFlow
+    cannot restore an iterator into a pipeline batched otherwise; it crashes the process). Batches do
+    not depend on the chunk size (decision 0127), so the stream continues exactly either way."""
+    if self._chunking is None:
+      return
+    saved = int(state.get("episodes_per_chunk", self._chunking.unrecorded))
+    if saved != self._chunking.episodes:
+      self._chunking = self._chunking._replace(episodes=saved)
+      self._tf_iterator = iter(self._chunking.build(saved))
+      self._chunks = self._tf_iterator
+
+
+class Chunking(NamedTuple):
+  """How a stream's tf.data pipeline batches whole episodes: `episodes` per chunk, `unrecorded` for a
+  saved position that does not say (written before decision 0127), `build(k)` the pipeline for k."""
+
+  episodes: int
+  unrecorded: int
+  build: Callable[[int], Any]
 
 
 def _holds_read_error(directory: Path) -> bool:
@@ -417,8 +443,9 @@ def streaming_iterator(
   of `shuffle_buffer` transitions that draws each batch with one vectorised gather
   (`ShuffleBufferIterator`). Memory holds the shuffle buffer of stacked transitions and a few chunks.
   shuffle_files (default: when repeating) reads the shards in a seeded random order.
-  episodes_per_chunk (default: 8 for frames of at most 1 KB such as bsuite vectors, else 1 for images,
-  whose episodes are long) trades per-call overhead against the memory of a materialised chunk.
+  episodes_per_chunk (default: `default_episodes_per_chunk`, 8-64 for frames of at most 1 KB such as
+  bsuite vectors, 1 for images, whose episodes are long) trades per-call overhead against the memory of a
+  materialised chunk.
   One pass (repeat=False, drop_remainder=False) yields exactly the transitions of `load_transitions`
   with the same arguments, in another order.
   """
@@ -437,6 +464,21 @@ def streaming_iterator(
     shuffle_files=shuffle_files,
     episodes_per_chunk=episodes_per_chunk,
   )
+
+
+CHUNK_FRAME_BYTES = 8192  # frame bytes of one step summed over a chunk's episodes (decision 0127)
+MAX_EPISODES_PER_CHUNK = 64
+
+
+def default_episodes_per_chunk(frame_bytes: int) -> int:
+  """Episodes per tf.data chunk: min(64, 8192 // frame_bytes) for frames of at most 1 KB (vectors: 8 at
+  1 KB, 40 for catch's 200 B, 64 for cartpole's), 1 for larger frames (images, whose episodes are long).
+  A chunk of 1,000-step episodes then holds at most 8 MB of frames; short episodes of small vectors no
+  longer pay tf.data's per-chunk cost every few dozen transitions. Chunking changes no number: a chunk
+  is the next episodes in the stream's order and every transform is per episode."""
+  if frame_bytes > 1024:
+    return 1
+  return max(1, min(MAX_EPISODES_PER_CHUNK, CHUNK_FRAME_BYTES // max(1, int(frame_bytes))))
 
 
 def stream_parts(
@@ -482,9 +524,11 @@ def stream_parts(
   if not sum(sizes):
     raise DatasetError(f"{first.name}: has no episodes; expected at least one")
   spec = stream_spec(first, settings.frame_stack)
+  frame_bytes = int(np.prod([d or 1 for d in shape])) * np.dtype(dtype).itemsize
+  # chunks of a saved position that does not record them: the default before decision 0127
+  unrecorded = episodes_per_chunk or (8 if frame_bytes <= 1024 else 1)
   if episodes_per_chunk is None:
-    frame_bytes = int(np.prod([d or 1 for d in shape])) * np.dtype(dtype).itemsize
-    episodes_per_chunk = 8 if frame_bytes <= 1024 else 1
+    episodes_per_chunk = default_episodes_per_chunk(frame_bytes)
   if episodes_per_chunk < 1:
     raise ConfigError(f"episodes_per_chunk={episodes_per_chunk}: expected >= 1")
   name = first.name
@@ -566,10 +610,22 @@ def stream_parts(
   )
   if repeat:
     ds = ds.repeat()  # epochs follow each other in one stream (shards reshuffled each epoch)
-  ds = ds.ragged_batch(episodes_per_chunk)  # a few whole episodes per vectorised transform call
-  ds = ds.map(to_transitions, num_parallel_calls=2, deterministic=True).prefetch(prefetch)
+
+  def chunked(k: int):
+    """The stream in chunks of k whole episodes per vectorised transform call."""
+    return ds.ragged_batch(k).map(to_transitions, num_parallel_calls=2, deterministic=True).prefetch(prefetch)
+
   return ShuffleBufferIterator(
-    ds, errors, spec, batch_size, shuffle_buffer, seed, drop_remainder, name, sources=[part.opened for part in parts]
+    chunked(episodes_per_chunk),
+    errors,
+    spec,
+    batch_size,
+    shuffle_buffer,
+    seed,
+    drop_remainder,
+    name,
+    sources=[part.opened for part in parts],
+    chunking=Chunking(episodes_per_chunk, unrecorded, chunked),
   )
 
 

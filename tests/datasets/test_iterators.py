@@ -1,5 +1,7 @@
 """DeviceStore sampling (uniform, deterministic, jit/vmap) and the streaming iterator (same transitions)."""
 
+import json
+
 import jax
 import numpy as np
 import pytest
@@ -110,6 +112,47 @@ def test_streaming_repeats_with_fixed_batches_and_same_structure(random_path, st
   assert [f.dtype for f in batches[0]] == [np.dtype(f.dtype) for f in sample]
   again = streaming_iterator(random_path, 32, seed=0, shuffle_buffer=100)
   np.testing.assert_array_equal(next(again).observation, batches[0].observation)
+
+
+@pytest.mark.parametrize("kwargs", [dict(n_step=2, seed=4), dict(fraction=0.5, subsample="transitions", seed=2)])
+def test_the_chunk_size_changes_no_batch(random_path, kwargs):
+  """Chunks are the next episodes in the stream's order and every transform is per episode, so a
+  repeated stream gives the same batches, across epochs, whatever `episodes_per_chunk` (decision 0127)."""
+  from rbve.datasets.iterators import default_episodes_per_chunk
+
+  assert [default_episodes_per_chunk(b) for b in (12, 200, 1024, 1025, 28224)] == [64, 40, 8, 1, 1]
+  n = len(load_transitions(random_path, **kwargs))
+  streams = [streaming_iterator(random_path, 16, shuffle_buffer=40, episodes_per_chunk=k, **kwargs) for k in (1, 3, 64)]
+  for _ in range(2 * n // 16 + 3):  # two epochs and more
+    one, *others = [next(s) for s in streams]
+    for other in others:
+      for x, y in zip(one, other):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_a_position_saved_with_other_chunks_restores_into_the_default_stream(random_path, tmp_path):
+  """A position records its episodes per chunk, and one that does not (written before decision 0127,
+  with 8 for these frames) is read as 8: the restored stream rebuilds its pipeline with them (TensorFlow
+  would crash restoring into another) and continues with the same batches."""
+  n = len(load_transitions(random_path))
+  it = streaming_iterator(random_path, 16, seed=3, shuffle_buffer=60, episodes_per_chunk=8)
+  for _ in range(n // 16 + 2):
+    next(it)
+  it.save_state(tmp_path / "position")
+  state = json.loads((tmp_path / "position" / "state.json").read_text())
+  assert state["episodes_per_chunk"] == 8
+  want = [next(it) for _ in range(2 * n // 16)]
+  del state["episodes_per_chunk"]
+  (tmp_path / "unrecorded").mkdir()
+  for f in (tmp_path / "position").iterdir():
+    (tmp_path / "unrecorded" / f.name).write_bytes(f.read_bytes())
+  (tmp_path / "unrecorded" / "state.json").write_text(json.dumps(state))
+  for saved in ("position", "unrecorded"):
+    fresh = streaming_iterator(random_path, 16, seed=3, shuffle_buffer=60)  # 64 episodes per chunk
+    fresh.restore_state(tmp_path / saved)
+    for a, b in zip(want, [next(fresh) for _ in range(len(want))]):
+      for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
 
 
 def test_streaming_subset_stays_fixed_when_shuffled_shards_are_reread(tmp_path):
