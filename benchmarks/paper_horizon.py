@@ -92,6 +92,13 @@ READINGS: dict[str, tuple[str, dict[str, Any], dict[str, Any], tuple[str, ...] |
     {"dataset_fraction": 1.0},
     None,
   ),
+  "online-300": (
+    "data from an online DQN trained for 300 episodes instead of table 2's 1000 (about 26k updates "
+    "against 169k), a third of them kept: 100 episodes, as many as the paper's 10% of 1000",
+    {},
+    {"dataset_episodes": 300, "dataset_fraction": 1 / 3},
+    None,
+  ),
   "target-100": (
     "the target network copied every 100 updates (25x as often as table 4's 2500; the data's online DQN: 250)",
     {"target_update_period": 100},
@@ -383,7 +390,7 @@ def figures(out: Path, pairs: Sequence[tuple[str, sweeps.RunSpec]]) -> list[Path
 
 def main(argv: Sequence[str] | None = None) -> int:
   p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  p.add_argument("--out", required=True)
+  p.add_argument("--out", help="study directory (required but with --list-readings)")
   p.add_argument("--methods", nargs="+", default=["DDQN", "BRr", "B", "BR", "QRr"])
   p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
   p.add_argument("--tasks", nargs="+", default=["cartpole"], choices=sweeps.TASKS)
@@ -405,6 +412,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     for name, (text, overrides, changes, methods) in READINGS.items():
       print(f"{name:16s} {text}; {overrides or ''}{changes or ''} {'(' + ', '.join(methods) + ')' if methods else ''}")
     return 0
+  if not args.out:
+    p.error("--out is required: the study directory (runs, report.csv and figures go there)")
   out = Path(args.out)
   out.mkdir(parents=True, exist_ok=True)
   pairs = make_specs(args)
