@@ -311,8 +311,8 @@ class Learner:
     )
 
   def init(self, key: jax.Array) -> LearnerState:
-    """init_pure run op by op (not compiled as one program): the same bits as jit(init_pure) (a test
-    checks every agent), and each op's small program is compiled once per process and shared by every
+    """init_pure run op by op (not compiled as one program): the same bits as the compiled init_seeds
+    (a test checks every agent), and each op's small program is compiled once per process and shared by every
     learner, where a jitted init compiled a program of its own per agent and network (0.6-1.2 s each;
     docs/decisions/0117)."""
     return self.init_pure(key)

@@ -152,16 +152,17 @@ def test_default_updates_per_call():
 
 @pytest.mark.parametrize("name", AGENTS + ("Qr",))
 def test_init_run_op_by_op_equals_the_compiled_init_bit_for_bit(name):
-  """Learner.init runs init_pure op by op (decision 0117): its state equals jit(init_pure)'s, and
-  each seed's row of the vmapped init_seeds."""
+  """Learner.init runs init_pure op by op (decision 0117): its state equals, bit for bit, each seed's
+  row of init_seeds, the compiled (vmapped) init that a grid's members start from."""
   learner, _ = _learner(name, updates_per_call=K)
   key = jax.random.PRNGKey(7)
-  eager, compiled = learner.init(key), jax.jit(learner.init_pure)(key)
-  assert jax.tree.structure(eager) == jax.tree.structure(compiled)
-  for a, b in zip(jax.tree.leaves(eager), jax.tree.leaves(compiled)):
-    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-  seeds = learner.init_seeds(jnp.stack([jax.random.PRNGKey(3), key]))
+  eager = learner.init(key)
+  seeds = learner.init_seeds(jnp.stack([key, jax.random.PRNGKey(3)]))
+  assert jax.tree.structure(eager) == jax.tree.structure(seeds)
   for a, b in zip(jax.tree.leaves(eager), jax.tree.leaves(seeds)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[0])
+  other = learner.init(jax.random.PRNGKey(3))
+  for a, b in zip(jax.tree.leaves(other), jax.tree.leaves(seeds)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[1])
 
 
