@@ -12,7 +12,10 @@ from rbve.errors import ConfigError
 
 @pytest.fixture(scope="module")
 def small():
+  """A small MLP-LSTM whose unroll and step are compiled (once per shape: op by op, each test's
+  unrolls compiled well over a hundred small programs)."""
   nets = R.make_recurrent_networks(R.network_factory("mlp_lstm", 3, hidden_sizes=(8,), lstm_size=6), 3, (4,))
+  nets = nets._replace(unroll=jax.jit(nets.unroll), step=jax.jit(nets.step))
   return nets, nets.init(jax.random.PRNGKey(0))
 
 
