@@ -86,7 +86,7 @@ def test_gradient_shares_against_separate_gradients():
     f = lambda p, part=part: learner.loss.parts(
       networks, LossParams(p, state.log_alpha), LossParams(state.target_params, state.target_log_alpha), batch, k_loss
     )[part]
-    norms[part] = float(optax.global_norm(jax.grad(f)(state.params)))
+    norms[part] = float(optax.global_norm(jax.jit(jax.grad(f))(state.params)))  # one program, not ~50 ops
   for part, n in norms.items():
     assert float(diag[f"{part}_grad_norm"]) == pytest.approx(n, rel=1e-4)
     assert float(diag[f"{part}_grad_share"]) == pytest.approx(n / sum(norms.values()), rel=1e-4)
