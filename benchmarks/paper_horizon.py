@@ -105,6 +105,12 @@ READINGS: dict[str, tuple[str, dict[str, Any], dict[str, Any], tuple[str, ...] |
     {},
     None,
   ),
+  "coef-0.005": (
+    "the smallest ranking coefficient of appendix D's grid (0.005; the medium preset's: 0.05)",
+    {},
+    {"coefficient": 0.005},
+    ("BR", "BRr", "QR", "QRr"),
+  ),
   "lr-8e-5": ("learning rate 8e-5 (appendix D's grid)", {}, {"learning_rate": 8e-5}, None),
   "lr-3e-4": ("learning rate 3e-4 (appendix D's grid)", {}, {"learning_rate": 3e-4}, None),
 }

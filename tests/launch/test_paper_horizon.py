@@ -35,6 +35,8 @@ def test_readings_change_what_they_name_for_the_methods_they_apply_to(horizon):
   assert horizon.reading_changes("qhat", "DDQN") is None  # a reparametrised agents' reading
   assert horizon.reading_changes("qhat", "BRr") == ({"ranking_values": "qhat"}, {})
   assert horizon.reading_changes("eq14+target-100", "BRr") == ({"ranking_beta": 1.0, "target_update_period": 100}, {})
+  assert horizon.reading_changes("coef-0.005", "BRr") == ({}, {"coefficient": 0.005})
+  assert horizon.reading_changes("coef-0.005", "DDQN") is None  # no ranking coefficient
   assert horizon.reading_changes("all-data@DDQN", "BRr") is None
   assert horizon.reading_changes("all-data@DDQN", "DDQN") == ({}, {"dataset_fraction": 1.0})
   with pytest.raises(SystemExit, match="unknown reading 'nope'"):
