@@ -16,6 +16,7 @@ import importlib.resources
 import io
 import json
 import os
+import warnings
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
@@ -106,14 +107,19 @@ def bootstrap_interval(
   m = _as_matrix(per_game)
   runs, n_games = m.shape
   rng = np.random.default_rng(seed)
-  stats = np.empty(reps)
-  for i in range(reps):
-    cols = rng.integers(n_games, size=n_games)
-    sample = m[:, cols]
+  cols = np.empty((reps, n_games), np.int64)
+  rows = np.zeros((reps, runs, n_games), np.int64)
+  for i in range(reps):  # the draws in replicate order: the same intervals as one replicate at a time
+    cols[i] = rng.integers(n_games, size=n_games)
     if runs > 1:
-      rows = rng.integers(runs, size=(runs, n_games))
-      sample = np.take_along_axis(sample, rows, axis=0)
-    stats[i] = statistic(sample)
+      rows[i] = rng.integers(runs, size=(runs, n_games))
+  samples = m[rows, cols[:, None, :]]  # [reps, runs, games]: replicate i's drawn games and runs
+  if statistic is median_score:  # all replicates at once (the Atari tables call this per agent and table)
+    with warnings.catch_warnings():
+      warnings.simplefilter("ignore", RuntimeWarning)  # a drawn game without a finite run: NaN, as before
+      stats = np.median(np.nanmean(samples, axis=1), axis=1)
+  else:
+    stats = np.array([statistic(sample) for sample in samples])
   lo, hi = np.percentile(stats, percentiles)
   return float(lo), float(hi)
 

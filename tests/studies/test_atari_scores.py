@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import io
+import warnings
 
 import numpy as np
 import pytest
@@ -59,6 +60,22 @@ def test_median_and_bootstrap_interval_on_known_numbers():
   assert s.bootstrap_interval(np.array([[0.0], [0.0], [100.0], [100.0]]), reps=4000, seed=0) == (25.0, 75.0)
   assert s.bootstrap_interval([5.0, 5.0, 5.0]) == (5.0, 5.0)
   assert s.bootstrap_interval([1.0, 2.0, 9.0], seed=3) == s.bootstrap_interval([1.0, 2.0, 9.0], seed=3)
+
+
+def test_the_vectorised_median_bootstrap_equals_one_replicate_at_a_time():
+  """The default statistic's replicates are computed at once; any other statistic, one replicate at a
+  time from the same draws: the median given as another callable gives the same interval, bit for bit."""
+  rng = np.random.default_rng(0)
+  with_nan = rng.normal(size=(3, 7))
+  with_nan[1, 2] = np.nan
+  one_at_a_time = lambda sample: s.median_score(sample)  # noqa: E731  (not `median_score` itself)
+  for m in (rng.normal(size=26), rng.normal(size=(5, 26)), with_nan, np.array([[1.0, np.nan], [3.0, np.nan]])):
+    for seed in (0, 4):
+      with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # nanmean of a drawn game without a finite run
+        want = s.bootstrap_interval(m, seed=seed, reps=500, statistic=one_at_a_time)
+      got = s.bootstrap_interval(m, seed=seed, reps=500)
+      assert np.array_equal(got, want, equal_nan=True), (m.shape, seed)
 
 
 def test_tables_online_and_offline(tmp_path):
