@@ -41,6 +41,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from rbve import errors, signals
 from rbve import io as rbve_io
 from rbve.experiments import sweeps
 from rbve.studies import bsuite_study
@@ -427,9 +428,14 @@ def main(argv: Sequence[str] | None = None) -> int:
   if not args.report_only:
     rbve_io.atomic_write(out / "sweep.json", json.dumps({"args": vars(args), "runs": len(pairs)}, indent=1))
     print(f"paper horizon: {len(pairs)} runs -> {out}", flush=True)
-    res = bsuite_study.run_study(
-      [s for _, s in pairs], out, fuse=True, eval_backend="jax", workers=args.workers, outputs=False
-    )
+    with signals.graceful():  # SIGTERM / Ctrl-C: the grids checkpoint, the same command resumes them
+      try:
+        res = bsuite_study.run_study(
+          [s for _, s in pairs], out, fuse=True, eval_backend="jax", workers=args.workers, outputs=False
+        )
+      except errors.StopRequested as e:
+        print(f"paper horizon: {e}", file=sys.stderr)
+        return signals.STOPPED_EXIT_CODE
     for rid, err in res.failures:
       print(f"  FAILED {rid}: {err}", file=sys.stderr)
   print(report(out, pairs, None if args.report_only else time.perf_counter() - t0))
