@@ -30,6 +30,13 @@ from rbve import caching
 COMPILE_CACHE_ENV = "RBVE_COMPILE_CACHE"
 ROLLED_THREEFRY_ENV = "RBVE_ROLLED_THREEFRY"
 COMPILE_CACHE_MAX_BYTES = 2 << 30
+# The JAX_* variables compilation_cache_environment sets (a process without them gets the CLI's set-up).
+CACHE_VARIABLES = (
+  "JAX_COMPILATION_CACHE_DIR",
+  "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS",
+  "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES",
+  "JAX_COMPILATION_CACHE_MAX_SIZE",
+)
 _OFF = ("0", "off", "false", "no")
 
 # Threefry-2x32's rotation constants (two alternating sets of four rounds) and key-schedule parity.
@@ -90,10 +97,5 @@ def compilation_cache_environment(environ: Mapping[str, str]) -> dict[str, str]:
     directory = Path(choice).expanduser()
   else:
     directory = caching.cache_home(environ) / "xla"
-  wanted = {
-    "JAX_COMPILATION_CACHE_DIR": str(directory),
-    "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
-    "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "-1",
-    "JAX_COMPILATION_CACHE_MAX_SIZE": str(COMPILE_CACHE_MAX_BYTES),
-  }
+  wanted = dict(zip(CACHE_VARIABLES, (str(directory), "0", "-1", str(COMPILE_CACHE_MAX_BYTES))))
   return {k: v for k, v in wanted.items() if k not in environ}

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import rbve.agents  # noqa: F401  # rlax (via distrax/tfp) must load before TensorFlow; see notes
-from rbve import cli
+from rbve import cli, jax_runtime
 from rbve.commands import train as train_cli
 from rbve.experiments import checkpointing
 
@@ -195,7 +195,7 @@ def test_default_dataset_and_flag_parsing(monkeypatch, tmp_path):
 def test_train_command_fills_the_compilation_cache_and_a_second_process_compiles_nothing_new(tiny_catch, tmp_path):
   # The CLI turns on JAX's persistent cache in $RBVE_CACHE/xla (rbve.jax_runtime): the first process
   # writes its programs there, the same command again only loads them, with the same numbers.
-  env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_") and k != "RBVE_COMPILE_CACHE"}
+  env = {k: v for k, v in os.environ.items() if k not in (*jax_runtime.CACHE_VARIABLES, "RBVE_COMPILE_CACHE")}
   env.update(RBVE_CACHE=str(tmp_path / "cache"), TF_CPP_MIN_LOG_LEVEL="3")
   xla = tmp_path / "cache" / "xla"
 

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from rbve import io as rbve_io
+from rbve import jax_runtime
 from rbve.errors import DiskFullError
 from rbve.experiments.logging import CsvLogger
 from rbve.launch import local
@@ -36,10 +37,10 @@ def tmpfs(path: Path, size: str):
 
 def _rbve(*argv: str, env_extra: dict | None = None) -> subprocess.CompletedProcess:
   """`rbve ARGV` in a new process; one given its own RBVE_CACHE gets the CLI's compilation-cache set-up
-  there (the session's JAX_* cache variables, tests/conftest.py, are left out)."""
+  there (the session's JAX cache variables, tests/conftest.py, are left out; other JAX_* settings stay)."""
   env = dict(os.environ, PYTHONUNBUFFERED="1", **(env_extra or {}))
   if "RBVE_CACHE" in (env_extra or {}):
-    env = {k: v for k, v in env.items() if not k.startswith("JAX_")}
+    env = {k: v for k, v in env.items() if k not in jax_runtime.CACHE_VARIABLES}
   return subprocess.run([sys.executable, "-m", "rbve.cli", *argv], capture_output=True, text=True, env=env, timeout=600)
 
 
