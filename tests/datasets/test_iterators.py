@@ -29,14 +29,19 @@ def standard_device(standard_path):
   return device_store(load_store(standard_path, frame_stack=2, n_step=2, discount=0.9))
 
 
-# One compiled draw of 64 for the tests below: a jitted `sample` alone (no loop around it) compiles for
-# about 10 CPU-seconds under rbve's CPU Threefry lowering (decision 0116), so they share it.
-_sample_64 = jax.jit(lambda s, k: s.sample(k, 64))
+# Draws of 64, one per key, in one compiled program: a jitted `sample` alone (no loop or vmap around it)
+# compiles for 4-10 CPU-seconds under rbve's CPU Threefry lowering (decision 0116), a vmapped one in
+# about 1; vmap keeps each key's draw (test_sample_under_vmap_and_pytree).
+_samples_64 = jax.jit(jax.vmap(lambda k, s: s.sample(k, 64), in_axes=(0, None)))
+
+
+def _sample_64(store, key):
+  return jax.tree.map(lambda x: x[0], _samples_64(key[None], store))
 
 
 def test_sample_is_uniform_with_replacement(standard_device):
   keys = jax.random.split(jax.random.PRNGKey(0), 250)
-  first = np.concatenate([np.asarray(_sample_64(standard_device, k).observation[:, -1]) for k in keys])
+  first = np.asarray(_samples_64(keys, standard_device).observation[:, :, -1]).ravel()
   values, counts = np.unique(first, return_counts=True)  # s_t identifies the transition (values are unique)
   np.testing.assert_array_equal(values, [0, 1, 2, 3, 100, 101, 102, 200])
   expected = first.size / 8

@@ -453,8 +453,8 @@ def test_streaming_runs_learn_catch(catch_dataset, tmp_path):
     agent="BR",
     dataset=str(catch_dataset),
     task="catch",
-    num_steps=6000,
-    eval_every=3000,
+    num_steps=3000,
+    eval_every=1500,
     eval_episodes=40,
     progress=False,
     tensorboard=False,
@@ -464,7 +464,7 @@ def test_streaming_runs_learn_catch(catch_dataset, tmp_path):
     agent_overrides={"updates_per_call": 500},
   )
   a = run_experiment(cfg.replace(workdir=str(tmp_path / "a")))
-  assert a.final_step == 6000 and a.final_score >= 0.6, a.evaluations
+  assert a.final_step == 3000 and a.final_score >= 0.6, a.evaluations
   with pytest.raises(ConfigError, match="different configuration"):
     run_experiment(cfg.replace(workdir=str(tmp_path / "a"), streaming=False, num_steps=9000))
 
