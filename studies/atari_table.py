@@ -86,6 +86,8 @@ class Preset:
   eval_episodes: episodes of the final-snapshot evaluation (D.1.1's '100', read as 100 episodes).
   eval_envs: environments the evaluation plays in lockstep (one batched policy call per step).
   max_eval_frames: per-episode frame cap of the evaluation environment (the protocol's 108,000).
+  shuffle_buffer: transitions held by a --streaming run's shuffle buffer (ExperimentConfig's default,
+    20,000: about 1.1 GB of stacked Atari frames, written into every checkpoint).
   checkpoint_every / log_every: cadences (capped at num_steps); an interrupted run loses at most
     `checkpoint_every` updates.
   agent_overrides: AgentConfig fields changed from table 5 (none for the paper).
@@ -103,6 +105,7 @@ class Preset:
   agents: tuple[str, ...] = DEFAULT_AGENTS
   runs: tuple[int, ...] = RLU_RUNS
   eval_envs: int = 1
+  shuffle_buffer: int = ExperimentConfig.shuffle_buffer
 
 
 PAPER = Preset(
@@ -114,7 +117,9 @@ PAPER = Preset(
   log_every=10_000,
   eval_envs=10,
 )
-# CPU smoke test: 4 updates of batch 8, one evaluation episode of at most 200 frames (50 steps).
+# CPU smoke test: 4 updates of batch 8, one evaluation episode of at most 200 frames (50 steps); a
+# streamed run holds 64 transitions (the default 20,000 would repeat a smoke test's few episodes
+# about a hundred times to fill it, and write 1.1 GB into each checkpoint).
 TINY = Preset(
   name="tiny",
   num_steps=4,
@@ -122,6 +127,7 @@ TINY = Preset(
   max_eval_frames=200,
   checkpoint_every=2,
   log_every=2,
+  shuffle_buffer=64,
   agent_overrides=(("batch_size", 8),),
   games=("Pong",),
   agents=("BRr", "DDQN"),
@@ -361,6 +367,7 @@ def experiment_config(
     print_evaluations=progress,
     tensorboard=tensorboard,
     streaming=spec.streaming,
+    shuffle_buffer=PRESETS[spec.preset].shuffle_buffer if spec.preset in PRESETS else ExperimentConfig.shuffle_buffer,
   )
 
 

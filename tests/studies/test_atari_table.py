@@ -300,6 +300,7 @@ def test_checkpoint_variant_subsampled_by_checkpoints_trains_through_the_table(t
   dataset, kwargs = atari_table.dataset_source(root, "pong", 1, spec.variant)
   config = atari_table.experiment_config(spec, tmp_path / "w", dataset, kwargs, checkpoint_every=2, log_every=2)
   assert config.loader == "rlu_atari" and config.streaming
+  assert config.shuffle_buffer == atari_table.TINY.shuffle_buffer == 64  # the paper preset: 20,000
   assert dict(config.load_kwargs) == {"fraction": 0.5, "subsample": "checkpoints", "seed": 1}
   chosen = rlu_atari.plan(dataset, **config.load_kwargs).checkpoints
   assert len(chosen) == 1 and chosen[0] in (0, 1)
