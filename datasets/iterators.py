@@ -580,6 +580,7 @@ def stream_parts(
     return result
 
   files_shuffled = repeat if shuffle_files is None else shuffle_files
+  plain = tf.autograph.experimental.do_not_convert  # tensor ops as written (rlds_reader.episode_dataset)
   streams, weights = [], []
   for i, (part, size) in enumerate(zip(parts, sizes)):
     if not size:
@@ -594,11 +595,13 @@ def stream_parts(
       parallel=2,
     )
     if part.id_offset:
-      ds = ds.map(lambda ep, o=int(part.id_offset): dict(ep, _index=ep["_index"] + o))
+      ds = ds.map(plain(lambda ep, o=int(part.id_offset): dict(ep, _index=ep["_index"] + o)))
     if hasattr(part.opened.step_features["observation"], "keys"):  # one vector, as the store flattens it
       ds = ds.map(
-        functools.partial(
-          _flat_observation, keys=sorted(part.opened.step_features["observation"].keys()), size=shape[0], dtype=dtype
+        plain(
+          functools.partial(
+            _flat_observation, keys=sorted(part.opened.step_features["observation"].keys()), size=shape[0], dtype=dtype
+          )
         )
       )
     streams.append(ds)
@@ -613,7 +616,7 @@ def stream_parts(
 
   def chunked(k: int):
     """The stream in chunks of k whole episodes per vectorised transform call."""
-    return ds.ragged_batch(k).map(to_transitions, num_parallel_calls=2, deterministic=True).prefetch(prefetch)
+    return ds.ragged_batch(k).map(plain(to_transitions), num_parallel_calls=2, deterministic=True).prefetch(prefetch)
 
   return ShuffleBufferIterator(
     chunked(episodes_per_chunk),

@@ -672,13 +672,16 @@ def episode_dataset(
   ds = opened.builder.as_dataset(
     split=opened.split, shuffle_files=shuffle_files, read_config=read_config, decoders=decoders
   )
+  # The functions below are tensor ops without Python control flow, so they are traced as written:
+  # AutoGraph's conversion of them was a tenth of the time to open a small dataset (decision 0128).
+  plain = tf.autograph.experimental.do_not_convert
   position = _position_in_split(opened)
-  ds = ds.map(lambda ep: (position(ep["tfds_id"]), ep))
+  ds = ds.map(plain(lambda ep: (position(ep["tfds_id"]), ep)))
   if selection is not None:
     mask = np.zeros(opened.num_episodes, bool)
     mask[selection] = True
     mask_t = tf.constant(mask)
-    ds = ds.filter(lambda i, ep: tf.gather(mask_t, i))
+    ds = ds.filter(plain(lambda i, ep: tf.gather(mask_t, i)))
 
   def select(i, ep):
     out = {k: ep[k] for k in keep_ep}
@@ -687,7 +690,7 @@ def episode_dataset(
     return out
 
   num_calls = tf.data.AUTOTUNE if parallel is None else parallel
-  return ds.map(select, num_parallel_calls=num_calls, deterministic=True).prefetch(2)
+  return ds.map(plain(select), num_parallel_calls=num_calls, deterministic=True).prefetch(2)
 
 
 def _position_in_split(opened: OpenedSource):

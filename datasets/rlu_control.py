@@ -378,11 +378,13 @@ def stream_rlu_control(
     shuffle_files=files_shuffled,
     seed=seed,
     parallel=2,
-  ).map(flat)
+  ).map(tf.autograph.experimental.do_not_convert(flat))  # tensor ops as written (rlds_reader.episode_dataset)
   if repeat:
     ds = ds.repeat()
   ds = ds.ragged_batch(episodes_per_chunk)
-  ds = ds.map(to_transitions, num_parallel_calls=2, deterministic=True).prefetch(prefetch)
+  ds = ds.map(
+    tf.autograph.experimental.do_not_convert(to_transitions), num_parallel_calls=2, deterministic=True
+  ).prefetch(prefetch)
   return ShuffleBufferIterator(
     ds, errors, spec, batch_size, shuffle_buffer, seed, drop_remainder, opened.name, sources=[opened]
   )

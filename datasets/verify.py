@@ -213,7 +213,9 @@ def _check_records(opened, shard: Shard, required) -> None:
   features = opened.builder.info.features
   decoders = {"steps": rlds_reader._whole_steps_decoder(tfds)({})}
   ds = tf.data.TFRecordDataset(shard.path).map(
-    lambda record: features.deserialize_example(record, decoders=decoders)["steps"]
+    tf.autograph.experimental.do_not_convert(
+      lambda record: features.deserialize_example(record, decoders=decoders)["steps"]
+    )
   )
   name = f"{opened.name}: shard {os.path.basename(shard.path)}"
   chunk: list[dict[str, Any]] = []
