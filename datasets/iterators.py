@@ -30,6 +30,7 @@ from rbve.datasets.rlds_reader import (
   validate_episodes,
 )
 from rbve.datasets.store import ObservationSpec, TransitionStore, canonical_dtype, stack_frames, stacked_shape
+from rbve.datasets.tensorflow_import import as_written
 from rbve.errors import CheckpointError, ConfigError, DatasetError, RbveError
 from rbve.types import Transitions, transition_dtypes
 
@@ -580,7 +581,6 @@ def stream_parts(
     return result
 
   files_shuffled = repeat if shuffle_files is None else shuffle_files
-  plain = tf.autograph.experimental.do_not_convert  # tensor ops as written (rlds_reader.episode_dataset)
   streams, weights = [], []
   for i, (part, size) in enumerate(zip(parts, sizes)):
     if not size:
@@ -595,10 +595,10 @@ def stream_parts(
       parallel=2,
     )
     if part.id_offset:
-      ds = ds.map(plain(lambda ep, o=int(part.id_offset): dict(ep, _index=ep["_index"] + o)))
+      ds = ds.map(as_written(lambda ep, o=int(part.id_offset): dict(ep, _index=ep["_index"] + o)))
     if hasattr(part.opened.step_features["observation"], "keys"):  # one vector, as the store flattens it
       ds = ds.map(
-        plain(
+        as_written(
           functools.partial(
             _flat_observation, keys=sorted(part.opened.step_features["observation"].keys()), size=shape[0], dtype=dtype
           )
@@ -616,7 +616,8 @@ def stream_parts(
 
   def chunked(k: int):
     """The stream in chunks of k whole episodes per vectorised transform call."""
-    return ds.ragged_batch(k).map(plain(to_transitions), num_parallel_calls=2, deterministic=True).prefetch(prefetch)
+    transitions = as_written(to_transitions)
+    return ds.ragged_batch(k).map(transitions, num_parallel_calls=2, deterministic=True).prefetch(prefetch)
 
   return ShuffleBufferIterator(
     chunked(episodes_per_chunk),

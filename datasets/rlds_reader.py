@@ -23,7 +23,7 @@ import numpy as np
 
 from rbve.datasets import episode_cache
 from rbve.datasets.rlds_writer import read_metadata
-from rbve.datasets.tensorflow_import import tf_module, tfds_module
+from rbve.datasets.tensorflow_import import as_written, tf_module, tfds_module
 from rbve.errors import ConfigError, DatasetError
 
 # Step fields the transition transforms need (is_first is optional: episode starts come from offsets).
@@ -672,16 +672,13 @@ def episode_dataset(
   ds = opened.builder.as_dataset(
     split=opened.split, shuffle_files=shuffle_files, read_config=read_config, decoders=decoders
   )
-  # The functions below are tensor ops without Python control flow, so they are traced as written:
-  # AutoGraph's conversion of them was a tenth of the time to open a small dataset (decision 0128).
-  plain = tf.autograph.experimental.do_not_convert
   position = _position_in_split(opened)
-  ds = ds.map(plain(lambda ep: (position(ep["tfds_id"]), ep)))
+  ds = ds.map(as_written(lambda ep: (position(ep["tfds_id"]), ep)))
   if selection is not None:
     mask = np.zeros(opened.num_episodes, bool)
     mask[selection] = True
     mask_t = tf.constant(mask)
-    ds = ds.filter(plain(lambda i, ep: tf.gather(mask_t, i)))
+    ds = ds.filter(as_written(lambda i, ep: tf.gather(mask_t, i)))
 
   def select(i, ep):
     out = {k: ep[k] for k in keep_ep}
@@ -690,7 +687,7 @@ def episode_dataset(
     return out
 
   num_calls = tf.data.AUTOTUNE if parallel is None else parallel
-  return ds.map(plain(select), num_parallel_calls=num_calls, deterministic=True).prefetch(2)
+  return ds.map(as_written(select), num_parallel_calls=num_calls, deterministic=True).prefetch(2)
 
 
 def _position_in_split(opened: OpenedSource):

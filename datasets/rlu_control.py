@@ -51,6 +51,7 @@ from rbve.datasets.rlds_reader import (
   validate_episodes,
 )
 from rbve.datasets.store import ObservationSpec, TransitionStore, stacked_shape
+from rbve.datasets.tensorflow_import import as_written
 from rbve.environments.control_envs import RLU_CONFIGS
 from rbve.environments.observation_keys import flatten_observation
 from rbve.errors import ConfigError, DatasetError, RbveError
@@ -378,13 +379,11 @@ def stream_rlu_control(
     shuffle_files=files_shuffled,
     seed=seed,
     parallel=2,
-  ).map(tf.autograph.experimental.do_not_convert(flat))  # tensor ops as written (rlds_reader.episode_dataset)
+  ).map(as_written(flat))
   if repeat:
     ds = ds.repeat()
   ds = ds.ragged_batch(episodes_per_chunk)
-  ds = ds.map(
-    tf.autograph.experimental.do_not_convert(to_transitions), num_parallel_calls=2, deterministic=True
-  ).prefetch(prefetch)
+  ds = ds.map(as_written(to_transitions), num_parallel_calls=2, deterministic=True).prefetch(prefetch)
   return ShuffleBufferIterator(
     ds, errors, spec, batch_size, shuffle_buffer, seed, drop_remainder, opened.name, sources=[opened]
   )

@@ -62,6 +62,13 @@ def tf_module():
   return tf
 
 
+def as_written(fn):
+  """`fn` for tf.data's map/filter, traced without AutoGraph's rewrite (decision 0128): for functions of
+  tensor ops whose Python control flow is on Python values only, where the rewrite gives the same graph
+  and costs time on every trace."""
+  return tf_module().autograph.experimental.do_not_convert(fn)
+
+
 @contextlib.contextmanager
 def _without_keras_at_import() -> Iterator[None]:
   """TensorFlow's import loads Keras' optimizers eagerly (Keras, SciPy and OpenCV with them: about 3 s

@@ -26,6 +26,7 @@ import numpy as np
 from rbve.datasets import minari_loader, rlds_reader
 from rbve.datasets.rlds_reader import REQUIRED_STEP_FIELDS, Episodes, Shard
 from rbve.datasets.rlds_writer import METADATA_FILE
+from rbve.datasets.tensorflow_import import as_written
 from rbve.errors import DatasetError
 
 _CHUNK = 16  # episodes validated at a time
@@ -213,9 +214,7 @@ def _check_records(opened, shard: Shard, required) -> None:
   features = opened.builder.info.features
   decoders = {"steps": rlds_reader._whole_steps_decoder(tfds)({})}
   ds = tf.data.TFRecordDataset(shard.path).map(
-    tf.autograph.experimental.do_not_convert(
-      lambda record: features.deserialize_example(record, decoders=decoders)["steps"]
-    )
+    as_written(lambda record: features.deserialize_example(record, decoders=decoders)["steps"])
   )
   name = f"{opened.name}: shard {os.path.basename(shard.path)}"
   chunk: list[dict[str, Any]] = []
