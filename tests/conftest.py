@@ -11,7 +11,7 @@ the test processes and in JAX's own environment variables for their children, wh
 as they are (a user's JAX settings win, rbve.jax_runtime); a test of the CLI's own cache set-up gives its
 subprocess an environment without them (RBVE_COMPILE_CACHE=off in the environment turns the shared cache
 off). TensorFlow's and MuJoCo's start-up noise is turned off for the same processes, and every test
-restores os.environ when it ends.
+restores os.environ when it ends. Each xdist worker runs XLA with one intra-op thread (docs/decisions/0129).
 """
 
 from __future__ import annotations
@@ -19,6 +19,34 @@ from __future__ import annotations
 import os
 
 import pytest
+
+
+def _one_xla_thread_per_worker() -> None:
+  """Each pytest-xdist worker creates JAX's CPU client while it may run on one CPU only, so XLA sizes its
+  intra-op pool to one thread, then gives every thread of the process all of its CPUs back: the workers'
+  programs run single-threaded, as a study's worker processes do (docs/decisions/0117: the same bits, less
+  CPU than two XLA threads per process on two cores), the OS still moves each thread to an idle core, and
+  the processes the tests start get every CPU (docs/decisions/0129)."""
+  worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+  if not worker.startswith("gw") or not hasattr(os, "sched_setaffinity"):
+    return
+  cpus = sorted(os.sched_getaffinity(0))
+  if len(cpus) < 2:
+    return
+  os.sched_setaffinity(0, {cpus[int(worker[2:]) % len(cpus)]})
+  try:
+    import jax  # lazy: only the workers need it here
+
+    jax.devices()
+  finally:
+    for thread in os.listdir("/proc/self/task"):
+      try:
+        os.sched_setaffinity(int(thread), set(cpus))
+      except OSError:  # a thread that has ended
+        pass
+
+
+_one_xla_thread_per_worker()
 
 
 @pytest.fixture(scope="session", autouse=True)
