@@ -1,10 +1,13 @@
 """The documentation runs: every fenced Python example of the README and docs/ (those not marked
-`<!-- not run: reason -->` on the line before), page by page in a fresh interpreter, in a working directory
-holding the names the examples use (data/catch: a small catch dataset; runs/br: BR trained on it); and the
-README's demo table is `rbve demo`'s output where the CPU is the one the README names."""
+`<!-- not run: reason -->` on the line before), page by page, each page in a namespace of its own, in one
+fresh interpreter (each page's own interpreter would import TensorFlow and JAX again: seconds per page), in a
+working directory holding the names the examples use (data/catch: a small catch dataset; runs/br: BR
+trained on it); and the README's demo table is `rbve demo`'s output where the CPU is the one the README
+names."""
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import subprocess
@@ -67,14 +70,52 @@ def workspace(tmp_path_factory):
   return root
 
 
-@pytest.mark.parametrize("page", [p for p in PAGES if FENCE.search(p.read_text())], ids=lambda p: p.name)
-def test_the_pages_examples_run(page, workspace):
-  code = "\n\n".join(examples(page))
+RUNNABLE = [p for p in PAGES if FENCE.search(p.read_text())]
+
+# Runs each page's examples (a JSON list of [page, code] on stdin) in a namespace of its own, from the
+# workspace as the working directory, and prints one line per page: None where it ran, else its traceback.
+_PAGES_RUNNER = r"""
+import json, os, sys, traceback
+root = os.getcwd()
+for name, code in json.load(sys.stdin):
+  os.chdir(root)
+  print(f"PAGE {name} begins", flush=True)
+  try:
+    exec(compile(code, name, "exec"), {"__name__": "__main__"})
+    error = None
+  except BaseException:  # SystemExit included: one page must not end the others
+    error = traceback.format_exc()
+  print("PAGE " + json.dumps([name, error]), flush=True)
+"""
+
+
+@pytest.fixture(scope="module")
+def page_results(workspace) -> tuple[dict[str, str | None], str]:
+  """{page name: None where its examples ran, else the traceback}, and the interpreter's output."""
+  pages = [[p.name, "\n\n".join(examples(p))] for p in RUNNABLE]
   env = dict(os.environ, PYTHONUNBUFFERED="1", MPLBACKEND="Agg")
   proc = subprocess.run(
-    [sys.executable, "-c", code], cwd=workspace, capture_output=True, text=True, timeout=600, env=env
+    [sys.executable, "-c", _PAGES_RUNNER],
+    input=json.dumps(pages),
+    cwd=workspace,
+    capture_output=True,
+    text=True,
+    timeout=900,
+    env=env,
   )
-  assert proc.returncode == 0, f"{page.name}:\n{proc.stdout[-1500:]}\n{proc.stderr[-3000:]}"
+  results = {}
+  for line in proc.stdout.splitlines():
+    if line.startswith("PAGE ["):
+      name, error = json.loads(line[len("PAGE ") :])
+      results[name] = error
+  return results, f"exit {proc.returncode}\n{proc.stdout[-1500:]}\n{proc.stderr[-3000:]}"
+
+
+@pytest.mark.parametrize("page", RUNNABLE, ids=lambda p: p.name)
+def test_the_pages_examples_run(page, page_results):
+  results, output = page_results
+  assert page.name in results, f"{page.name}: its examples did not finish (the interpreter ended):\n{output}"
+  assert results[page.name] is None, f"{page.name}:\n{results[page.name]}\n{output}"
 
 
 def _cpu() -> str:
