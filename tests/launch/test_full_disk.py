@@ -53,15 +53,15 @@ def _one_line_error(proc: subprocess.CompletedProcess, path: str) -> None:
 
 
 def test_a_dataset_written_onto_a_full_filesystem(tmp_path):
-  with tmpfs(tmp_path / "small", "200k") as small:
+  with tmpfs(tmp_path / "small", "100k") as small:  # 60 episodes of catch are about 150 kB
     proc = _rbve(
-      "dataset", "bsuite", "--task", "catch", "--episodes", "300", "--fraction", "1", "--out", str(small / "catch")
+      "dataset", "bsuite", "--task", "catch", "--episodes", "60", "--fraction", "1", "--out", str(small / "catch")
     )
     _one_line_error(proc, str(small / "catch"))
     assert not (small / "catch").exists() and not list(small.glob(".catch.tmp-*"))  # nothing taken for a dataset
   with tmpfs(tmp_path / "small", "20m") as roomy:  # space again: the same command completes
     proc = _rbve(
-      "dataset", "bsuite", "--task", "catch", "--episodes", "300", "--fraction", "1", "--out", str(roomy / "catch")
+      "dataset", "bsuite", "--task", "catch", "--episodes", "60", "--fraction", "1", "--out", str(roomy / "catch")
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     from rbve.datasets.verify import verify_dataset

@@ -197,7 +197,7 @@ def test_the_evaluator_stops_cleanly(dataset, tmp_path):
   assert sorted(steps) == sorted(set(steps)) and len(steps) >= len(rows) - 1
 
 
-def _study_argv(out, data_root):
+def _study_argv(out, data_root, workers=2):
   return [
     "experiment",
     "bsuite",
@@ -220,7 +220,7 @@ def _study_argv(out, data_root):
     "--data-root",
     str(data_root),
     "--workers",
-    "2",
+    str(workers),
     "--final-episodes",
     "0",
     "--no-progress",
@@ -250,9 +250,11 @@ def test_a_unit_handed_out_after_a_stop_does_not_start(tmp_path):
 def test_a_stopped_study_keeps_its_rows_and_the_same_command_completes_it(tmp_path):
   """SIGTERM to `rbve experiment bsuite` (three grids, two at a time in pinned worker processes) once the first
   grid's rows are in: exit 75, the finished rows kept, the grids in flight checkpointed; the same command
-  completes the study with the scores of a study never stopped, run for run."""
+  completes the study with the scores of a study never stopped, run for run (that one runs its grids one at
+  a time in this process, which gives the numbers of two at a time in workers bit for bit:
+  tests/launch/test_launchers.py, and spares two worker processes' start-up)."""
   data = tmp_path / "data"
-  assert cli.main(_study_argv(tmp_path / "whole", data)) == 0
+  assert cli.main(_study_argv(tmp_path / "whole", data, workers=1)) == 0
   signals.reset()
   proc = _start(_study_argv(tmp_path / "stopped", data))
   runs_csv = tmp_path / "stopped" / "runs.csv"
