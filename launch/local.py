@@ -344,20 +344,12 @@ def pin_to_one_cpu(slot: Any, cpus: Sequence[int]) -> None:
     index = slot.value
     slot.value += 1
   signals.install()  # a SIGTERM / SIGINT stops the worker's unit gracefully (rbve.signals)
-  cpu = {cpus[index % len(cpus)]}
-  try:
-    threads = [int(t) for t in os.listdir("/proc/self/task")]
-  except OSError:
-    threads = [0]
-  for tid in threads:
-    try:
-      os.sched_setaffinity(tid, cpu)
-    except (AttributeError, OSError):
-      return
+  pin_threads({cpus[index % len(cpus)]})
 
 
-def _pin_threads(cpus: set[int]) -> bool:
-  """Every thread of this process onto `cpus` (False where affinity cannot be set)."""
+def pin_threads(cpus: set[int]) -> bool:
+  """Every thread of this process onto `cpus` (a thread that ends meanwhile is skipped); False where
+  affinity cannot be set."""
   try:
     threads = [int(t) for t in os.listdir("/proc/self/task")]
   except OSError:
@@ -365,6 +357,8 @@ def _pin_threads(cpus: set[int]) -> bool:
   for tid in threads:
     try:
       os.sched_setaffinity(tid, cpus)
+    except ProcessLookupError:  # the thread has ended
+      continue
     except (AttributeError, OSError):
       return False
   return True
@@ -396,13 +390,13 @@ def pinned_to_a_free_cpu(cpus: Sequence[int] | None = None) -> Iterator[int | No
     held = (cpu, f)
     break
   try:
-    if held is None or not _pin_threads({held[0]}):
+    if held is None or not pin_threads({held[0]}):
       yield None
     else:
       yield held[0]
   finally:
     if held is not None:
-      _pin_threads(before)
+      pin_threads(before)
       held[1].close()  # releases the flock
 
 

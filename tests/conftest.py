@@ -39,11 +39,9 @@ def _one_xla_thread_per_worker() -> None:
 
     jax.devices()
   finally:
-    for thread in os.listdir("/proc/self/task"):
-      try:
-        os.sched_setaffinity(int(thread), set(cpus))
-      except OSError:  # a thread that has ended
-        pass
+    from rbve.launch import local
+
+    local.pin_threads(set(cpus))
 
 
 _one_xla_thread_per_worker()
