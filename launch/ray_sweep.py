@@ -27,9 +27,11 @@ from rbve import errors, locks
 from rbve.experiments.sweeps import RunSpec, group_by_seeds
 from rbve.launch import local
 
-# Eigen's multi-threading off in each task keeps concurrent tasks from oversubscribing the cores.
+# Eigen's multi-threading off in each task keeps concurrent tasks from oversubscribing the cores. (XLA reads
+# only --flags from XLA_FLAGS and ignores any other word; a grid task's programs run on one core through its
+# pinning, local.pinned_to_a_free_cpu.)
 _WORKER_ENV = {
-  "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
+  "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false",
   "TF_CPP_MIN_LOG_LEVEL": "2",
 }
 

@@ -316,6 +316,9 @@ def test_ray_sweep_on_a_local_two_cpu_ray_skips_finished_runs(tmp_path, local_ra
   import functools
 
   assert ray_sweep.map_tasks(functools.partial(pow, 2), [3, 1, 2], progress=False) == [8, 2, 4]
+  # The tasks' XLA flags reach the workers, each a --flag (XLA ignores any other word without a warning).
+  (flags,) = ray_sweep.map_tasks(os.getenv, ["XLA_FLAGS"], progress=False)
+  assert "--xla_cpu_multi_thread_eigen=false" in flags.split() and all(w.startswith("--") for w in flags.split())
 
 
 # ------------------------------------------------------------------------------------------------
