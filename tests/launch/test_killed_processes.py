@@ -117,25 +117,31 @@ def test_training_killed_at_random_points_resumes_bitwise(tmp_path):
   assert cli.main(argv(tmp_path / "whole")) == 0
   rng = random.Random(0)
   ckpts = tmp_path / "killed" / "checkpoints"
+
+  def latest_step() -> int:
+    latest = checkpointing.latest_checkpoint(ckpts)
+    return 0 if latest is None else checkpointing.step_of(latest)
+
   killed_at = []
-  for _ in range(2):
+  # each kill follows a checkpoint drawn at random (a drawn step, not a drawn delay: on a fast CPU the
+  # 4000 updates take half a second, and a delay would outlast the run), a random few ms later
+  for target in sorted(rng.sample(range(200, 3400, 200), 2)):
     proc = subprocess.Popen(
       [sys.executable, "-m", "rbve.cli", *argv(tmp_path / "killed")],
       stdout=subprocess.DEVNULL,
       stderr=subprocess.DEVNULL,
     )
     try:
-      seen = checkpointing.latest_checkpoint(ckpts)
       deadline = time.time() + 90
-      while checkpointing.latest_checkpoint(ckpts) == seen and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.02)
-      time.sleep(rng.uniform(0.0, 0.4))
+      while latest_step() < target and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.002)
+      time.sleep(rng.uniform(0.0, 0.005))
     finally:
       proc.send_signal(signal.SIGKILL)
       proc.wait()
     latest = checkpointing.latest_checkpoint(ckpts)
     killed_at.append(None if latest is None else checkpointing.restore(latest).step)
-  assert killed_at[0] is not None and killed_at[0] < 4000, killed_at
+  assert killed_at[0] is not None and killed_at[0] <= killed_at[1] < 4000, killed_at
   assert cli.main(argv(tmp_path / "killed")) == 0
   whole = checkpointing.restore(tmp_path / "whole" / "checkpoints")
   resumed = checkpointing.restore(ckpts)
