@@ -364,6 +364,12 @@ def pin_threads(cpus: set[int]) -> bool:
   return True
 
 
+def create_jax_client() -> None:
+  """Creates this process's JAX client now (a no-op once it exists). XLA sizes its CPU thread pool from the
+  creating thread's CPUs, so created while pinned to one CPU, the process's programs run on one thread."""
+  jax.devices()
+
+
 CPU_SLOTS = "rbve-cpu-slots"  # under the node's temp directory: one lock file per CPU
 
 

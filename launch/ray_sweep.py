@@ -27,11 +27,10 @@ from rbve import errors, locks
 from rbve.experiments.sweeps import RunSpec, group_by_seeds
 from rbve.launch import local
 
-# Eigen's multi-threading off in each task keeps concurrent tasks from oversubscribing the cores. (XLA reads
-# only --flags from XLA_FLAGS and ignores any other word; a grid task's programs run on one core through its
-# pinning, local.pinned_to_a_free_cpu.)
+# The workers' environment: no XLA_FLAGS of ours (they would enter JAX's compilation-cache key, and a worker
+# would then never load a program that a local run of the same config compiled). A CPU task's programs run
+# on one core through its pinning (_ray_execute).
 _WORKER_ENV = {
-  "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false",
   "TF_CPP_MIN_LOG_LEVEL": "2",
 }
 
@@ -57,13 +56,19 @@ def init_ray(
   return True
 
 
-def _ray_execute(unit: list[RunSpec], run_fn: Any, out_dir: str, grouped: bool) -> list[dict[str, Any]]:
-  """One Ray task: a single run (run_fn), or a group of runs as one program (run_fn a GroupRunFn) pinned to
-  a CPU of its node that no other task holds (local.pinned_to_a_free_cpu; XLA runs one thread per task)."""
-  if grouped and len(unit) > 1:
-    with local.pinned_to_a_free_cpu():
+def _ray_execute(unit: list[RunSpec], run_fn: Any, out_dir: str, grouped: bool, pin: bool) -> list[dict[str, Any]]:
+  """One Ray task: a single run (run_fn), or a group of runs as one program (run_fn a GroupRunFn). A grid,
+  and a single run that reserved one CPU and no GPU (`pin`), pins itself to a CPU of its node that no other
+  task holds (local.pinned_to_a_free_cpu); the worker's JAX client is created inside, so XLA sizes its
+  thread pool to that one CPU, as in the local launcher's pinned worker processes (0117)."""
+  grid = grouped and len(unit) > 1
+  if not (grid or pin):
+    return [local.execute_run(unit[0], run_fn, out_dir, launcher="ray")]
+  with local.pinned_to_a_free_cpu():
+    local.create_jax_client()
+    if grid:
       return local.execute_group(unit, run_fn, out_dir, launcher="ray-group")
-  return [local.execute_run(unit[0], run_fn, out_dir, launcher="ray")]
+    return [local.execute_run(unit[0], run_fn, out_dir, launcher="ray")]
 
 
 def _apply(fn: Callable[[Any], Any], item: Any) -> Any:
@@ -159,11 +164,12 @@ def run_sweep(
       )(_ray_execute)
       run_ref, group_ref = ray.put(run_fn), ray.put(group_fn)
       units = (group_by or group_by_seeds)(pending) if group_fn else [[s] for s in pending]
+      pin = cpus_per_run <= 1 and not gpus_per_run
       out = str(Path(out_dir).resolve())
       refs = {}
       for unit in units:
         grouped = group_fn is not None and len(unit) > 1
-        refs[remote.remote(unit, group_ref if grouped else run_ref, out, grouped)] = unit
+        refs[remote.remote(unit, group_ref if grouped else run_ref, out, grouped, pin)] = unit
       bar = local.progress_bar(len(specs), skipped, "sweep (ray)", progress)
       while refs:
         ready, _ = ray.wait(list(refs), num_returns=1)

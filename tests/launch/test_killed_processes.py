@@ -183,6 +183,7 @@ def _counts(log: Path, word: str) -> dict[str, int]:
   return out
 
 
+@pytest.mark.xdist_group("ray")
 def test_ray_sweep_survives_a_dead_worker(tmp_path):
   pytest.importorskip("ray")
   import ray.cloudpickle

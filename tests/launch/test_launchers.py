@@ -32,8 +32,20 @@ def synthetic_score(spec: sweeps.RunSpec) -> float:
   return 10 * spec.epsilon + spec.seed + (1.0 if spec.method == "BR" else 0.0)
 
 
+def _xla_threads() -> int:
+  """The threads of XLA's CPU thread pool in this process (0 before its JAX client exists)."""
+  names = []
+  for tid in os.listdir("/proc/self/task"):
+    try:
+      names.append(Path(f"/proc/self/task/{tid}/comm").read_text().strip())
+    except OSError:  # the thread has ended
+      continue
+  return names.count("tf_XLAEigen")
+
+
 class CountingRun:
-  """A picklable run function that logs each execution to a file (one line per start and end)."""
+  """A picklable run function that logs each execution to a file (one line per start and end) and reports
+  its process, CPUs and XLA threads."""
 
   def __init__(self, log: str, sleep: float = 0.0):
     self.log, self.sleep = log, sleep
@@ -44,7 +56,9 @@ class CountingRun:
     time.sleep(self.sleep)
     with open(self.log, "a") as f:
       f.write(f"end {spec.run_id}\n")
-    return {"score": synthetic_score(spec), "final_return": -1.0, "pid": os.getpid()}
+    cpus = ",".join(map(str, sorted(os.sched_getaffinity(0))))
+    row = {"score": synthetic_score(spec), "final_return": -1.0, "pid": os.getpid(), "cpus": cpus}
+    return {**row, "xla_threads": _xla_threads()}
 
 
 def _counts(log: Path, word: str) -> dict[str, int]:
@@ -294,6 +308,7 @@ def local_ray():
     ray.shutdown()
 
 
+@pytest.mark.xdist_group("ray")
 def test_ray_sweep_on_a_local_two_cpu_ray_skips_finished_runs(tmp_path, local_ray):
   import ray.cloudpickle
 
@@ -308,6 +323,10 @@ def test_ray_sweep_on_a_local_two_cpu_ray_skips_finished_runs(tmp_path, local_ra
   assert res.skipped == 3 and len(res.rows) == 5 and not res.failures
   assert {r["launcher"] for r in res.rows} == {"ray"}
   assert len({r["pid"] for r in res.rows}) == 2  # two workers ran in parallel
+  # each single-run task (one CPU, no GPU) ran pinned to a CPU of its own, and its worker's XLA on one thread
+  assert all("," not in r["cpus"] and r["xla_threads"] == 1 for r in res.rows), res.rows
+  if len(local.usable_cpus()) >= 2:
+    assert len({r["cpus"] for r in res.rows}) == 2
   assert _counts(log, "end") == {s.run_id: 1 for s in specs}
   rows = tables.read_rows(tmp_path / "out" / "runs.csv")
   assert sorted(r["run_id"] for r in rows) == sorted(s.run_id for s in specs)
@@ -316,9 +335,9 @@ def test_ray_sweep_on_a_local_two_cpu_ray_skips_finished_runs(tmp_path, local_ra
   import functools
 
   assert ray_sweep.map_tasks(functools.partial(pow, 2), [3, 1, 2], progress=False) == [8, 2, 4]
-  # The tasks' XLA flags reach the workers, each a --flag (XLA ignores any other word without a warning).
-  (flags,) = ray_sweep.map_tasks(os.getenv, ["XLA_FLAGS"], progress=False)
-  assert "--xla_cpu_multi_thread_eigen=false" in flags.split() and all(w.startswith("--") for w in flags.split())
+  # The workers see this process's XLA flags, none of their own: XLA_FLAGS enters JAX's compilation-cache key,
+  # so the same key lets a worker load the programs that local runs compiled.
+  assert ray_sweep.map_tasks(os.getenv, ["XLA_FLAGS"], progress=False) == [os.getenv("XLA_FLAGS")]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -613,6 +632,7 @@ def test_concurrent_fused_grids_give_the_numbers_of_one_grid_at_a_time(tmp_path,
       )
 
 
+@pytest.mark.xdist_group("ray")
 def test_fused_grids_on_ray_are_one_task_each_and_match_the_sequential_runs(
   tmp_path, data_root, local_study, local_ray
 ):
@@ -657,6 +677,7 @@ def test_learner_and_evaluator_processes_match_the_in_process_evaluation(tmp_pat
   assert float(row["score"]) == float(seq[spec.run_id]["score"])
 
 
+@pytest.mark.xdist_group("ray")
 def test_tiny_ray_sweep_with_two_cpus_matches_the_local_sweep(tmp_path, data_root, local_study, local_ray):
   from rbve.studies import bsuite_study
 
