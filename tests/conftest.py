@@ -33,14 +33,12 @@ def _one_xla_thread_per_worker() -> None:
   cpus = sorted(os.sched_getaffinity(0))
   if len(cpus) < 2:
     return
+  from rbve.launch import local  # lazy: only the workers need it (and JAX) here
+
   os.sched_setaffinity(0, {cpus[int(worker[2:]) % len(cpus)]})
   try:
-    import jax  # lazy: only the workers need it here
-
-    jax.devices()
+    local.create_jax_client()
   finally:
-    from rbve.launch import local
-
     local.pin_threads(set(cpus))
 
 
